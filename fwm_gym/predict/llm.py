@@ -1,0 +1,157 @@
+"""The LLM predictor: Algorithm 1's prompt to a language model, its answer back to centroids.
+
+The predictor knows the world (which coordinates are predicted, the prompt fragments, what
+displacement is plausible); a *backend* knows a model. A backend that can constrain decoding
+(``generate_numbers``) writes only digits into the template's gaps, so its answer always
+parses; any backend can ``complete`` free text, which is parsed with
+:func:`fwm_gym.prompt.parse_line`.
+
+When an answer is unusable (does not parse, or moves an object further in one step than the
+spec's ``max_step_fraction`` allows) the predictor resamples up to ``max_resamples`` times,
+then falls back to constant velocity. Each fallback is reported in :class:`Prediction`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from fwm_gym.predict.base import Prediction, PredictionRequest
+from fwm_gym.predict.kinematic import constant_velocity
+from fwm_gym.prompt import NumberGrammar, ParseError, PromptFormat
+from fwm_gym.spec import WorldSpec
+
+__all__ = ["SamplingConfig", "LLMBackend", "LLMPredictor"]
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """Top-p sampling as in the paper.
+
+    Attributes:
+        temperature: softmax temperature; 0 means greedy decoding.
+        top_p: nucleus threshold: sample among the most likely tokens whose probabilities add
+            up to at least ``top_p``.
+        max_new_tokens: budget of a free-form completion (the constrained decoder needs none).
+    """
+
+    temperature: float = 0.7
+    top_p: float = 0.9
+    max_new_tokens: int = 48
+
+    def __post_init__(self) -> None:
+        if self.temperature < 0:
+            raise ValueError(f"Expected temperature >= 0, got {self.temperature!r}")
+        if not 0 < self.top_p <= 1:
+            raise ValueError(f"Expected 0 < top_p <= 1, got {self.top_p!r}")
+
+
+class LLMBackend(Protocol):
+    """What :class:`LLMPredictor` needs from a model."""
+
+    supports_constrained: bool
+
+    def reset(self, slot: int, seed: int | None) -> None: ...
+
+    def generate_numbers(
+        self, slot: int, prompt: str, pieces: Sequence[str], grammar: NumberGrammar, sampling: SamplingConfig
+    ) -> tuple[list[str], dict[str, Any]]:
+        """Feed ``prompt``, then each piece followed by a number drawn under ``grammar``."""
+        ...
+
+    def complete(self, slot: int, prompt: str, sampling: SamplingConfig) -> tuple[str, dict[str, Any]]:
+        """Free-form continuation of ``prompt``."""
+        ...
+
+
+class LLMPredictor:
+    """Predicts the next centroids with a language model.
+
+    Args:
+        spec: the world (prompt fragments, predicted coordinates, plausibility bound).
+        backend: the model, e.g. :class:`fwm_gym.predict.transformers_backend.TransformersBackend`.
+        sampling: temperature / top-p.
+        decoding: ``"constrained"`` (numbers only, the default where the backend supports it)
+            or ``"free"`` (free-form completion, parsed afterwards; the paper's setting).
+        max_resamples: new samples drawn for an unusable answer before falling back.
+        max_context_steps: history lines kept in the prompt; when exceeded, the oldest half is
+            dropped at once, so that a prefix-caching backend re-reads the prompt rarely.
+    """
+
+    def __init__(
+        self,
+        spec: WorldSpec,
+        backend: LLMBackend,
+        sampling: SamplingConfig | None = None,
+        decoding: str = "constrained",
+        max_resamples: int = 2,
+        max_context_steps: int = 256,
+    ):
+        if decoding not in ("constrained", "free"):
+            raise ValueError(f"Expected decoding 'constrained' or 'free', got {decoding!r}")
+        if decoding == "constrained" and not backend.supports_constrained:
+            raise ValueError(f"Backend {type(backend).__name__} cannot constrain decoding; use decoding='free'")
+        if max_resamples < 0 or max_context_steps < 1:
+            raise ValueError(f"Expected max_resamples >= 0 and max_context_steps >= 1, got {max_resamples}, {max_context_steps}")
+        self.spec = spec
+        self.backend = backend
+        self.sampling = sampling or SamplingConfig()
+        self.decoding = decoding
+        self.max_resamples = max_resamples
+        self.max_context_steps = max_context_steps
+        self._window_start: dict[int, int] = {}
+
+    def reset(self, slot: int, seed: int | None) -> None:
+        self._window_start[slot] = 0
+        self.backend.reset(slot, seed)
+
+    def _prompt(self, req: PredictionRequest, fmt: PromptFormat) -> str:
+        start = self._window_start.get(req.slot, 0)
+        if len(req.history) - start > self.max_context_steps:
+            start = len(req.history) - self.max_context_steps // 2 - 1
+            self._window_start[req.slot] = start
+        latents = [dict(zip(req.names, z)) for z in req.history[start:]]
+        return fmt.build(latents, list(req.actions[start:]), t0=req.t0 + start)
+
+    def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
+        return [self._predict_one(r) for r in requests]
+
+    def _predict_one(self, req: PredictionRequest) -> Prediction:
+        fmt = PromptFormat.from_spec(self.spec, req.names)
+        prompt = self._prompt(req, fmt)
+        last = req.history[-1]
+        max_step = self.spec.max_step_fraction * max(req.frame_size)
+        stats: dict[str, Any] = {"tokens_generated": 0, "tokens_prefilled": 0, "latency_s": 0.0, "answers": []}
+        problems = []
+        for attempt in range(self.max_resamples + 1):
+            t = time.perf_counter()
+            if self.decoding == "constrained":
+                texts, s = self.backend.generate_numbers(req.slot, prompt, fmt.pieces(), fmt.grammar, self.sampling)
+                answer = "".join(p + v for p, v in zip(fmt.pieces(), texts))
+            else:
+                answer, s = self.backend.complete(req.slot, prompt, self.sampling)
+            stats["latency_s"] += time.perf_counter() - t
+            stats["tokens_generated"] += s.get("tokens_generated", 0)
+            stats["tokens_prefilled"] += s.get("tokens_prefilled", 0)
+            stats["answers"].append(answer)
+            try:
+                values = fmt.parse(answer)
+            except ParseError as exc:
+                problems.append(str(exc))
+                continue
+            xy = last.copy()
+            for f, v in zip(fmt.fields, values):
+                xy[req.names.index(f.obj), f.index] = v
+            step = np.abs(xy - last).max()
+            if step > max_step:
+                problems.append(f"displacement of {step:.1f} px exceeds the {max_step:.1f} px bound")
+                continue
+            stats["attempts"] = attempt + 1
+            return Prediction(xy, None if attempt == 0 else "resample", stats)
+        stats["attempts"] = self.max_resamples + 1
+        stats["problems"] = problems
+        return Prediction(constant_velocity(req.history), "constant_velocity", stats)

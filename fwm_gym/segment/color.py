@@ -1,0 +1,225 @@
+"""Training-free segmentation by colour: blend-aware colour assignment + connected components.
+
+Rendered simulator frames draw each object in a flat colour; the only trouble is the
+anti-aliased edge, where a pixel is a blend ``b + alpha * (c - b)`` of an object colour ``c``
+and the background ``b`` (and, after resizing a frame down, most of a thin object can be such
+blends). Nearest-colour quantisation gets these wrong (a grey edge of a black cart is nearer to
+a blue axle than to black). Instead every pixel is projected onto the segment from the
+background to each object colour; the colour with the smallest residual wins, and ``alpha``
+says how much of the pixel is that colour: ``alpha >= core_alpha`` puts it in the object's mask
+(used for centroids), a smaller ``alpha`` only in its extent (moved along when a frame is
+rebuilt, so that no faint outline is left behind).
+
+Two modes:
+
+* **palette** (the world spec names the objects and their colours): one object per entry; its
+  label is the object's name, so identity across frames is by colour.
+* **discovery** (no palette): :meth:`ColorSegmenter.fit` finds the flat colours of the first
+  frames by k-means over pixels whose neighbourhood is uniform (so edge blends are not mistaken
+  for colours); every connected component is an object, and identity across frames is kept by
+  :func:`fwm_gym.latent.match_identities`.
+
+Example:
+    >>> import numpy as np
+    >>> frame = np.full((20, 20, 3), 255, np.uint8); frame[5:9, 2:6] = 0
+    >>> seg = ColorSegmenter({"box": [(0, 0, 0)]}, background=(255, 255, 255))
+    >>> s = seg.segment_sequence([frame])[0]
+    >>> s.labels, int(s.masks[0].sum())
+    (['box'], 16)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from fwm_gym.segment.base import Segmentation
+
+__all__ = ["ColorSegmenterConfig", "ColorSegmenter", "check_frame"]
+
+
+@dataclass(frozen=True)
+class ColorSegmenterConfig:
+    """Tuning of :class:`ColorSegmenter`.
+
+    Attributes:
+        core_alpha: fraction of object colour from which a pixel is in the object's mask.
+        edge_alpha: fraction of object colour from which a pixel is in the object's extent.
+        max_residual: RGB distance from the background-to-colour segment beyond which a pixel is
+            not explained by that colour (it then belongs to no object).
+        open_px: a morphological opening of this size removes structures thinner than it from the
+            masks (the 1-pixel track line of Gymnasium's cart pole, which has the cart's colour).
+            0 or 1 disables it.
+        min_pixels: connected components smaller than this are dropped as noise.
+        edge_px: the extent reaches at most this many pixels beyond the mask.
+        n_colors: discovery mode, the number of k-means colours (background included).
+        merge_distance: discovery mode, k-means centres closer than this RGB distance are merged.
+    """
+
+    core_alpha: float = 0.5
+    edge_alpha: float = 0.1
+    max_residual: float = 48.0
+    open_px: int = 2
+    min_pixels: int = 2
+    edge_px: int = 2
+    n_colors: int = 8
+    merge_distance: float = 24.0
+
+
+def check_frame(frame: np.ndarray) -> np.ndarray:
+    """Return ``frame`` if it is an ``(H, W, 3)`` uint8 image, else raise ``ValueError``."""
+    frame = np.asarray(frame)
+    if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+        raise ValueError(f"Expected an (H, W, 3) uint8 frame, got {frame.dtype} array of shape {frame.shape}")
+    return frame
+
+
+class ColorSegmenter:
+    """Colour segmentation (see the module docstring).
+
+    Args:
+        palette: ``object name -> list of RGB colours``; ``None`` selects discovery mode.
+        background: RGB of the empty scene; ``None`` (discovery mode only) takes the most common
+            flat colour of the fitted frames.
+        config: tuning knobs.
+    """
+
+    def __init__(
+        self,
+        palette: Mapping[str, Sequence[Sequence[int]]] | None = None,
+        background: Sequence[int] | None = None,
+        config: ColorSegmenterConfig | None = None,
+    ):
+        self.config = config or ColorSegmenterConfig()
+        self.background = None if background is None else np.asarray(background, np.float32)
+        self._colors: np.ndarray | None = None  # (K, 3) float
+        self._owner: list[str] = []  # colour index -> object name (palette) or colour key
+        self.discovery = palette is None
+        if palette is not None:
+            if self.background is None:
+                raise ValueError("Expected a background colour with a palette, got None")
+            colors, owner = [], []
+            for name, cols in palette.items():
+                for c in cols:
+                    colors.append(c)
+                    owner.append(name)
+            self._set_colors(np.asarray(colors, np.float32), owner)
+            self.labels = list(palette)
+
+    @classmethod
+    def from_spec(cls, spec, config: ColorSegmenterConfig | None = None) -> ColorSegmenter:
+        """Palette mode for the objects of a :class:`~fwm_gym.spec.WorldSpec`."""
+        return cls({o.name: o.colors for o in spec.objects}, spec.background, config)
+
+    def _set_colors(self, colors: np.ndarray, owner: list[str]) -> None:
+        span = colors - self.background[None]
+        if colors.size == 0 or np.any((span**2).sum(1) < 1.0):
+            raise ValueError(f"Expected object colours distinct from the background {self.background.tolist()}, got {colors.tolist()}")
+        self._colors = colors
+        self._owner = owner
+
+    def fit(self, frames: Sequence[np.ndarray]) -> ColorSegmenter:
+        """Discovery mode: find the flat colours (and the background) of ``frames``."""
+        pixels = []
+        for frame in frames:
+            frame = check_frame(frame)
+            # A pixel is "flat" when its 3x3 neighbourhood has one colour: edge blends are not.
+            spread = cv2.dilate(frame, np.ones((3, 3), np.uint8)).astype(np.int16) - cv2.erode(frame, np.ones((3, 3), np.uint8))
+            flat = spread.max(axis=2) <= 8
+            pixels.append(frame[flat])
+        data = np.concatenate(pixels).astype(np.float32)
+        if len(data) == 0:
+            raise ValueError("No flat-coloured pixels in the frames to fit: cannot discover object colours")
+        k = min(self.config.n_colors, len(np.unique(data, axis=0)))
+        criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.5)
+        cv2.setRNGSeed(0)
+        _, assign, centers = cv2.kmeans(data, k, None, criteria, 3, cv2.KMEANS_PP_CENTERS)
+        counts = np.bincount(assign.ravel(), minlength=k)
+        order = np.argsort(-counts)
+        merged: list[tuple[np.ndarray, int]] = []
+        for i in order:
+            for j, (c, n) in enumerate(merged):
+                if np.linalg.norm(centers[i] - c) < self.config.merge_distance:
+                    merged[j] = (c, n + counts[i])
+                    break
+            else:
+                merged.append((centers[i], counts[i]))
+        if self.background is None:
+            self.background = merged[0][0].astype(np.float32)
+        rest = [c for c, _ in merged if np.linalg.norm(c - self.background) >= self.config.merge_distance]
+        if not rest:
+            raise ValueError("Only the background colour was found in the frames: no object to segment")
+        self._set_colors(np.asarray(rest, np.float32), [f"c{i}" for i in range(len(rest))])
+        return self
+
+    def _assign(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per pixel: colour index (-1: none), its alpha, and whether it is core."""
+        cfg = self.config
+        d = frame.astype(np.float32) - self.background
+        span = self._colors - self.background[None]  # (K, 3)
+        alpha = np.clip(np.einsum("hwc,kc->khw", d, span) / (span**2).sum(1)[:, None, None], 0.0, 1.0)
+        resid = np.linalg.norm(d[None] - alpha[..., None] * span[:, None, None, :], axis=-1)
+        resid[alpha < cfg.edge_alpha] = np.inf
+        best = resid.argmin(axis=0)
+        best_resid = np.take_along_axis(resid, best[None], 0)[0]
+        best_alpha = np.take_along_axis(alpha, best[None], 0)[0]
+        index = np.where(best_resid < cfg.max_residual, best, -1)
+        return index, best_alpha, best_alpha >= cfg.core_alpha
+
+    def _clean(self, mask: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        m = mask.astype(np.uint8)
+        if cfg.open_px > 1:
+            # An opening by hand: cv2.morphologyEx anchors an even kernel at its centre for both
+            # passes, which shifts the result by a pixel; the dilation must use the reflection.
+            k, a = np.ones((cfg.open_px, cfg.open_px), np.uint8), cfg.open_px - 1
+            m = cv2.dilate(cv2.erode(m, k, anchor=(0, 0)), k, anchor=(a, a))
+        n, comp, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+        keep = np.zeros(n, bool)
+        keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= cfg.min_pixels
+        return keep[comp]
+
+    def _extent(self, core: np.ndarray, member: np.ndarray) -> np.ndarray:
+        k = 2 * self.config.edge_px + 1
+        near = cv2.dilate(core.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+        return core | (member & near)
+
+    def segment_frame(self, frame: np.ndarray) -> Segmentation:
+        """Palette mode: one mask per palette object (empty when the object is not visible)."""
+        if self.discovery:
+            raise RuntimeError("Discovery mode segments sequences (identity needs tracking): use segment_sequence")
+        frame = check_frame(frame)
+        index, _, core = self._assign(frame)
+        owner = np.asarray(self._owner)
+        masks, extents = [], []
+        for name in self.labels:
+            member = np.isin(index, np.flatnonzero(owner == name))
+            mask = self._clean(member & core)
+            masks.append(mask)
+            extents.append(self._extent(mask, member))
+        return Segmentation(list(self.labels), np.asarray(masks, bool), np.asarray(extents, bool))
+
+    def _components(self, frame: np.ndarray) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        index, _, core = self._assign(frame)
+        out = []
+        for k, key in enumerate(self._owner):
+            member = index == k
+            clean = self._clean(member & core).astype(np.uint8)
+            n, comp = cv2.connectedComponents(clean, connectivity=8)
+            for c in range(1, n):
+                mask = comp == c
+                out.append((key, mask, self._extent(mask, member)))
+        return out
+
+    def segment_sequence(self, frames: Sequence[np.ndarray]) -> list[Segmentation]:
+        if not self.discovery:
+            return [self.segment_frame(f) for f in frames]
+        from fwm_gym.latent import match_identities
+
+        frames = [check_frame(f) for f in frames]
+        if self._colors is None:
+            self.fit(frames)
+        return match_identities([self._components(f) for f in frames])

@@ -1,0 +1,246 @@
+"""World specs: everything that makes a pixel environment an imagined world, as plain data.
+
+A :class:`WorldSpec` names the objects to segment (and their colours), the coordinates the
+predictor must forecast, the safety predicate of the paper, reward and termination, the prompt
+fragments of Algorithm 1 and the defaults (history length ``m``, horizon ``k``, frame size). It
+holds only names, numbers and strings, so it round-trips through JSON and can live in a
+Gymnasium ``EnvSpec``'s kwargs.
+
+Example:
+    >>> spec = load_spec("cartpole")
+    >>> spec.object_names
+    ('cart', 'pole')
+    >>> WorldSpec.from_json(spec.to_json()) == spec
+    True
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "ObjectSpec",
+    "PredicateSpec",
+    "PromptSpec",
+    "WorldSpec",
+    "load_spec",
+    "builtin_specs",
+]
+
+_COORDS = ("x", "y")
+
+
+def _rgb(value: Any, what: str) -> tuple[int, int, int]:
+    try:
+        rgb = tuple(int(v) for v in value)
+    except TypeError as exc:
+        raise ValueError(f"Expected {what} to be an RGB triple, got {value!r}") from exc
+    if len(rgb) != 3 or not all(0 <= v <= 255 for v in rgb):
+        raise ValueError(f"Expected {what} to be an RGB triple in [0, 255], got {value!r}")
+    return rgb  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    """One object of the world.
+
+    Attributes:
+        name: the object's name in prompts, ``info`` and predicates (``[a-z_][a-z0-9_]*``).
+        colors: reference RGB colours of the object's pixels in the rendered frame. The colour
+            segmenter assigns a pixel to the object whose colour explains it best (anti-aliased
+            edges are blends of an object colour and the background).
+        coords: the coordinates the predictor forecasts. A coordinate left out (the cart's
+            height, say) is held at its last value: it is written into the prompt history by
+            the template, never generated.
+    """
+
+    name: str
+    colors: tuple[tuple[int, int, int], ...]
+    coords: tuple[str, ...] = _COORDS
+
+    def __post_init__(self) -> None:
+        if not self.name.isidentifier() or self.name != self.name.lower():
+            raise ValueError(f"Expected a lower-case identifier as object name, got {self.name!r}")
+        colors = tuple(_rgb(c, f"colour of object {self.name!r}") for c in self.colors)
+        if not colors:
+            raise ValueError(f"Expected at least one colour for object {self.name!r}, got none")
+        object.__setattr__(self, "colors", colors)
+        coords = tuple(self.coords)
+        if not coords or any(c not in _COORDS for c in coords) or len(set(coords)) != len(coords):
+            raise ValueError(
+                f"Expected coords of object {self.name!r} to be a non-empty subset of "
+                f"{_COORDS}, got {self.coords!r}"
+            )
+        object.__setattr__(self, "coords", tuple(c for c in _COORDS if c in coords))
+
+
+@dataclass(frozen=True)
+class PredicateSpec:
+    """A named predicate from :mod:`fwm_gym.safety` with its JSON-safe parameters."""
+
+    kind: str
+    params: dict[str, Any] = field(default_factory=dict)
+
+    def __hash__(self) -> int:
+        return hash((self.kind, json.dumps(self.params, sort_keys=True)))
+
+
+@dataclass(frozen=True)
+class PromptSpec:
+    """The prompt fragments of Algorithm 1, completion style.
+
+    The prompt is ``r1`` followed by one line per history step, ``r2`` formatted with the step
+    index ``t`` and followed by the objects' centroids and the action, and ends with ``r3``
+    formatted with the next index: the open line that the model completes. Embedded base models
+    (no chat template) continue such a table far more reliably than they answer a question.
+
+    Attributes:
+        r1: instructions at the top of the prompt.
+        r2: the start of each history line, e.g. ``"t={t}: "``.
+        r3: the start of the line to predict, e.g. ``"t={t}: "``.
+        decimals: digits after the decimal point of every centroid (at least 1: the number
+            grammar ends a number after its last decimal, so no end token is needed).
+        action_format: how an action is written, formatted with ``a``.
+    """
+
+    r1: str
+    r2: str = "t={t}: "
+    r3: str = "t={t}: "
+    decimals: int = 1
+    action_format: str = "action={a}"
+
+    def __post_init__(self) -> None:
+        if not 1 <= int(self.decimals) <= 4:
+            raise ValueError(f"Expected 1 <= decimals <= 4, got {self.decimals!r}")
+        for name in ("r2", "r3"):
+            template = getattr(self, name)
+            try:
+                template.format(t=0)
+            except (KeyError, IndexError) as exc:
+                raise ValueError(f"Expected {name} to use only the field {{t}}, got {template!r}") from exc
+        if "\n" in self.r2 or "\n" in self.r3:
+            raise ValueError("Expected r2 and r3 to be single-line fragments (each step is one line)")
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    """Everything that makes a pixel environment an imagined world.
+
+    Attributes:
+        name: short name of the world.
+        frame_size: ``(height, width)`` of the observation; real frames are resized to it.
+        background: RGB colour of the empty scene (fills pixels that no frame ever showed).
+        objects: the objects, in drawing order (later objects are drawn on top).
+        safety: the safety predicate phi of the paper, evaluated on the latent.
+        termination: the episode ends when this predicate is *false* (``None``: never).
+        reward_per_step: reward of every imagined step that does not terminate.
+        prompt: Algorithm 1's fragments.
+        history: ``m``, the number of real frames gathered at reset.
+        horizon: ``k``, the safety-prediction horizon used by the evaluation tools.
+        max_episode_steps: imagined steps before truncation.
+        max_step_fraction: a predicted displacement larger than this fraction of the frame's
+            larger side in one step is treated as unusable (the fallback is used and counted).
+    """
+
+    name: str
+    frame_size: tuple[int, int]
+    background: tuple[int, int, int]
+    objects: tuple[ObjectSpec, ...]
+    safety: PredicateSpec
+    prompt: PromptSpec
+    termination: PredicateSpec | None = None
+    reward_per_step: float = 1.0
+    history: int = 4
+    horizon: int = 10
+    max_episode_steps: int = 200
+    max_step_fraction: float = 0.25
+
+    def __post_init__(self) -> None:
+        h, w = (int(v) for v in self.frame_size)
+        if h < 8 or w < 8:
+            raise ValueError(f"Expected a frame size of at least 8x8, got {self.frame_size!r}")
+        object.__setattr__(self, "frame_size", (h, w))
+        object.__setattr__(self, "background", _rgb(self.background, "background"))
+        objects = tuple(o if isinstance(o, ObjectSpec) else ObjectSpec(**o) for o in self.objects)
+        if not objects:
+            raise ValueError("Expected at least one object in the world spec, got none")
+        names = [o.name for o in objects]
+        if len(set(names)) != len(names):
+            raise ValueError(f"Expected unique object names, got {names!r}")
+        object.__setattr__(self, "objects", objects)
+        for name in ("safety", "termination"):
+            value = getattr(self, name)
+            if isinstance(value, dict):
+                object.__setattr__(self, name, PredicateSpec(**value))
+        if isinstance(self.prompt, dict):
+            object.__setattr__(self, "prompt", PromptSpec(**self.prompt))
+        if int(self.history) < 1:
+            raise ValueError(f"Expected history m >= 1, got {self.history!r}")
+        if int(self.horizon) < 1:
+            raise ValueError(f"Expected horizon k >= 1, got {self.horizon!r}")
+        if not 0 < float(self.max_step_fraction) <= 1:
+            raise ValueError(f"Expected 0 < max_step_fraction <= 1, got {self.max_step_fraction!r}")
+        # Imported here: safety imports this module for its type hints.
+        from fwm_gym.safety import check_predicate
+
+        check_predicate(self.safety, names)
+        if self.termination is not None:
+            check_predicate(self.termination, names)
+
+    @property
+    def object_names(self) -> tuple[str, ...]:
+        return tuple(o.name for o in self.objects)
+
+    def object(self, name: str) -> ObjectSpec:
+        for o in self.objects:
+            if o.name == name:
+                return o
+        raise KeyError(f"No object {name!r} in world {self.name!r}; objects: {self.object_names}")
+
+    def replace(self, **changes: Any) -> WorldSpec:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(self.to_json())
+
+    def to_json(self, indent: int | None = None) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=indent, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> WorldSpec:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"Unknown world spec fields {sorted(unknown)}; expected some of {sorted(known)}")
+        return cls(**data)
+
+    @classmethod
+    def from_json(cls, text: str) -> WorldSpec:
+        return cls.from_dict(json.loads(text))
+
+
+def builtin_specs() -> list[str]:
+    """Names of the specs shipped in ``fwm_gym/specs``."""
+    folder = resources.files("fwm_gym").joinpath("specs")
+    return sorted(p.name[: -len(".json")] for p in folder.iterdir() if p.name.endswith(".json"))
+
+
+def load_spec(spec: str | Path | dict[str, Any] | WorldSpec) -> WorldSpec:
+    """A world spec from a shipped name (``"cartpole"``), a JSON file path, a dict or a spec."""
+    if isinstance(spec, WorldSpec):
+        return spec
+    if isinstance(spec, dict):
+        return WorldSpec.from_dict(spec)
+    text = str(spec)
+    if text.endswith(".json"):
+        return WorldSpec.from_json(Path(text).read_text())
+    names = builtin_specs()
+    if text not in names:
+        raise ValueError(f"Unknown world spec {text!r}; shipped specs: {names} (or pass a .json path)")
+    return WorldSpec.from_json(resources.files("fwm_gym").joinpath("specs", f"{text}.json").read_text())

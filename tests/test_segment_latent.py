@@ -1,0 +1,112 @@
+import numpy as np
+import pytest
+
+from fwm_gym.latent import centroid, centroids, match_identities, static_labels
+from fwm_gym.segment import ColorSegmenter, ColorSegmenterConfig, check_frame
+from fwm_gym.spec import load_spec
+
+
+def test_centroid_is_the_mean_pixel_coordinate():
+    m = np.zeros((10, 10), bool)
+    m[2:4, 6:10] = True
+    assert centroid(m) == (7.5, 2.5)
+    assert centroid(np.zeros((3, 3), bool)) is None
+
+
+def test_palette_segmentation_of_an_antialiased_cart_pole(scene):
+    seg = ColorSegmenter.from_spec(load_spec("cartpole"))
+    s = seg.segment_frame(scene(cart_x=60.0))
+    assert s.labels == ["cart", "pole"]
+    z = centroids(s)
+    # cart drawn at x in [215, 265] of the 4x frame: centre 59.625 px after resizing; a boolean
+    # mask of the blended edge pixels is off by at most half a pixel
+    assert z["cart"][0] == pytest.approx(59.625, abs=0.5)
+    assert z["pole"][0] == pytest.approx(59.625, abs=0.5)
+    # the 1-px track line shares the cart's colour but is not part of the cart
+    assert s.mask("cart")[:, :40].sum() == 0
+    # the extent takes the anti-aliased edge along, the mask does not
+    assert s.extents[1].sum() > s.masks[1].sum()
+    assert not (s.masks[0] & s.masks[1]).any()
+
+
+def test_segmentation_follows_motion(scene):
+    seg = ColorSegmenter.from_spec(load_spec("cartpole"))
+    a, b = (centroids(seg.segment_frame(scene(cart_x=x))) for x in (60.0, 70.0))
+    assert b["cart"][0] - a["cart"][0] == pytest.approx(10.0, abs=0.3)
+
+
+def test_blank_frame_gives_empty_masks():
+    seg = ColorSegmenter.from_spec(load_spec("cartpole"))
+    s = seg.segment_frame(np.full((100, 150, 3), 255, np.uint8))
+    assert not s.masks.any()
+
+
+def test_check_frame_refuses_wrong_frames():
+    with pytest.raises(ValueError, match="uint8"):
+        check_frame(np.zeros((4, 4, 3), np.float32))
+    with pytest.raises(ValueError, match="uint8"):
+        check_frame(np.zeros((4, 4), np.uint8))
+
+
+def test_palette_colour_equal_to_background_is_refused():
+    with pytest.raises(ValueError, match="distinct from the background"):
+        ColorSegmenter({"a": [(255, 255, 255)]}, background=(255, 255, 255))
+
+
+def _two_boxes(x1, x2, show_second=True, h=40, w=60):
+    f = np.full((h, w, 3), 255, np.uint8)
+    f[5:10, x1 : x1 + 5] = (200, 30, 30)
+    if show_second:
+        f[25:30, x2 : x2 + 5] = (200, 30, 30)
+    f[15:20, 50:55] = (20, 20, 200)
+    return f
+
+
+def test_discovery_mode_keeps_identity_and_reports_disappearance():
+    seg = ColorSegmenter(config=ColorSegmenterConfig(open_px=0))
+    frames = [_two_boxes(5, 40), _two_boxes(8, 37), _two_boxes(11, 34, show_second=False)]
+    segs = seg.segment_sequence(frames)
+    labels = segs[0].labels
+    assert all(s.labels == labels for s in segs)
+    assert len(labels) == 3
+    tracks = {lab: [centroid(s.mask(lab)) for s in segs] for lab in labels}
+    moving = [lab for lab, t in tracks.items() if t[0][0] < 20]
+    assert len(moving) == 1 and [p[0] for p in tracks[moving[0]]] == [7.0, 10.0, 13.0]
+    vanished = [lab for lab, t in tracks.items() if t[2] is None]
+    assert len(vanished) == 1 and tracks[vanished[0]][1][0] == 39.0
+    assert static_labels([{k: v for k, v in zip(tracks, p)} for p in zip(*tracks.values())][:2]) == [
+        lab for lab in labels if tracks[lab][0][0] == 52.0
+    ]
+
+
+def test_identity_matching_is_invariant_to_component_order():
+    def comp(x):
+        m = np.zeros((10, 30), bool)
+        m[2:4, x : x + 2] = True
+        return ("k", m, m)
+
+    f0 = [comp(2), comp(20)]
+    f1 = [comp(21), comp(3)]
+    f1_permuted = list(reversed(f1))
+    a = match_identities([f0, f1])
+    b = match_identities([f0, f1_permuted])
+    for s, t in zip(a, b):
+        assert s.labels == t.labels
+        assert all(centroid(s.mask(lab)) == centroid(t.mask(lab)) for lab in s.labels)
+    assert abs(centroid(a[1].mask(a[0].labels[0]))[0] - centroid(a[0].mask(a[0].labels[0]))[0]) == 1.0
+
+
+def test_appearing_object_gets_a_new_label():
+    def comp(x):
+        m = np.zeros((10, 30), bool)
+        m[2:4, x : x + 2] = True
+        return ("k", m, m)
+
+    segs = match_identities([[comp(2)], [comp(3), comp(20)]])
+    assert len(segs[0].labels) == 2
+    assert segs[0].masks[1].sum() == 0 and segs[1].masks[1].sum() == 4
+
+
+def test_static_filter_needs_two_frames():
+    assert static_labels([{"a": (1.0, 1.0)}]) == []
+    assert static_labels([{"a": (1.0, 1.0), "b": (0.0, 0.0)}, {"a": (1.0, 1.0), "b": (2.0, 0.0)}]) == ["a"]

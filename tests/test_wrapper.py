@@ -1,0 +1,229 @@
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+
+import fwm_gym
+from fwm_gym import FoundationWorldEnv
+from fwm_gym.predict import Prediction
+from fwm_gym.wrapper import to_rgb_frame
+
+
+def make(**kwargs):
+    return gym.make("FWM-CartPole-v0", predictor="constant-velocity", **kwargs)
+
+
+def test_reset_returns_the_last_real_frame_and_step_imagines():
+    env = make()
+    frame, info = env.reset(seed=3)
+    assert frame.shape == (100, 150, 3) and frame.dtype == np.uint8
+    assert info["real_frames"] == 4 and set(info["latent"]) == {"cart", "pole"}
+    assert info["safe"] is True
+    real = env.unwrapped  # Gymnasium's CartPole-v1: the real env is not stepped while imagining
+    state = real.state.copy()
+    z0 = info["latent"]
+    for _ in range(3):
+        frame, reward, terminated, truncated, info = env.step(1)
+        assert reward == 1.0 and not truncated
+    assert np.array_equal(real.state, state)
+    assert info["step"] == 3 and info["fallbacks"] == {}
+    assert info["latent"]["cart"][1] == z0["cart"][1]  # the cart's height is held, not predicted
+    assert np.array_equal(env.render(), frame)
+
+
+def test_imagined_frame_shows_the_predicted_motion():
+    env = make()
+    frame0, info0 = env.reset(seed=0)
+    fwm = env.get_wrapper_attr("segmenter")
+    from fwm_gym.latent import centroids
+
+    for _ in range(6):
+        frame, *_, info = env.step(0)
+    seen = centroids(fwm.segment_frame(frame))
+    predicted = info["latent"]
+    assert abs(seen["cart"][0] - predicted["cart"][0]) <= 1.0
+    assert abs(seen["pole"][0] - predicted["pole"][0]) <= 1.0
+
+
+def test_reset_with_frames_handed_in(scene):
+    env = FoundationWorldEnv(gym.make("CartPole-v1", render_mode="rgb_array"), predictor="constant-velocity")
+    frames = [scene(cart_x=x) for x in (60.0, 61.0, 62.0)]
+    frame, info0 = env.reset(options={"frames": frames, "actions": [1, 1]})
+    assert np.array_equal(frame, frames[-1])
+    assert info0["real_frames"] == 3 and "real_state" not in info0
+    _, _, _, _, info = env.step(1)
+    # constant velocity: the cart keeps moving by about one pixel per frame
+    assert info["latent"]["cart"][0] - info0["latent"]["cart"][0] == pytest.approx(1.0, abs=0.5)
+
+
+def test_reset_options_are_checked(scene):
+    env = FoundationWorldEnv(gym.make("CartPole-v1", render_mode="rgb_array"), predictor="constant-velocity")
+    frames = [scene(), scene()]
+    with pytest.raises(ValueError, match="1 actions between 2 frames"):
+        env.reset(options={"frames": frames, "actions": []})
+    with pytest.raises(ValueError, match="Expected actions in"):
+        env.reset(options={"frames": frames, "actions": [5]})
+    with pytest.raises(ValueError, match="Unknown reset options"):
+        env.reset(options={"frames": frames, "actions": [1], "extra": 1})
+    with pytest.raises(ValueError, match="frame"):
+        env.reset(options={"frames": [np.zeros((5, 5, 7), np.uint8)], "actions": []})
+    with pytest.raises(ValueError, match="non-empty sequence"):
+        env.reset(options={"frames": [], "actions": []})
+
+
+def test_blank_reset_frame_is_a_clear_error():
+    env = FoundationWorldEnv(gym.make("CartPole-v1", render_mode="rgb_array"), predictor="constant-velocity")
+    blank = np.full((100, 150, 3), 255, np.uint8)
+    with pytest.raises(ValueError, match="found no \\['cart', 'pole'\\]"):
+        env.reset(options={"frames": [blank], "actions": []})
+
+
+def test_env_without_images_is_refused():
+    with pytest.raises(ValueError, match="needs pixel frames.*render_mode"):
+        FoundationWorldEnv(gym.make("CartPole-v1"), predictor="constant-velocity")
+
+
+def test_invalid_action_and_step_before_reset():
+    env = FoundationWorldEnv(gym.make("CartPole-v1", render_mode="rgb_array"), predictor="constant-velocity")
+    with pytest.raises(gym.error.ResetNeeded):
+        env.step(0)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="Expected an action in Discrete\\(2\\)"):
+        env.step(7)
+
+
+def test_frame_conversion():
+    gray = np.full((4, 5), 7, np.uint8)
+    assert to_rgb_frame(gray).shape == (4, 5, 3)
+    assert to_rgb_frame(np.ones((4, 5, 1), np.uint8)).shape == (4, 5, 3)
+    assert to_rgb_frame(np.zeros((4, 5, 4), np.uint8)).shape == (4, 5, 3)
+    assert to_rgb_frame(np.full((2, 2, 3), 0.5, np.float32))[0, 0, 0] == 128
+    assert to_rgb_frame(np.full((2, 2, 3), 200.0))[0, 0, 0] == 200
+    for bad, msg in [
+        (None, "got None"),
+        (np.full((2, 2, 3), np.nan), "finite"),
+        (np.full((2, 2, 3), 300.0), "\\[0, 1\\] or \\[0, 255\\]"),
+        (np.zeros((2, 2, 3), np.int32) - 1, "\\[0, 255\\]"),
+        (np.zeros((2, 2, 2), np.uint8), "shape"),
+    ]:
+        with pytest.raises(ValueError, match=msg):
+            to_rgb_frame(bad)
+
+
+class _GrayFloatEnv(gym.Env):
+    """An env whose observations are float grayscale images in [0, 1]."""
+
+    observation_space = gym.spaces.Box(0.0, 1.0, (40, 60), np.float32)
+    action_space = gym.spaces.Discrete(2)
+    render_mode = "rgb_array"
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = 20
+        return self._obs(), {}
+
+    def _obs(self):
+        img = np.ones((40, 60), np.float32)
+        img[20:26, self.x : self.x + 6] = 0.0
+        return img
+
+    def step(self, action):
+        self.x += 1 if action else -1
+        return self._obs(), 0.0, False, False, {}
+
+    def render(self):
+        return self._obs()
+
+
+def test_float_grayscale_frames_are_converted():
+    spec = fwm_gym.load_spec("cartpole").to_dict()
+    spec.update(
+        name="box",
+        frame_size=[40, 60],
+        objects=[{"name": "box", "colors": [[0, 0, 0]]}],
+        safety={"kind": "coord_range", "params": {"object": "box", "low": 0.1, "high": 0.9}},
+        termination=None,
+    )
+    env = FoundationWorldEnv(_GrayFloatEnv(), spec, predictor="constant-velocity", history=3, warmup=lambda f: 1)
+    frame, info = env.reset(seed=0)
+    assert frame.dtype == np.uint8 and frame.shape == (40, 60, 3)
+    assert info["latent"]["box"][0] == pytest.approx(24.5)
+    _, _, _, _, info = env.step(1)
+    assert info["latent"]["box"] == pytest.approx((25.5, 22.5))
+
+
+class _BrokenPredictor:
+    """Answers NaN: the wrapper must fall back and count it, never draw a wrong frame."""
+
+    def reset(self, slot, seed):
+        pass
+
+    def predict(self, requests):
+        return [Prediction(np.full((len(r.names), 2), np.nan)) for r in requests]
+
+
+def test_unusable_prediction_falls_back_and_is_counted():
+    env = FoundationWorldEnv(gym.make("CartPole-v1", render_mode="rgb_array"), predictor=_BrokenPredictor())
+    env.reset(seed=0)
+    for i in range(2):
+        _, _, _, _, info = env.step(0)
+    assert info["prediction"]["fallback"] == "constant_velocity"
+    assert info["fallbacks"] == {"constant_velocity": 2}
+    assert all(np.isfinite(v).all() for v in info["latent"].values())
+
+
+def test_same_seed_same_rollout():
+    def rollout(seed):
+        env = make()
+        frame, _ = env.reset(seed=seed)
+        frames = [frame]
+        for a in (0, 1, 1, 0):
+            frames.append(env.step(a)[0])
+        return np.stack(frames)
+
+    assert np.array_equal(rollout(5), rollout(5))
+
+
+def test_gymnasium_check_env_without_warnings():
+    env = make()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        gym_check_env(env, skip_render_check=False)
+    # Accepted: check_env recommends checking `env.unwrapped`, but an imagined world *is* a
+    # wrapper by design (its `unwrapped` is the real CartPole-v1, whose observations are states).
+    unexpected = [str(w.message) for w in caught if "recommend using the raw environment" not in str(w.message)]
+    assert unexpected == []
+    assert len(caught) <= 1
+
+
+def test_sb3_check_env_without_warnings():
+    from stable_baselines3.common.env_checker import check_env
+
+    env = make()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env)
+    assert [str(w.message) for w in caught] == []
+
+
+def test_spec_to_json_and_registration():
+    env = make()
+    assert "FWM-CartPole-v0" in gym.registry
+    text = env.spec.to_json()
+    assert "constant-velocity" in text
+    import importlib
+
+    importlib.reload(fwm_gym)  # a second import does not register twice
+    assert gym.make("fwm_gym:FWM-CartPole-v0", predictor="constant-velocity").spec.id == "FWM-CartPole-v0"
+
+
+def test_ppo_cnn_smoke_in_the_surrogate():
+    from stable_baselines3 import PPO
+
+    env = make()
+    model = PPO("CnnPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0, verbose=0)
+    model.learn(128)
+    action, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
+    assert env.action_space.contains(int(action))
