@@ -29,7 +29,7 @@ def demo(steps: int, out: Path, predictor: str, seed: int, history: int | None, 
         kwargs["sampling"] = {"temperature": temperature}
     t0 = time.perf_counter()
     real = gym.make("CartPole-v1", render_mode="rgb_array")
-    env = FoundationWorldEnv(real, "cartpole", predictor=predictor, predictor_kwargs=kwargs, history=history)
+    env = FoundationWorldEnv(real, "cartpole", predictor=predictor, predictor_kwargs=kwargs, history=history, info_latency=True)
     frame, info = env.reset(seed=seed)
     spec = env.world
     print(f"reset from {info['real_frames']} real frames in {time.perf_counter() - t0:.1f} s (model load included)")
@@ -41,9 +41,8 @@ def demo(steps: int, out: Path, predictor: str, seed: int, history: int | None, 
     real_frame = frame
     for t in range(1, steps + 1):
         action = controller(frame)
-        tic = time.perf_counter()
         frame, _, terminated, _, info = env.step(action)
-        dt = time.perf_counter() - tic
+        dt = info["predictor"].get("latency_s", 0.0)
         obs, _, real_done, _, _ = real.step(action)
         real_frame = env.real_frame(obs)
         z_real = centroids(segment.segment_frame(real_frame))
@@ -53,7 +52,7 @@ def demo(steps: int, out: Path, predictor: str, seed: int, history: int | None, 
         fb = info["prediction"]["fallback"]
         print(
             f"step {t:2d} action={action} predicted {_fmt(z)} angle={angle:+5.1f} deg "
-            f"safe={info['safe']} (real: {real_safe}) {dt:.2f} s"
+            f"safe={info['safe']} (real: {real_safe}) predictor {dt:.2f} s"
             + (f" fallback={fb}" if fb else "")
         )
         imagined.append(frame)

@@ -99,11 +99,14 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         drop_static: leave out of the prompt the objects whose centroid never moved over the
             reset frames (the paper's static filter; they are still drawn and held in place).
         slot: this env's index when many share one predictor (vector envs).
+        info_latency: also put the predictor's wall-clock latency into ``info["predictor"]``.
+            Off by default: a timing differs between two runs of the same seed, and Gymnasium's
+            ``check_env`` (rightly) requires equal ``info`` for equal seeds and actions.
 
     The observation is the frame resized to the spec's ``frame_size`` (``cv2.INTER_AREA``).
     ``info`` of ``step`` holds ``latent`` (name -> (x, y) pixels), ``prediction`` (the
     predictor's raw latent and its fallback), ``safe`` (the safety predicate on the latent),
-    ``predictor`` (tokens, latency, answers), ``fallbacks`` (counts since reset),
+    ``predictor`` (tokens, attempts, answers; latency with ``info_latency``), ``fallbacks`` (counts since reset),
     ``pixels_clipped`` (per object, pixels moved past the border) and ``step``.
     """
 
@@ -121,6 +124,7 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         warmup: str | Callable[[np.ndarray], Any] = "random",
         drop_static: bool = False,
         slot: int = 0,
+        info_latency: bool = False,
     ):
         world = load_spec(spec)
         gym.utils.RecordConstructorArgs.__init__(
@@ -134,6 +138,7 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             warmup=warmup,
             drop_static=drop_static,
             slot=slot,
+            info_latency=info_latency,
         )
         gym.Wrapper.__init__(self, env)
         self.world = world
@@ -153,6 +158,7 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.warmup = warmup
         self.drop_static = drop_static
         self.slot = slot
+        self.info_latency = info_latency
         h, w = world.frame_size
         self.observation_space = spaces.Box(0, 255, (h, w, 3), np.uint8)
         self._rng = np.random.default_rng()
@@ -335,7 +341,7 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "latent": latent,
             "prediction": {"objects": list(self._predicted), "xy": raw.tolist(), "fallback": fallback},
             "safe": evaluate(self.world.safety, latent, fs),
-            "predictor": pred.stats,
+            "predictor": pred.stats if self.info_latency else {k: v for k, v in pred.stats.items() if k != "latency_s"},
             "fallbacks": dict(self._fallbacks),
             "pixels_clipped": dict(zip(names, clipped.tolist())),
             "step": self._steps,
