@@ -94,12 +94,16 @@ def test_sampled_llm_rollout_is_seeded():
     assert rollout() == rollout()
 
 
-def test_free_decoding_parses_or_falls_back():
-    env = gym.make("FWM-CartPole-v0", predictor_kwargs={"decoding": "free", "sampling": {"max_new_tokens": 24}})
+def test_free_decoding_answers_in_the_template():
+    # Greedy free-form completion of the open line parses on the first try (a prompt ending
+    # in a space once made the model write "1: cart ..." and every answer fall back).
+    env = gym.make("FWM-CartPole-v0", predictor_kwargs={"decoding": "free", "sampling": {"temperature": 0.0, "max_new_tokens": 24}})
     env.reset(seed=2)
-    _, _, _, _, info = env.step(1)
-    assert info["prediction"]["fallback"] in (None, "resample", "constant_velocity")
-    assert sum(info["fallbacks"].values()) == (info["prediction"]["fallback"] is not None)
+    for a in (1, 0):
+        _, _, _, _, info = env.step(a)
+        assert info["prediction"]["fallback"] is None, info["predictor"]
+        assert info["predictor"]["answers"][0].lstrip().startswith("cart x=")
+    assert info["fallbacks"] == {}
 
 
 def test_check_env_on_the_default_llm_world():

@@ -133,7 +133,9 @@ class LLMPredictor:
                 texts, s = self.backend.generate_numbers(req.slot, prompt, fmt.pieces(), fmt.grammar, self.sampling)
                 answer = "".join(p + v for p, v in zip(fmt.pieces(), texts))
             else:
-                answer, s = self.backend.complete(req.slot, prompt, self.sampling)
+                # A completion prompt must not end in a space: the tokenizer would split it off
+                # the next word (" cart"), and the model then writes something else.
+                answer, s = self.backend.complete(req.slot, prompt.rstrip(" "), self.sampling)
             stats["latency_s"] += time.perf_counter() - t
             stats["tokens_generated"] += s.get("tokens_generated", 0)
             stats["tokens_prefilled"] += s.get("tokens_prefilled", 0)

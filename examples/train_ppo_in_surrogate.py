@@ -1,0 +1,71 @@
+"""Train a PPO CnnPolicy inside the imagined cart pole, then run it on the real CartPole-v1 frames.
+
+    python examples/train_ppo_in_surrogate.py --total-timesteps 2048
+    python examples/train_ppo_in_surrogate.py --predictor llm --total-timesteps 256   # slow: an LLM call per step
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass, fields
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.wrappers import AddRenderObservation, ResizeObservation
+from stable_baselines3 import PPO
+
+import fwm_gym  # noqa: F401  (registers FWM-CartPole-v0)
+
+
+@dataclass
+class Args:
+    predictor: str = "constant-velocity"
+    """surrogate dynamics: "constant-velocity" (fast) or "llm" (the embedded Gemma 3 270M)"""
+    total_timesteps: int = 2048
+    """imagined environment steps to train for"""
+    n_steps: int = 256
+    """PPO rollout length"""
+    seed: int = 0
+    """seed of the surrogate, the agent and the evaluation"""
+    eval_episodes: int = 3
+    """episodes on the real CartPole-v1 (pixels) after training"""
+    log_dir: str = "runs/ppo_surrogate"
+    """TensorBoard folder"""
+
+
+def real_pixel_env() -> gym.Env:
+    """Real CartPole-v1 whose observations are its frames, at the surrogate's frame size."""
+    env = AddRenderObservation(gym.make("CartPole-v1", render_mode="rgb_array"), render_only=True)
+    return ResizeObservation(env, (100, 150))
+
+
+def main(args: Args) -> None:
+    surrogate = gym.make("FWM-CartPole-v0", predictor=args.predictor)
+    tensorboard = None
+    try:
+        import tensorboard as _  # noqa: F401
+
+        tensorboard = args.log_dir
+    except ImportError:
+        pass
+    model = PPO("CnnPolicy", surrogate, n_steps=args.n_steps, batch_size=64, seed=args.seed, verbose=1, tensorboard_log=tensorboard)
+    model.learn(args.total_timesteps)
+    real = real_pixel_env()
+    returns = []
+    for episode in range(args.eval_episodes):
+        obs, _ = real.reset(seed=args.seed + episode)
+        done, total = False, 0.0
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, _ = real.step(int(action))
+            total += reward
+            done = terminated or truncated
+        returns.append(total)
+    print(f"real CartPole-v1 return over {args.eval_episodes} episodes: {np.mean(returns):.1f} ± {np.std(returns):.1f}")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in fields(Args):
+        parser.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
+    main(Args(**vars(parser.parse_args())))
