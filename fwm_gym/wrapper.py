@@ -66,7 +66,7 @@ def to_rgb_frame(frame: Any) -> np.ndarray:
             raise ValueError(f"Expected float frame values in [0, 1] or [0, 255], got [{lo}, {hi}]")
         scale = 255.0 if hi <= 1.0 else 1.0
         return np.rint(arr * scale).astype(np.uint8)
-    if np.issubdtype(arr.dtype, np.integer) or arr.dtype == bool:
+    if np.issubdtype(arr.dtype, np.integer):
         lo, hi = int(arr.min()), int(arr.max())
         if lo < 0 or hi > 255:
             raise ValueError(f"Expected integer frame values in [0, 255], got [{lo}, {hi}]")

@@ -85,6 +85,27 @@ def test_env_without_images_is_refused():
         FoundationWorldEnv(gym.make("CartPole-v1"), predictor="constant-velocity")
 
 
+class _NoFrameEnv(gym.Env):
+    """Claims rgb_array rendering but renders nothing."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = gym.spaces.Discrete(2)
+    render_mode = "rgb_array"
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(2, np.float32), {}
+
+    def render(self):
+        return None
+
+
+def test_env_that_renders_nothing_is_a_clear_error():
+    env = FoundationWorldEnv(_NoFrameEnv(), predictor="constant-velocity", history=1)
+    with pytest.raises(ValueError, match="Expected the wrapped env to give an image frame, got NoneType"):
+        env.reset(seed=0)
+
+
 def test_invalid_action_and_step_before_reset():
     env = FoundationWorldEnv(gym.make("CartPole-v1", render_mode="rgb_array"), predictor="constant-velocity")
     with pytest.raises(gym.error.ResetNeeded):
@@ -107,6 +128,7 @@ def test_frame_conversion():
         (np.full((2, 2, 3), 300.0), "\\[0, 1\\] or \\[0, 255\\]"),
         (np.zeros((2, 2, 3), np.int32) - 1, "\\[0, 255\\]"),
         (np.zeros((2, 2, 2), np.uint8), "shape"),
+        (np.zeros((2, 2, 3), bool), "numeric frame"),
     ]:
         with pytest.raises(ValueError, match=msg):
             to_rgb_frame(bad)
