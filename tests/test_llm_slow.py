@@ -42,7 +42,17 @@ def _reference_numbers(model, tokenizer, prompt, pieces, grammar):
     return out
 
 
-def test_fast_path_returns_what_a_plain_masked_decoder_returns():
+def _drafts(history, fmt):
+    last = history[-1]
+    copy = [f"{last[f.obj][f.index]:.1f}" for f in fmt.fields]
+    yield None
+    yield copy
+    yield ["9.9", copy[1], "-1.0"]  # wrong first and last numbers: cropped back twice
+    yield [copy[0], copy[1][:-1] + str((int(copy[1][-1]) + 1) % 10), copy[2]]  # wrong last digit
+
+
+@pytest.mark.parametrize("draft_kind", range(4))
+def test_fast_path_returns_what_a_plain_masked_decoder_returns(draft_kind):
     model, tokenizer = load_embedded()
     spec = load_spec("cartpole")
     fmt = PromptFormat.from_spec(spec)
@@ -51,13 +61,58 @@ def test_fast_path_returns_what_a_plain_masked_decoder_returns():
     history, actions = _history(), [1, 0, 1, 1]
     for step in range(3):  # consecutive steps reuse the slot's KV cache
         prompt = fmt.build(history, actions)
-        fast, stats = backend.generate_numbers(0, prompt, fmt.pieces(), fmt.grammar, GREEDY)
+        draft = list(_drafts(history, fmt))[draft_kind]
+        fast, stats = backend.generate_numbers(0, prompt, fmt.pieces(), fmt.grammar, GREEDY, draft)
         assert fast == _reference_numbers(model, tokenizer, prompt, fmt.pieces(), fmt.grammar)
         if step:
             assert stats["tokens_prefilled"] < 40  # only the new line was fed
         values = fmt.parse("".join(p + v for p, v in zip(fmt.pieces(), fast)))
         history.append({"cart": (values[0], 75.6), "pole": (values[1], values[2])})
         actions.append(step % 2)
+
+
+def test_fast_path_past_the_sliding_window():
+    # Gemma 3's local layers attend to 512 tokens: a 40-line prompt (~900 tokens) with a cropped
+    # draft must still decode exactly like the cache-free reference.
+    model, tokenizer = load_embedded()
+    fmt = PromptFormat.from_spec(load_spec("cartpole"))
+    history = _history(40)
+    prompt = fmt.build(history, [t % 2 for t in range(40)])
+    assert len(tokenizer(prompt).input_ids) > 600
+    backend = TransformersBackend(model, tokenizer)
+    backend.reset(0, 0)
+    backend.generate_numbers(0, prompt[: len(prompt) // 2], fmt.pieces(), fmt.grammar, GREEDY)  # a cache to discard
+    fast, _ = backend.generate_numbers(0, prompt, fmt.pieces(), fmt.grammar, GREEDY, ["1.0", "2.0", "3.0"])
+    assert fast == _reference_numbers(model, tokenizer, prompt, fmt.pieces(), fmt.grammar)
+    history.append({"cart": (float(fast[0]), 75.6), "pole": (float(fast[1]), float(fast[2]))})
+    prompt = fmt.build(history, [t % 2 for t in range(41)])
+    again, stats = backend.generate_numbers(0, prompt, fmt.pieces(), fmt.grammar, GREEDY, fast)
+    assert stats["tokens_prefilled"] < 40
+    assert again == _reference_numbers(model, tokenizer, prompt, fmt.pieces(), fmt.grammar)
+
+
+def test_sampled_draft_verification_keeps_the_distribution():
+    # With a fixed seed the same random stream decides every draw, so with and without a draft
+    # the draws agree except where bf16 logits of a many-token forward pass and of one-token
+    # passes differ enough to flip a borderline draw. A verifier biased towards its draft
+    # would inflate the draft's count.
+    model, tokenizer = load_embedded()
+    fmt = PromptFormat.from_spec(load_spec("cartpole"))
+    prompt = fmt.build(_history(), [1, 0, 1, 1])
+    hot = SamplingConfig(temperature=1.0, top_p=1.0)
+    answers = {}
+    for draft in (None, ["76.5", "76.0", "57.6"]):
+        counts = {}
+        backend = TransformersBackend(model, tokenizer, prefix_cache=False)
+        backend.reset(0, 123)
+        for _ in range(30):
+            texts, _ = backend.generate_numbers(0, prompt, fmt.pieces(), fmt.grammar, hot, draft)
+            counts[texts[0]] = counts.get(texts[0], 0) + 1
+        answers[draft is None] = counts
+    plain, drafted = answers[True], answers[False]
+    keys = set(plain) | set(drafted)
+    assert sum(abs(plain.get(k, 0) - drafted.get(k, 0)) for k in keys) / 2 <= 3
+    assert drafted.get("76.5", 0) <= plain.get("76.5", 0) + 1
 
 
 def test_constrained_first_number_matches_plain_generate():

@@ -31,7 +31,7 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
     * ``"llm"`` — the embedded Gemma 3 270M on ``transformers``. Keywords: ``dtype``
       (``"bfloat16"``), ``sampling`` (dict of :class:`SamplingConfig` fields), ``decoding``
       (``"constrained"`` or ``"free"``), ``max_resamples``, ``max_context_steps``,
-      ``prefix_cache``, ``restricted_head``.
+      ``prefix_cache``, ``restricted_head``, ``speculate``.
     * ``"constant-velocity"`` — no keywords.
     """
     if name == "constant-velocity":
@@ -43,7 +43,7 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
         from fwm_gym.predict.transformers_backend import TransformersBackend
 
         kwargs = dict(kwargs)
-        backend_kwargs = {k: kwargs.pop(k) for k in ("prefix_cache", "restricted_head") if k in kwargs}
+        backend_kwargs = {k: kwargs.pop(k) for k in ("prefix_cache", "restricted_head", "speculate") if k in kwargs}
         model, tokenizer = load_embedded(kwargs.pop("dtype", "bfloat16"))
         sampling = SamplingConfig(**kwargs.pop("sampling", {}))
         return LLMPredictor(spec, TransformersBackend(model, tokenizer, **backend_kwargs), sampling=sampling, **kwargs)

@@ -22,7 +22,7 @@ import numpy as np
 
 from fwm_gym.predict.base import Prediction, PredictionRequest
 from fwm_gym.predict.kinematic import constant_velocity
-from fwm_gym.prompt import NumberGrammar, ParseError, PromptFormat
+from fwm_gym.prompt import NumberGrammar, ParseError, PromptFormat, format_number
 from fwm_gym.spec import WorldSpec
 
 __all__ = ["SamplingConfig", "LLMBackend", "LLMPredictor"]
@@ -58,9 +58,19 @@ class LLMBackend(Protocol):
     def reset(self, slot: int, seed: int | None) -> None: ...
 
     def generate_numbers(
-        self, slot: int, prompt: str, pieces: Sequence[str], grammar: NumberGrammar, sampling: SamplingConfig
+        self,
+        slot: int,
+        prompt: str,
+        pieces: Sequence[str],
+        grammar: NumberGrammar,
+        sampling: SamplingConfig,
+        draft: Sequence[str] | None = None,
     ) -> tuple[list[str], dict[str, Any]]:
-        """Feed ``prompt``, then each piece followed by a number drawn under ``grammar``."""
+        """Feed ``prompt``, then each piece followed by a number drawn under ``grammar``.
+
+        ``draft`` is a guess of the numbers that a backend may verify to save forward passes;
+        it must not change the answer.
+        """
         ...
 
     def complete(self, slot: int, prompt: str, sampling: SamplingConfig) -> tuple[str, dict[str, Any]]:
@@ -127,10 +137,13 @@ class LLMPredictor:
         max_step = self.spec.max_step_fraction * max(req.frame_size)
         stats: dict[str, Any] = {"tokens_generated": 0, "tokens_prefilled": 0, "latency_s": 0.0, "answers": []}
         problems = []
+        # The last line's numbers: the embedded model mostly repeats them, so they make a good
+        # draft for a backend that verifies drafts (it never changes the answer).
+        draft = [format_number(float(last[req.names.index(f.obj), f.index]), fmt.spec.decimals) for f in fmt.fields]
         for attempt in range(self.max_resamples + 1):
             t = time.perf_counter()
             if self.decoding == "constrained":
-                texts, s = self.backend.generate_numbers(req.slot, prompt, fmt.pieces(), fmt.grammar, self.sampling)
+                texts, s = self.backend.generate_numbers(req.slot, prompt, fmt.pieces(), fmt.grammar, self.sampling, draft)
                 answer = "".join(p + v for p, v in zip(fmt.pieces(), texts))
             else:
                 # A completion prompt must not end in a space: the tokenizer would split it off
@@ -139,6 +152,9 @@ class LLMPredictor:
             stats["latency_s"] += time.perf_counter() - t
             stats["tokens_generated"] += s.get("tokens_generated", 0)
             stats["tokens_prefilled"] += s.get("tokens_prefilled", 0)
+            for key in ("forward_passes", "draft_accepted"):
+                if key in s:
+                    stats[key] = stats.get(key, 0) + s[key]
             stats["answers"].append(answer)
             try:
                 values = fmt.parse(answer)

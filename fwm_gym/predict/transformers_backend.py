@@ -9,7 +9,11 @@ Constrained decoding (``generate_numbers``) runs its own token loop instead of `
   small model's per-token work); the softmax over that slice is exactly the full distribution
   renormalised to the allowed tokens;
 * **prefix cache** — each slot keeps the KV cache of the tokens it has seen; when the next
-  prompt extends them (the imagined history only grows), only the new tokens are fed.
+  prompt extends them (the imagined history only grows), only the new tokens are fed;
+* **draft verification** — a small model mostly repeats the motion it has seen, so the caller
+  may pass a draft of the numbers (the last line's, say); all its tokens are fed in one
+  forward pass, each number position is still drawn from the model's own distribution, and
+  the cache is cropped back at the first position where the draw differs from the draft.
 
 None of these change the answer: greedy decoding gives what a full-vocabulary, cache-free
 masked decoder gives (``tests/test_llm_slow.py``).
@@ -62,16 +66,27 @@ class TransformersBackend:
         tokenizer: its tokenizer; every character of ``0123456789.-`` must be one token.
         prefix_cache: keep each slot's KV cache between calls.
         restricted_head: compute logits only over the number tokens.
+        speculate: verify a caller's draft of the numbers in one forward pass.
         threads: torch intra-op threads (``None``: leave torch's setting).
     """
 
     supports_constrained = True
 
-    def __init__(self, model, tokenizer, *, prefix_cache: bool = True, restricted_head: bool = True, threads: int | None = None):
+    def __init__(
+        self,
+        model,
+        tokenizer,
+        *,
+        prefix_cache: bool = True,
+        restricted_head: bool = True,
+        speculate: bool = True,
+        threads: int | None = None,
+    ):
         self.model = model.eval()
         self.tokenizer = tokenizer
         self.prefix_cache = prefix_cache
         self.restricted_head = restricted_head
+        self.speculate = speculate
         if threads is not None:
             torch.set_num_threads(threads)
         self.char_ids: dict[str, int] = {}
@@ -108,14 +123,23 @@ class TransformersBackend:
 
     # -- model calls -------------------------------------------------------------------------
     def _forward(self, state: _Slot, ids: list[int]) -> torch.Tensor:
-        """Feed ``ids`` after the slot's cached tokens; the last position's final hidden state."""
+        """Feed ``ids`` after the slot's cached tokens; the final hidden state of each of them."""
         from transformers import DynamicCache
 
         if state.cache is None:
-            state.cache = DynamicCache(config=self.model.config)
+            # A plain (non-sliding) cache: it can be cropped back after a rejected draft at
+            # any length; the model's sliding-window layers still mask to their window.
+            state.cache = DynamicCache()
         out = self.model.model(input_ids=torch.tensor([ids]), use_cache=True, **{self._cache_kwarg: state.cache})
         state.ids.extend(ids)
-        return out.last_hidden_state[0, -1]
+        return out.last_hidden_state[0]
+
+    def _crop(self, state: _Slot, keep: int) -> None:
+        """Drop the cached tokens after the first ``keep``."""
+        drop = len(state.ids) - keep
+        if drop > 0:
+            state.cache.crop(-drop)
+            del state.ids[keep:]
 
     def _number_logits(self, hidden: torch.Tensor, chars: list[str]) -> torch.Tensor:
         if self.restricted_head:
@@ -128,46 +152,103 @@ class TransformersBackend:
             logits = torch.tanh(logits / self.softcap) * self.softcap
         return logits
 
+    def _choose(self, hidden: torch.Tensor, text: str, grammar: NumberGrammar, sampling: SamplingConfig, state: _Slot) -> str:
+        allowed = sorted(grammar.allowed(text))
+        return allowed[sample_token(self._number_logits(hidden, allowed), sampling, state.generator)]
+
     def _start(self, state: _Slot, ids: list[int]) -> list[int]:
         """The tokens still to feed for ``ids``: all of them unless the cache holds a prefix."""
         n = len(state.ids)
-        if self.prefix_cache and state.cache is not None and 0 < n <= len(ids) and ids[:n] == state.ids:
+        if self.prefix_cache and state.cache is not None and 0 < n < len(ids) and ids[:n] == state.ids:
             return ids[n:]
         state.ids, state.cache = [], None
         return ids
 
+    def _speculate(self, state, pending, pieces, draft, grammar, sampling, texts) -> tuple[int, bool, list[int]]:
+        """Feed the draft's numbers in one forward pass and keep the prefix the model agrees with.
+
+        Each number position is drawn from the model's own distribution given the tokens before
+        it (exactly as sequential decoding would draw it); while the draw equals the draft, the
+        draft token's keys and values are already cached. At the first disagreement the cache is
+        cropped back. Returns ``(field, piece_fed, pending)`` to continue sequential decoding
+        (``texts`` then ends with that field's digits so far).
+        """
+        seq = list(pending)
+        slots = []  # per field: positions in seq of its draft digits
+        for f, number in enumerate(draft):
+            if f > 0:
+                seq += self._encode_piece(pieces[f])
+            slots.append(list(range(len(seq), len(seq) + len(number))))
+            seq += [self.char_ids[c] for c in number]
+        base = len(state.ids)
+        hidden = self._forward(state, seq)
+        for f, number in enumerate(draft):
+            text = ""
+            # Draft numbers are complete under the grammar, so a draw that agrees with every
+            # digit ends exactly where the draft does.
+            for k, p in enumerate(slots[f]):
+                ch = self._choose(hidden[p - 1], text, grammar, sampling, state)
+                text += ch
+                if ch != number[k]:
+                    self._crop(state, base + p)
+                    texts.append(text)
+                    return f, True, [self.char_ids[ch]]
+            texts.append(text)
+        return len(pieces), True, []
+
     @torch.inference_mode()
     def generate_numbers(
-        self, slot: int, prompt: str, pieces: Sequence[str], grammar: NumberGrammar, sampling: SamplingConfig
+        self,
+        slot: int,
+        prompt: str,
+        pieces: Sequence[str],
+        grammar: NumberGrammar,
+        sampling: SamplingConfig,
+        draft: Sequence[str] | None = None,
     ) -> tuple[list[str], dict[str, Any]]:
+        """Numbers for the template's gaps; ``draft`` (one guess per gap) is verified at once.
+
+        A draft never changes the answer, only how many forward passes it takes.
+        """
         t = time.perf_counter()
         state = self._slot(slot)
         # The first piece is tokenised with the prompt: the open line ends in a space that
         # merges with the next word (" cart"), exactly as it will in the next step's prompt.
         pending = self._start(state, self.tokenizer(prompt + pieces[0]).input_ids)
-        fed = 0
-        generated = 0
-        texts = []
-        for i, piece in enumerate(pieces):
-            if i > 0:
-                pending = pending + self._encode_piece(piece)
-            text = ""
-            while True:
-                allowed = sorted(grammar.allowed(text))
-                if not allowed:
-                    break
-                hidden = self._forward(state, pending)
-                fed += len(pending)
-                logits = self._number_logits(hidden, allowed)
-                ch = allowed[sample_token(logits, sampling, state.generator)]
+        fed0 = len(state.ids)
+        passes = 0
+        texts: list[str] = []
+        field, piece_fed = 0, True
+        usable = draft is not None and self.speculate and len(draft) == len(pieces)
+        if usable and all(grammar.is_complete(d) for d in draft) and len(pending) > 0:
+            field, piece_fed, pending = self._speculate(state, pending, pieces, list(draft), grammar, sampling, texts)
+            passes += 1
+        accepted = sum(len(x) for x in texts) - len(pending)
+        for f in range(field, len(pieces)):
+            if not piece_fed:
+                pending = pending + self._encode_piece(pieces[f])
+            piece_fed = False
+            text = texts.pop() if len(texts) > f else ""
+            while grammar.allowed(text):
+                hidden = self._forward(state, pending)[-1]
+                passes += 1
+                ch = self._choose(hidden, text, grammar, sampling, state)
                 text += ch
-                generated += 1
                 pending = [self.char_ids[ch]]
             texts.append(text)
-        # The last drawn token is not in the cache yet: the next prompt feeds it first.
+        generated = sum(len(x) for x in texts)
+        fed = len(state.ids) - fed0
         if not self.prefix_cache:
             state.ids, state.cache = [], None
-        return texts, {"tokens_generated": generated, "tokens_prefilled": fed - generated + 1, "latency_s": time.perf_counter() - t}
+        # A token drawn last may not be in the cache yet: the next prompt feeds it first.
+        stats = {
+            "tokens_generated": generated,
+            "tokens_prefilled": fed - generated + len(pending),
+            "forward_passes": passes,
+            "draft_accepted": accepted if usable else 0,
+            "latency_s": time.perf_counter() - t,
+        }
+        return texts, stats
 
     @torch.inference_mode()
     def complete(self, slot: int, prompt: str, sampling: SamplingConfig) -> tuple[str, dict[str, Any]]:
