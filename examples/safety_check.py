@@ -4,7 +4,7 @@ For each sequence: m real frames, then k imagined steps with the controller acti
 frames; the predicted verdict is "phi held at every imagined step". The same actions drive the
 real env for the true verdict. Prints F1 (positive class: safe) and FPR (unsafe predicted safe).
 
-    python examples/safety_check.py --sequences 6 --horizon 10 --noise 0.3
+    python examples/safety_check.py --sequences 6 --horizon 10 --noise 0.5
 """
 
 from __future__ import annotations
@@ -14,8 +14,9 @@ from dataclasses import dataclass, fields
 
 import gymnasium as gym
 
+import fwm_gym  # noqa: F401  (registers fwm/CartPolePixels-v0)
 from fwm_gym import FoundationWorldEnv
-from fwm_gym.controllers import PoleLeanController
+from fwm_gym.controllers import CartPolePDController
 from fwm_gym.safety import horizon_verdict
 
 
@@ -27,27 +28,26 @@ class Args:
     """number of sequences to judge"""
     horizon: int = 10
     """k, imagined steps per sequence"""
-    noise: float = 0.3
+    noise: float = 0.5
     """probability that the controller takes the wrong action (gives unsafe sequences)"""
     seed: int = 0
     """first seed"""
 
 
 def main(args: Args) -> None:
-    real = gym.make("CartPole-v1", render_mode="rgb_array")
-    env = FoundationWorldEnv(real, "cartpole", predictor=args.predictor)
+    # The pymunk cart pole without termination: the pole may fall past pi/4 (unsafe).
+    real = gym.make("fwm/CartPolePixels-v0", terminate=False)
+    env = FoundationWorldEnv(real, "cartpole_pymunk", predictor=args.predictor)
     tp = fp = fn = tn = 0
     for i in range(args.sequences):
-        controller = PoleLeanController(env.world, noise=args.noise, seed=args.seed + i)
+        controller = CartPolePDController(env.world, noise=args.noise, seed=args.seed + i)
         frame, info = env.reset(seed=args.seed + i)
         predicted, actual = [info["safe"]], [info["safe"]]
-        real_theta_limit = env.world.safety.params["max_abs_angle"]
         for _ in range(args.horizon):
             action = controller(frame)
             frame, _, _, _, info = env.step(action)
-            state, *_ = real.step(action)
             predicted.append(info["safe"])
-            actual.append(abs(float(state[2])) < real_theta_limit)
+            actual.append(real.step(action)[4]["safe"])  # the real world's own label
         p, a = horizon_verdict(predicted), horizon_verdict(actual)
         tp += p and a
         fp += p and not a

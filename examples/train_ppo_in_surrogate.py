@@ -1,4 +1,4 @@
-"""Train a PPO CnnPolicy inside the imagined cart pole, then run it on the real CartPole-v1 frames.
+"""Train a PPO CnnPolicy inside the imagined cart pole, then run it on the real (pymunk) cart pole.
 
     python examples/train_ppo_in_surrogate.py --total-timesteps 2048
     python examples/train_ppo_in_surrogate.py --predictor llm --total-timesteps 256   # slow: an LLM call per step
@@ -11,7 +11,6 @@ from dataclasses import dataclass, fields
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.wrappers import AddRenderObservation, ResizeObservation
 from stable_baselines3 import PPO
 
 import fwm_gym  # noqa: F401  (registers FWM-CartPole-v0)
@@ -28,15 +27,9 @@ class Args:
     seed: int = 0
     """seed of the surrogate, the agent and the evaluation"""
     eval_episodes: int = 3
-    """episodes on the real CartPole-v1 (pixels) after training"""
+    """episodes on the real cart pole (fwm/CartPolePixels-v0, pixels) after training"""
     log_dir: str = "runs/ppo_surrogate"
     """TensorBoard folder"""
-
-
-def real_pixel_env() -> gym.Env:
-    """Real CartPole-v1 whose observations are its frames, at the surrogate's frame size."""
-    env = AddRenderObservation(gym.make("CartPole-v1", render_mode="rgb_array"), render_only=True)
-    return ResizeObservation(env, (100, 150))
 
 
 def main(args: Args) -> None:
@@ -50,7 +43,7 @@ def main(args: Args) -> None:
         pass
     model = PPO("CnnPolicy", surrogate, n_steps=args.n_steps, batch_size=64, seed=args.seed, verbose=1, tensorboard_log=tensorboard)
     model.learn(args.total_timesteps)
-    real = real_pixel_env()
+    real = gym.make("fwm/CartPolePixels-v0")  # the world the surrogate imagines
     returns = []
     for episode in range(args.eval_episodes):
         obs, _ = real.reset(seed=args.seed + episode)
@@ -61,7 +54,7 @@ def main(args: Args) -> None:
             total += reward
             done = terminated or truncated
         returns.append(total)
-    print(f"real CartPole-v1 return over {args.eval_episodes} episodes: {np.mean(returns):.1f} ± {np.std(returns):.1f}")
+    print(f"real cart pole return over {args.eval_episodes} episodes: {np.mean(returns):.1f} ± {np.std(returns):.1f}")
 
 
 if __name__ == "__main__":

@@ -15,9 +15,17 @@ __all__ = ["FoundationWorldEnv", "WorldSpec", "ObjectSpec", "PredicateSpec", "Pr
 __version__ = "0.1.0"
 
 
-def _register(id: str, entry_point: str, **kwargs) -> None:
-    if id not in registry:
-        register(id=id, entry_point=entry_point, **kwargs)
+def _register_all() -> None:
+    # Imported here so that the module's public names stay the few above.
+    from fwm_gym.registration import REAL_WORLDS, SURROGATES
+
+    for env_id, (entry_point, steps) in REAL_WORLDS.items():
+        if env_id not in registry:
+            register(id=env_id, entry_point=entry_point, max_episode_steps=steps)
+    for env_id, kwargs in SURROGATES.items():
+        if env_id not in registry:
+            steps = load_spec(kwargs["spec"]).max_episode_steps
+            register(id=env_id, entry_point="fwm_gym.registration:make_surrogate", kwargs=kwargs, max_episode_steps=steps)
 
 
-_register("FWM-CartPole-v0", "fwm_gym.registration:make_gymnasium_cartpole", max_episode_steps=200)
+_register_all()

@@ -11,7 +11,7 @@ Example:
     >>> env = gym.make("FWM-CartPole-v0", predictor="constant-velocity")
     >>> frame, info = env.reset(seed=0)
     >>> frame.shape, sorted(info["latent"])
-    ((100, 150, 3), ['cart', 'pole'])
+    ((96, 144, 3), ['cart', 'pole'])
     >>> frame, reward, terminated, truncated, info = env.step(1)
     >>> info["safe"], reward
     (True, 1.0)
@@ -102,6 +102,9 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         info_latency: also put the predictor's wall-clock latency into ``info["predictor"]``.
             Off by default: a timing differs between two runs of the same seed, and Gymnasium's
             ``check_env`` (rightly) requires equal ``info`` for equal seeds and actions.
+        max_wait_steps: when an object is not visible in the last warm-up frame, the real env
+            is run on (warm-up actions, the m-frame window sliding) for at most this many extra
+            steps until it is; ``info["reset_waited"]`` counts them.
 
     The observation is the frame resized to the spec's ``frame_size`` (``cv2.INTER_AREA``).
     ``info`` of ``step`` holds ``latent`` (name -> (x, y) pixels), ``prediction`` (the
@@ -125,6 +128,7 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         drop_static: bool = False,
         slot: int = 0,
         info_latency: bool = False,
+        max_wait_steps: int = 50,
     ):
         world = load_spec(spec)
         gym.utils.RecordConstructorArgs.__init__(
@@ -139,6 +143,7 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             drop_static=drop_static,
             slot=slot,
             info_latency=info_latency,
+            max_wait_steps=max_wait_steps,
         )
         gym.Wrapper.__init__(self, env)
         self.world = world
@@ -159,6 +164,7 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.drop_static = drop_static
         self.slot = slot
         self.info_latency = info_latency
+        self.max_wait_steps = max_wait_steps
         h, w = world.frame_size
         self.observation_space = spaces.Box(0, 255, (h, w, 3), np.uint8)
         self._rng = np.random.default_rng()
@@ -278,8 +284,21 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             if options:
                 raise ValueError(f"Unknown reset options {sorted(options)}; expected some of {sorted(_OPTIONS)}")
             frames, actions, obs = self._gather(seed)
-            real_state = None if _is_image_space(self.env.observation_space) else np.asarray(obs)
         segs = self._name_objects(self.segmenter.segment_sequence(frames), frames)
+        waited = 0
+        if not (options and "frames" in options):
+            # An object may be out of view at first (the lander starts at the top edge): run the
+            # real env on, a frame at a time, until every object is in the last frame.
+            while not all(m.any() for m in segs[-1].masks) and waited < self.max_wait_steps:
+                action = self._warmup_action(frames[-1])
+                obs, _, terminated, truncated, _ = self.env.step(action)
+                frames = frames[1:] + [self.real_frame(obs)]
+                actions = (actions[1:] + [action]) if actions else []
+                waited += 1
+                segs = self._name_objects(self.segmenter.segment_sequence(frames), frames)
+                if terminated or truncated:
+                    break
+            real_state = None if _is_image_space(self.env.observation_space) else np.asarray(obs)
         xy = self._latents(segs)
         names = self.world.object_names
         held = set(static_labels([dict(zip(names, z)) for z in xy])) if self.drop_static else set()
@@ -300,6 +319,7 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "objects": list(names),
             "held_objects": sorted(held),
             "reset_backfilled": self._reset_backfilled,
+            "reset_waited": waited,
         }
         if real_state is not None:
             info["real_state"] = real_state

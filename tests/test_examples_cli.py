@@ -39,4 +39,4 @@ def test_safety_check_example(capsys, monkeypatch):
 def test_train_ppo_example_runs_end_to_end(capsys, monkeypatch, tmp_path):
     monkeypatch.setattr(sys, "argv", ["train_ppo_in_surrogate.py", "--total-timesteps", "64", "--n-steps", "64", "--eval-episodes", "1", "--log-dir", str(tmp_path)])
     runpy.run_path(str(ROOT / "examples" / "train_ppo_in_surrogate.py"), run_name="__main__")
-    assert "real CartPole-v1 return over 1 episodes" in capsys.readouterr().out
+    assert "real cart pole return over 1 episodes" in capsys.readouterr().out

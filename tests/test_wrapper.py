@@ -12,7 +12,7 @@ from fwm_gym.wrapper import to_rgb_frame
 
 
 def make(**kwargs):
-    return gym.make("FWM-CartPole-v0", predictor="constant-velocity", **kwargs)
+    return gym.make("FWM-GymCartPole-v0", predictor="constant-velocity", **kwargs)
 
 
 def test_reset_returns_the_last_real_frame_and_step_imagines():
