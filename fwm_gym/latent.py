@@ -41,7 +41,7 @@ def match_identities(frames: Sequence[Sequence[tuple[str, np.ndarray, np.ndarray
 
     ``frames[t]`` lists ``(key, mask, extent)`` components of frame ``t``; a key (a colour, say)
     may hold several objects. Components of frame 0 are labelled ``key_0, key_1, ...`` by
-    decreasing area; in later frames a component takes the label of the nearest unmatched
+    decreasing area (ties by position); in later frames a component takes the label of the nearest unmatched
     object of the same key seen before (within ``max_distance`` pixels, default: no limit),
     closest pairs first. A component left over gets a new label (an object appeared); a label
     with no component in a frame has an empty mask there (the object disappeared): neither is
@@ -53,7 +53,8 @@ def match_identities(frames: Sequence[Sequence[tuple[str, np.ndarray, np.ndarray
     shape = None
     for comps in frames:
         assigned: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        comps = sorted(comps, key=lambda c: -int(c[1].sum()))
+        # Largest first, ties by position: the result must not depend on the order of `comps`.
+        comps = sorted(comps, key=lambda c: (-int(c[1].sum()), centroid(c[1]) or (0.0, 0.0)))
         for key in dict.fromkeys(c[0] for c in comps):
             mine = [c for c in comps if c[0] == key]
             cents = [centroid(c[1]) for c in mine]

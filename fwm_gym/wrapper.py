@@ -19,6 +19,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -174,6 +175,16 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
     @property
     def render_mode(self) -> str:
         return "rgb_array"
+
+    @property
+    def spec(self):
+        """The Gymnasium spec, marked ``nondeterministic`` when the predictor cannot be seeded
+        (a remote model server): then equal seeds need not give equal rollouts."""
+        spec = super().spec
+        if spec is not None and not spec.nondeterministic and not getattr(self.predictor, "deterministic", True):
+            spec = dataclasses.replace(spec, nondeterministic=True)
+            self._cached_spec = spec
+        return spec
 
     # -- frames --------------------------------------------------------------------------
     def real_frame(self, obs: Any) -> np.ndarray:

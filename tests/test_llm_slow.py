@@ -140,13 +140,14 @@ def test_llm_rollout_predicts_numbers_near_the_last_ones():
         last = now
 
 
-def test_sampled_llm_rollout_is_seeded():
-    def rollout():
-        env = gym.make("FWM-CartPole-v0", predictor_kwargs={"sampling": {"temperature": 1.0, "top_p": 0.95}})
-        env.reset(seed=11)
+@pytest.mark.parametrize("temperature", [0.0, 1.0])
+def test_llm_rollout_is_seeded(temperature):
+    def rollout(seed):
+        env = gym.make("FWM-CartPole-v0", predictor_kwargs={"sampling": {"temperature": temperature, "top_p": 0.95}})
+        env.reset(seed=seed)
         return [env.step(a)[4]["predictor"]["answers"] for a in (0, 1, 0)]
 
-    assert rollout() == rollout()
+    assert rollout(11) == rollout(11)
 
 
 def test_free_decoding_answers_in_the_template():

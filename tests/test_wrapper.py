@@ -196,6 +196,16 @@ def test_unusable_prediction_falls_back_and_is_counted():
     assert all(np.isfinite(v).all() for v in info["latent"].values())
 
 
+def test_object_leaving_the_frame_is_clipped_counted_and_terminates(scene):
+    env = FoundationWorldEnv(gym.make("CartPole-v1", render_mode="rgb_array"), predictor="constant-velocity")
+    frames = [scene(cart_x=x) for x in (130.0, 138.0, 146.0)]  # the cart races to the right edge
+    env.reset(options={"frames": frames, "actions": [1, 1]})
+    for _ in range(3):
+        frame, _, terminated, _, info = env.step(1)
+    assert info["pixels_clipped"]["cart"] > 0 and terminated
+    assert frame.shape == (100, 150, 3)
+
+
 def test_same_seed_same_rollout():
     def rollout(seed):
         env = make()
@@ -249,3 +259,69 @@ def test_ppo_cnn_smoke_in_the_surrogate():
     model.learn(128)
     action, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
     assert env.action_space.contains(int(action))
+
+
+class _LateBallEnv(gym.Env):
+    """A ball that enters the frame from the top after a few steps."""
+
+    observation_space = gym.spaces.Box(0, 255, (40, 60, 3), np.uint8)
+    action_space = gym.spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.y = -12
+        return self._obs(), {}
+
+    def _obs(self):
+        f = np.full((40, 60, 3), 255, np.uint8)
+        if self.y >= 0:
+            f[self.y : self.y + 4, 20:24] = (200, 30, 30)
+        return f
+
+    def step(self, action):
+        self.y += 3
+        return self._obs(), 0.0, False, False, {}
+
+
+def _ball_spec():
+    spec = fwm_gym.load_spec("cartpole").to_dict()
+    spec.update(
+        name="ball",
+        frame_size=[40, 60],
+        objects=[{"name": "ball", "colors": [[200, 30, 30]]}],
+        safety={"kind": "coord_range", "params": {"object": "ball", "axis": "y", "low": 0.0, "high": 0.9}},
+        termination=None,
+        history=3,
+    )
+    return spec
+
+
+def test_reset_waits_until_every_object_is_in_view():
+    env = FoundationWorldEnv(_LateBallEnv(), _ball_spec(), predictor="constant-velocity")
+    _, info = env.reset(seed=0)
+    assert info["reset_waited"] >= 2 and info["latent"]["ball"][1] >= 0
+    env = FoundationWorldEnv(_LateBallEnv(), _ball_spec(), predictor="constant-velocity", max_wait_steps=1)
+    with pytest.raises(ValueError, match="found no \\['ball'\\]"):
+        env.reset(seed=0)
+
+
+def test_object_missing_from_an_earlier_reset_frame_is_backfilled_and_counted():
+    env = FoundationWorldEnv(_LateBallEnv(), _ball_spec(), predictor="constant-velocity")
+    blank = np.full((40, 60, 3), 255, np.uint8)
+    seen = blank.copy()
+    seen[10:14, 20:24] = (200, 30, 30)
+    _, info = env.reset(options={"frames": [blank, seen, seen], "actions": [0, 0]})
+    assert info["reset_backfilled"] == 1
+
+
+def test_short_soak_memory_stays_flat():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "soak.py"
+    module_spec = importlib.util.spec_from_file_location("soak", path)
+    soak = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(soak)
+    result = soak.soak("FWM-CartPole-v0", 3000, predictor="constant-velocity")
+    assert result["episodes"] > 1 and result["fallbacks"] == {}
+    assert result["rss_end_mib"] - result["rss_first_episode_mib"] < 50

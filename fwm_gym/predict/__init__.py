@@ -6,7 +6,7 @@ from typing import Any
 
 from fwm_gym.predict.base import Prediction, PredictionRequest, Predictor
 from fwm_gym.predict.kinematic import ConstantVelocityPredictor, constant_velocity
-from fwm_gym.predict.llm import LLMBackend, LLMPredictor, SamplingConfig
+from fwm_gym.predict.llm import BackendError, LLMBackend, LLMPredictor, SamplingConfig
 from fwm_gym.spec import WorldSpec
 
 __all__ = [
@@ -16,13 +16,14 @@ __all__ = [
     "ConstantVelocityPredictor",
     "constant_velocity",
     "LLMBackend",
+    "BackendError",
     "LLMPredictor",
     "SamplingConfig",
     "PREDICTORS",
     "make_predictor",
 ]
 
-PREDICTORS = ("llm", "constant-velocity")
+PREDICTORS = ("llm", "llamacpp", "http", "constant-velocity")
 
 
 def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
@@ -32,6 +33,13 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
       (``"bfloat16"``), ``sampling`` (dict of :class:`SamplingConfig` fields), ``decoding``
       (``"constrained"`` or ``"free"``), ``max_resamples``, ``max_context_steps``,
       ``prefix_cache``, ``restricted_head``, ``speculate``.
+    * ``"llamacpp"`` — the embedded GGUF on llama.cpp (optional extra ``llamacpp``). Keywords:
+      ``model_path``, ``n_ctx``, ``threads``, and the predictor's ``sampling``, ``decoding``,
+      ``max_resamples``, ``max_context_steps``, ``on_backend_error``.
+    * ``"http"`` — an OpenAI-compatible completions server (free decoding, parsed). Keywords:
+      ``base_url`` (required), ``model``, ``api_key_env``, ``timeout_s``, ``retries``,
+      ``backoff_s``, ``max_concurrency``, and the predictor's ``sampling``, ``max_resamples``,
+      ``max_context_steps``, ``on_backend_error``.
     * ``"constant-velocity"`` — no keywords.
     """
     if name == "constant-velocity":
@@ -47,4 +55,21 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
         model, tokenizer = load_embedded(kwargs.pop("dtype", "bfloat16"))
         sampling = SamplingConfig(**kwargs.pop("sampling", {}))
         return LLMPredictor(spec, TransformersBackend(model, tokenizer, **backend_kwargs), sampling=sampling, **kwargs)
+    if name == "llamacpp":
+        from fwm_gym.predict.llamacpp_backend import LlamaCppBackend
+
+        kwargs = dict(kwargs)
+        backend = LlamaCppBackend(**{k: kwargs.pop(k) for k in ("model_path", "n_ctx", "threads") if k in kwargs})
+        sampling = SamplingConfig(**kwargs.pop("sampling", {}))
+        return LLMPredictor(spec, backend, sampling=sampling, **kwargs)
+    if name == "http":
+        from fwm_gym.predict.http_backend import HTTPBackend
+
+        kwargs = dict(kwargs)
+        if "base_url" not in kwargs:
+            raise ValueError("The http predictor needs base_url, e.g. 'http://127.0.0.1:8000/v1'")
+        keys = ("base_url", "model", "api_key_env", "timeout_s", "retries", "backoff_s", "max_concurrency")
+        backend = HTTPBackend(**{k: kwargs.pop(k) for k in keys if k in kwargs})
+        sampling = SamplingConfig(**kwargs.pop("sampling", {}))
+        return LLMPredictor(spec, backend, sampling=sampling, decoding="free", **kwargs)
     raise ValueError(f"Unknown predictor {name!r}; known: {list(PREDICTORS)} (or pass a Predictor instance)")

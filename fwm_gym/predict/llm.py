@@ -25,7 +25,11 @@ from fwm_gym.predict.kinematic import constant_velocity
 from fwm_gym.prompt import NumberGrammar, ParseError, PromptFormat, format_number
 from fwm_gym.spec import WorldSpec
 
-__all__ = ["SamplingConfig", "LLMBackend", "LLMPredictor"]
+__all__ = ["SamplingConfig", "LLMBackend", "LLMPredictor", "BackendError"]
+
+
+class BackendError(RuntimeError):
+    """A backend could not give an answer (a model server down after its retries, say)."""
 
 
 @dataclass(frozen=True)
@@ -90,6 +94,9 @@ class LLMPredictor:
         max_resamples: new samples drawn for an unusable answer before falling back.
         max_context_steps: history lines kept in the prompt; when exceeded, the oldest half is
             dropped at once, so that a prefix-caching backend re-reads the prompt rarely.
+        on_backend_error: ``"raise"`` (default: a dead server stops the rollout with a clear
+            :class:`BackendError`) or ``"fallback"`` (the failed attempt counts as unusable:
+            resample, then constant velocity, counted in the prediction's stats).
     """
 
     def __init__(
@@ -100,11 +107,15 @@ class LLMPredictor:
         decoding: str = "constrained",
         max_resamples: int = 2,
         max_context_steps: int = 256,
+        on_backend_error: str = "raise",
     ):
         if decoding not in ("constrained", "free"):
             raise ValueError(f"Expected decoding 'constrained' or 'free', got {decoding!r}")
         if decoding == "constrained" and not backend.supports_constrained:
             raise ValueError(f"Backend {type(backend).__name__} cannot constrain decoding; use decoding='free'")
+        if on_backend_error not in ("raise", "fallback"):
+            raise ValueError(f"Expected on_backend_error 'raise' or 'fallback', got {on_backend_error!r}")
+        self.on_backend_error = on_backend_error
         if max_resamples < 0 or max_context_steps < 1:
             raise ValueError(f"Expected max_resamples >= 0 and max_context_steps >= 1, got {max_resamples}, {max_context_steps}")
         self.spec = spec
@@ -114,6 +125,11 @@ class LLMPredictor:
         self.max_resamples = max_resamples
         self.max_context_steps = max_context_steps
         self._window_start: dict[int, int] = {}
+
+    @property
+    def deterministic(self) -> bool:
+        """Whether a seed fixes the answers (not for a remote server)."""
+        return getattr(self.backend, "deterministic", True)
 
     def reset(self, slot: int, seed: int | None) -> None:
         self._window_start[slot] = 0
@@ -128,9 +144,22 @@ class LLMPredictor:
         return fmt.build(latents, list(req.actions[start:]), t0=req.t0 + start)
 
     def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
-        return [self._predict_one(r) for r in requests]
+        first: list[Any] = [None] * len(requests)
+        if self.decoding == "free" and len(requests) > 1 and hasattr(self.backend, "complete_batch"):
+            # One concurrent round for the first attempts of all envs; resamples go one by one.
+            jobs = [(r.slot, self._prompt(r, PromptFormat.from_spec(self.spec, r.names)).rstrip(" ")) for r in requests]
+            first = self.backend.complete_batch(jobs, self.sampling)
+        return [self._predict_one(r, f) for r, f in zip(requests, first)]
 
-    def _predict_one(self, req: PredictionRequest) -> Prediction:
+    def _ask(self, req: PredictionRequest, fmt: PromptFormat, prompt: str, draft: list[str]) -> tuple[str, dict[str, Any]]:
+        if self.decoding == "constrained":
+            texts, s = self.backend.generate_numbers(req.slot, prompt, fmt.pieces(), fmt.grammar, self.sampling, draft)
+            return "".join(p + v for p, v in zip(fmt.pieces(), texts)), s
+        # A completion prompt must not end in a space: the tokenizer would split it off the
+        # next word (" cart"), and the model then writes something else.
+        return self.backend.complete(req.slot, prompt.rstrip(" "), self.sampling)
+
+    def _predict_one(self, req: PredictionRequest, prefetched: Any = None) -> Prediction:
         fmt = PromptFormat.from_spec(self.spec, req.names)
         prompt = self._prompt(req, fmt)
         last = req.history[-1]
@@ -142,14 +171,21 @@ class LLMPredictor:
         draft = [format_number(float(last[req.names.index(f.obj), f.index]), fmt.spec.decimals) for f in fmt.fields]
         for attempt in range(self.max_resamples + 1):
             t = time.perf_counter()
-            if self.decoding == "constrained":
-                texts, s = self.backend.generate_numbers(req.slot, prompt, fmt.pieces(), fmt.grammar, self.sampling, draft)
-                answer = "".join(p + v for p, v in zip(fmt.pieces(), texts))
-            else:
-                # A completion prompt must not end in a space: the tokenizer would split it off
-                # the next word (" cart"), and the model then writes something else.
-                answer, s = self.backend.complete(req.slot, prompt.rstrip(" "), self.sampling)
-            stats["latency_s"] += time.perf_counter() - t
+            try:
+                if attempt == 0 and prefetched is not None:
+                    if isinstance(prefetched, BackendError):
+                        raise prefetched
+                    answer, s = prefetched
+                else:
+                    answer, s = self._ask(req, fmt, prompt, draft)
+            except BackendError as exc:
+                if self.on_backend_error == "raise":
+                    raise
+                stats["backend_errors"] = stats.get("backend_errors", 0) + 1
+                problems.append(str(exc))
+                continue
+            finally:
+                stats["latency_s"] += time.perf_counter() - t
             stats["tokens_generated"] += s.get("tokens_generated", 0)
             stats["tokens_prefilled"] += s.get("tokens_prefilled", 0)
             for key in ("forward_passes", "draft_accepted"):
