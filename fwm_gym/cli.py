@@ -1,4 +1,5 @@
-"""``fwm-gym`` command line: ``fwm-gym demo`` runs an imagined cart-pole rollout offline."""
+"""``fwm-gym`` command line: ``demo`` (an imagined cart-pole rollout, offline), ``collect``,
+``train`` and ``eval`` (the paper's experiments)."""
 
 from __future__ import annotations
 
@@ -70,6 +71,12 @@ def demo(steps: int, out: Path, predictor: str, seed: int, history: int | None, 
     return 0
 
 
+def _worlds() -> dict:
+    from fwm_gym.data import WORLDS
+
+    return WORLDS
+
+
 def _fmt(latent) -> str:
     return ", ".join(f"{k}=({v[0]:.1f}, {v[1]:.1f})" for k, v in latent.items())
 
@@ -84,7 +91,54 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--history", type=int, default=None, help="m, real frames at reset (default: the spec's)")
     d.add_argument("--temperature", type=float, default=None, help="LLM sampling temperature (0: greedy)")
+    c = sub.add_parser("collect", help="sequences of a real world under its image-based controller -> .npz shards")
+    c.add_argument("--world", required=True, choices=sorted(_worlds()))
+    c.add_argument("--sequences", type=int, default=200)
+    c.add_argument("--m", type=int, default=8, help="longest history the dataset must serve")
+    c.add_argument("--k", type=int, default=30, help="longest horizon the dataset must serve")
+    c.add_argument("--out", type=Path, required=True)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--shard-size", type=int, default=50)
+    t = sub.add_parser("train", help="train a centroid MLP or LSTM baseline from a collected dataset")
+    t.add_argument("--kind", required=True, choices=["mlp", "lstm"])
+    t.add_argument("--data", type=Path, required=True)
+    t.add_argument("--m", type=int, required=True)
+    t.add_argument("--epochs", type=int, default=30)
+    t.add_argument("--out", type=Path, required=True)
+    t.add_argument("--log-dir", default=None, help="TensorBoard folder")
+    e = sub.add_parser("eval", help="the paper's grid: closed-loop imagined rollouts scored against the real world")
+    e.add_argument("--worlds", default="cartpole", help="comma-separated: " + ", ".join(sorted(_worlds())))
+    e.add_argument("--predictors", default="constant-velocity,llm", help="comma-separated: llm, llamacpp, constant-velocity, mlp:PATH, lstm:PATH ({m} in PATH: per m)")
+    e.add_argument("--m", default="1,2,4,8")
+    e.add_argument("--k", default="10,20,30")
+    e.add_argument("--sequences", type=int, default=8)
+    e.add_argument("--out", type=Path, default=Path("results"))
     args = parser.parse_args(argv)
+    if args.command == "collect":
+        from fwm_gym.data import collect
+
+        path = collect(args.world, args.sequences, args.m, args.k, args.out, args.seed, args.shard_size)
+        print(f"dataset at {path}")
+        return 0
+    if args.command == "train":
+        from fwm_gym.data import load_dataset
+        from fwm_gym.predict.learned import save_baseline, train_baseline
+        from fwm_gym.spec import load_spec
+
+        data = load_dataset(args.data, m=args.m, k=1)
+        spec = load_spec(_worlds()[data.config["world"]]["spec"])
+        model = train_baseline(args.kind, data, spec, args.m, epochs=args.epochs, log_dir=args.log_dir)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        save_baseline(model, args.out)
+        print(f"saved {args.kind} (m={args.m}) to {args.out}")
+        return 0
+    if args.command == "eval":
+        from fwm_gym.evaluate import evaluate, write_tables
+
+        rows, strips = evaluate(args.worlds.split(","), args.predictors.split(","), [int(v) for v in args.m.split(",")], [int(v) for v in args.k.split(",")], args.sequences)
+        for path in write_tables(rows, strips, args.out):
+            print(f"wrote {path}")
+        return 0
     if args.command == "demo":
         if args.steps < 1:
             parser.error(f"--steps must be >= 1, got {args.steps}")

@@ -1,0 +1,239 @@
+"""The paper's experiments: closed-loop imagined rollouts scored against the real world.
+
+For each world, predictor, history length ``m`` and test sequence:
+
+1. the real world runs its image-based controller for a seeded burn-in, then for ``m`` frames;
+2. those frames and actions reset a :class:`~fwm_gym.wrapper.FoundationWorldEnv`;
+3. for ``max(k)`` steps the controller acts on the *imagined* frame (closed loop, as in the
+   paper) and the same action also drives the real world, which gives the truth.
+
+Scored at each horizon ``k``: centroid distance per object (L1 and L2; world units for the
+lander, pixels otherwise), the cart pole's angle MAE (from the predicted latent vs the true
+angle), MSE and SSIM of the imagined vs the real frame, and F1 / FPR of the horizon safety
+verdict ("safe" positive). Cart-pole rows are split into upright and falling sequences.
+Test sequences use seeds from ``10_000`` on, apart from the training seeds of ``collect``.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from fwm_gym.data import WORLDS, make_controller
+from fwm_gym.latent import centroids
+from fwm_gym.metrics import centroid_distance, frame_mse, frame_ssim, safety_f1_fpr
+from fwm_gym.safety import pole_angle
+from fwm_gym.segment import ColorSegmenter
+from fwm_gym.spec import load_spec
+from fwm_gym.wrapper import FoundationWorldEnv
+
+__all__ = ["rollout", "evaluate", "resolve_predictor", "write_tables", "TEST_SEED"]
+
+TEST_SEED = 10_000
+
+
+def _cd_scale(world: str, spec) -> float:
+    """Units of the CD tables: the lander's world units ([0, 20]), pixels elsewhere."""
+    return 20.0 / spec.frame_size[1] if world == "lunar_lander" else 1.0
+
+
+def rollout(world: str, predictor, m: int, horizon: int, index: int, keep_frames: bool = False) -> dict[str, Any]:
+    """One closed-loop imagined rollout next to the real one; per-step records."""
+    import fwm_gym  # noqa: F401  (registers the real worlds)
+
+    cfg = WORLDS[world]
+    spec = load_spec(cfg["spec"])
+    rng = np.random.default_rng([TEST_SEED, index])
+    real = gym.make(cfg["real_id"], **cfg["real_kwargs"], max_episode_steps=10**6)
+    controller = make_controller(world, int(rng.integers(2**31)))
+    frame, info = real.reset(seed=int(rng.integers(2**31)))
+    for _ in range(int(rng.integers(0, 41))):
+        frame, _, terminated, _, info = real.step(controller(frame))
+        if terminated:
+            frame, info = real.reset()
+    frames, actions = [frame], []
+    for _ in range(m - 1):
+        a = controller(frame)
+        frame, _, terminated, _, info = real.step(a)
+        if terminated:  # a short episode: start again from a fresh reset
+            return rollout(world, predictor, m, horizon, index + 1_000_003, keep_frames)
+        frames.append(frame)
+        actions.append(a)
+    env = FoundationWorldEnv(real, spec, predictor=predictor, history=m)
+    imagined, _ = env.reset(seed=int(rng.integers(2**31)), options={"frames": frames, "actions": actions})
+    segmenter = ColorSegmenter.from_spec(spec)
+    names = spec.object_names
+    steps = []
+    real_frame, real_info, real_done = frame, info, False
+    for _ in range(horizon):
+        a = controller(imagined)
+        imagined, _, _, _, info_i = env.step(a)
+        if not real_done:
+            real_frame, _, real_done, _, real_info = real.step(a)
+        z_real = centroids(segmenter.segment_frame(real_frame))
+        rec = {
+            "pred": np.array([info_i["latent"][n] for n in names]),
+            "real": np.array([z_real[n] if z_real[n] is not None else (np.nan, np.nan) for n in names]),
+            "pred_safe": info_i["safe"],
+            "real_safe": bool(real_info["safe"]),
+            "mse": frame_mse(imagined, real_frame),
+            "ssim": frame_ssim(imagined, real_frame),
+            "fallback": info_i["prediction"]["fallback"],
+        }
+        if world == "cartpole":
+            rec["pred_angle"] = pole_angle(info_i["latent"], "cart", "pole", spec.frame_size, spec.safety.params.get("pivot_dy", 0.0))
+            rec["real_angle"] = float(real_info["state"][2])
+        if keep_frames:
+            rec["frames"] = (imagined.copy(), real_frame.copy())
+        steps.append(rec)
+    split = ""
+    if world == "cartpole":
+        split = "upright" if all(abs(s["real_angle"]) < math.radians(12) for s in steps) else "falling"
+    return {"steps": steps, "split": split, "initial_safe": True}
+
+
+def _summarise(world: str, spec, rollouts: list[dict], k: int) -> dict[str, Any]:
+    scale = _cd_scale(world, spec)
+    pred = np.stack([r["steps"][k - 1]["pred"] for r in rollouts])
+    real = np.stack([r["steps"][k - 1]["real"] for r in rollouts])
+    row: dict[str, Any] = {"n": len(rollouts)}
+    for j, name in enumerate(spec.object_names):
+        for norm in ("l1", "l2"):
+            row[f"cd_{norm}_{name}"] = float(np.nanmean(centroid_distance(pred[:, j], real[:, j], norm))) * scale
+    if world == "cartpole":
+        from fwm_gym.metrics import angle_mae_deg
+
+        row["angle_mae_deg"] = angle_mae_deg([r["steps"][k - 1]["pred_angle"] for r in rollouts], [r["steps"][k - 1]["real_angle"] for r in rollouts])
+    row["mse"] = float(np.mean([r["steps"][k - 1]["mse"] for r in rollouts]))
+    row["ssim"] = float(np.mean([r["steps"][k - 1]["ssim"] for r in rollouts]))
+    predicted = [all(s["pred_safe"] for s in r["steps"][:k]) for r in rollouts]
+    actual = [all(s["real_safe"] for s in r["steps"][:k]) for r in rollouts]
+    row["f1"], row["fpr"] = safety_f1_fpr(predicted, actual)
+    row["unsafe"] = int(len(actual) - sum(actual))
+    row["fallbacks"] = int(sum(s["fallback"] is not None for r in rollouts for s in r["steps"][:k]))
+    return row
+
+
+def resolve_predictor(name: str, spec, m: int):
+    """A predictor from its command-line name.
+
+    ``"llm"``, ``"llamacpp"``, ``"constant-velocity"``, or ``"mlp:PATH"`` / ``"lstm:PATH"`` (a
+    trained baseline; ``{m}`` in PATH is replaced by the history length).
+    """
+    from fwm_gym.predict import make_predictor
+    from fwm_gym.predict.learned import load_baseline
+
+    kind, _, path = name.partition(":")
+    if kind in ("mlp", "lstm"):
+        if not path:
+            raise ValueError(f"The {kind} baseline needs trained weights: '{kind}:PATH'; train them with: fwm-gym train --kind {kind} --data DATA --m {m} --out PATH")
+        return load_baseline(path.format(m=m))
+    return make_predictor(kind, spec)
+
+
+def evaluate(worlds: Sequence[str], predictors: Sequence[str], ms: Sequence[int], ks: Sequence[int], sequences: int, progress: bool = True) -> tuple[list[dict[str, Any]], dict]:
+    """Run the grid for predictor names (see :func:`resolve_predictor`).
+
+    Returns the table rows and, per world, one kept rollout per predictor for frame strips.
+    """
+    from tqdm.auto import tqdm
+
+    rows, strips = [], {}
+    total = len(worlds) * len(predictors) * len(ms) * sequences
+    bar = tqdm(total=total, desc="eval", disable=not progress)
+    for world in worlds:
+        spec = load_spec(WORLDS[world]["spec"])
+        for pname in predictors:
+            shared = None if pname.split(":")[0] in ("mlp", "lstm") else resolve_predictor(pname, spec, 0)
+            for m in ms:
+                predictor = shared if shared is not None else resolve_predictor(pname, spec, m)
+                t = time.perf_counter()
+                rollouts = []
+                for i in range(sequences):
+                    rollouts.append(rollout(world, predictor, m, max(ks), i, keep_frames=(i == 0 and m == max(ms))))
+                    bar.update(1)
+                if rollouts[0]["steps"] and "frames" in rollouts[0]["steps"][0]:
+                    strips[(world, pname)] = rollouts[0]
+                groups = {"all": rollouts}
+                if world == "cartpole":
+                    for split in ("upright", "falling"):
+                        groups[split] = [r for r in rollouts if r["split"] == split]
+                for split, group in groups.items():
+                    if not group:
+                        continue
+                    for k in ks:
+                        row = {"world": world, "predictor": pname, "m": m, "k": k, "split": split}
+                        row.update(_summarise(world, spec, group, k))
+                        row["seconds_per_sequence"] = (time.perf_counter() - t) / len(rollouts)
+                        rows.append(row)
+    bar.close()
+    return rows, strips
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else f"{v:.3f}"
+    return str(v)
+
+
+def write_tables(rows: list[dict[str, Any]], strips: dict, out: str | Path) -> list[Path]:
+    """``results.csv``, ``results.md`` (one table per world) and matplotlib plots in ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    with (out / "results.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    written.append(out / "results.csv")
+    lines = []
+    for world in dict.fromkeys(r["world"] for r in rows):
+        wrows = [r for r in rows if r["world"] == world]
+        cols = [k for k in keys if k != "world" and any(k in r for r in wrows)]
+        lines += [f"## {world}", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+        lines += ["| " + " | ".join(_fmt(r.get(c, "")) for c in cols) + " |" for r in wrows]
+        lines.append("")
+    (out / "results.md").write_text("\n".join(lines))
+    written.append(out / "results.md")
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return written
+    for world in dict.fromkeys(r["world"] for r in rows):
+        wrows = [r for r in rows if r["world"] == world and r["split"] == "all"]
+        wkeys = list(dict.fromkeys(k for r in wrows for k in r))
+        metrics = [c for c in wkeys if c.startswith("cd_l2_") or c in ("angle_mae_deg", "ssim", "f1", "fpr")]
+        fig, axes = plt.subplots(1, len(metrics), figsize=(4 * len(metrics), 3.2), squeeze=False)
+        for ax, metric in zip(axes[0], metrics):
+            for pname in dict.fromkeys(r["predictor"] for r in wrows):
+                for m in sorted({r["m"] for r in wrows}):
+                    sel = sorted((r for r in wrows if r["predictor"] == pname and r["m"] == m and metric in r), key=lambda r: r["k"])
+                    if sel:
+                        ax.plot([r["k"] for r in sel], [r[metric] for r in sel], marker="o", label=f"{pname} m={m}")
+            ax.set_title(metric)
+            ax.set_xlabel("k")
+        axes[0][0].legend(fontsize=6)
+        fig.tight_layout()
+        path = out / f"{world}_metrics.png"
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        written.append(path)
+    for (world, pname), r in strips.items():
+        pairs = [s["frames"] for s in r["steps"][:: max(1, len(r["steps"]) // 8)]]
+        strip = np.concatenate([np.concatenate([p[1] for p in pairs], axis=1), np.concatenate([p[0] for p in pairs], axis=1)], axis=0)
+        path = out / f"{world}_{re.sub(r'[^A-Za-z0-9_-]+', '_', pname.split(':')[0])}_strip.png"
+        plt.imsave(path, strip)
+        written.append(path)
+    return written
