@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--shard-size", type=int, default=50)
     t = sub.add_parser("train", help="train a centroid MLP or LSTM baseline from a collected dataset")
-    t.add_argument("--kind", required=True, choices=["mlp", "lstm"])
+    t.add_argument("--kind", required=True, choices=["mlp", "lstm", "vae"], help="vae: the VAE + MDN-LSTM world model and its CNN safety evaluator")
     t.add_argument("--data", type=Path, required=True)
     t.add_argument("--m", type=int, required=True)
     t.add_argument("--epochs", type=int, default=30)
@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--log-dir", default=None, help="TensorBoard folder")
     e = sub.add_parser("eval", help="the paper's grid: closed-loop imagined rollouts scored against the real world")
     e.add_argument("--worlds", default="cartpole", help="comma-separated: " + ", ".join(sorted(_worlds())))
-    e.add_argument("--predictors", default="constant-velocity,llm", help="comma-separated: llm, llamacpp, constant-velocity, mlp:PATH, lstm:PATH ({m} in PATH: per m)")
+    e.add_argument("--predictors", default="constant-velocity,llm", help="comma-separated: llm, llamacpp, constant-velocity, mlp:PATH, lstm:PATH ({m} in PATH: per m), vae:PATH")
     e.add_argument("--m", default="1,2,4,8")
     e.add_argument("--k", default="10,20,30")
     e.add_argument("--sequences", type=int, default=8)
@@ -127,9 +127,13 @@ def main(argv: list[str] | None = None) -> int:
 
         data = load_dataset(args.data, m=args.m, k=1)
         spec = load_spec(_worlds()[data.config["world"]]["spec"])
-        model = train_baseline(args.kind, data, spec, args.m, epochs=args.epochs, log_dir=args.log_dir)
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        save_baseline(model, args.out)
+        if args.kind == "vae":
+            from fwm_gym.predict.world_model import save_world_model, train_world_model
+
+            save_world_model(train_world_model(data, spec.frame_size, epochs=args.epochs, log_dir=args.log_dir), args.out)
+        else:
+            save_baseline(train_baseline(args.kind, data, spec, args.m, epochs=args.epochs, log_dir=args.log_dir), args.out)
         print(f"saved {args.kind} (m={args.m}) to {args.out}")
         return 0
     if args.command == "eval":

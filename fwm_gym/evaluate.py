@@ -30,6 +30,7 @@ import numpy as np
 from fwm_gym.data import WORLDS, make_controller
 from fwm_gym.latent import centroids
 from fwm_gym.metrics import centroid_distance, frame_mse, frame_ssim, safety_f1_fpr
+from fwm_gym.predict.world_model import FrameWorldModel
 from fwm_gym.safety import pole_angle
 from fwm_gym.segment import ColorSegmenter
 from fwm_gym.spec import load_spec
@@ -67,29 +68,42 @@ def rollout(world: str, predictor, m: int, horizon: int, index: int, keep_frames
             return rollout(world, predictor, m, horizon, index + 1_000_003, keep_frames)
         frames.append(frame)
         actions.append(a)
-    env = FoundationWorldEnv(real, spec, predictor=predictor, history=m)
-    imagined, _ = env.reset(seed=int(rng.integers(2**31)), options={"frames": frames, "actions": actions})
     segmenter = ColorSegmenter.from_spec(spec)
     names = spec.object_names
+    seed = int(rng.integers(2**31))
+    frame_model = isinstance(predictor, FrameWorldModel)
+    if frame_model:  # the VAE + MDN-LSTM baseline imagines frames; its latent is segmented
+        predictor.reset(frames, actions, seed=seed)
+        imagined = frames[-1]
+    else:
+        env = FoundationWorldEnv(real, spec, predictor=predictor, history=m)
+        imagined, _ = env.reset(seed=seed, options={"frames": frames, "actions": actions})
     steps = []
     real_frame, real_info, real_done = frame, info, False
     for _ in range(horizon):
         a = controller(imagined)
-        imagined, _, _, _, info_i = env.step(a)
+        if frame_model:
+            imagined, pred_safe = predictor.step(a)
+            seen = centroids(segmenter.segment_frame(imagined))
+            latent = {n: seen[n] if seen[n] is not None else (np.nan, np.nan) for n in names}
+            fallback = None if all(seen[n] is not None for n in names) else "object_lost"
+        else:
+            imagined, _, _, _, info_i = env.step(a)
+            latent, pred_safe, fallback = info_i["latent"], info_i["safe"], info_i["prediction"]["fallback"]
         if not real_done:
             real_frame, _, real_done, _, real_info = real.step(a)
         z_real = centroids(segmenter.segment_frame(real_frame))
         rec = {
-            "pred": np.array([info_i["latent"][n] for n in names]),
+            "pred": np.array([latent[n] for n in names], float),
             "real": np.array([z_real[n] if z_real[n] is not None else (np.nan, np.nan) for n in names]),
-            "pred_safe": info_i["safe"],
+            "pred_safe": pred_safe,
             "real_safe": bool(real_info["safe"]),
             "mse": frame_mse(imagined, real_frame),
             "ssim": frame_ssim(imagined, real_frame),
-            "fallback": info_i["prediction"]["fallback"],
+            "fallback": fallback,
         }
         if world == "cartpole":
-            rec["pred_angle"] = pole_angle(info_i["latent"], "cart", "pole", spec.frame_size, spec.safety.params.get("pivot_dy", 0.0))
+            rec["pred_angle"] = pole_angle(latent, "cart", "pole", spec.frame_size, spec.safety.params.get("pivot_dy", 0.0))
             rec["real_angle"] = float(real_info["state"][2])
         if keep_frames:
             rec["frames"] = (imagined.copy(), real_frame.copy())
@@ -107,11 +121,15 @@ def _summarise(world: str, spec, rollouts: list[dict], k: int) -> dict[str, Any]
     row: dict[str, Any] = {"n": len(rollouts)}
     for j, name in enumerate(spec.object_names):
         for norm in ("l1", "l2"):
-            row[f"cd_{norm}_{name}"] = float(np.nanmean(centroid_distance(pred[:, j], real[:, j], norm))) * scale
+            cd = centroid_distance(pred[:, j], real[:, j], norm)
+            cd = cd[np.isfinite(cd)]  # an object a frame model lost (counted in "fallbacks")
+            row[f"cd_{norm}_{name}"] = float(cd.mean()) * scale if len(cd) else float("nan")
     if world == "cartpole":
         from fwm_gym.metrics import angle_mae_deg
 
-        row["angle_mae_deg"] = angle_mae_deg([r["steps"][k - 1]["pred_angle"] for r in rollouts], [r["steps"][k - 1]["real_angle"] for r in rollouts])
+        pairs = [(r["steps"][k - 1]["pred_angle"], r["steps"][k - 1]["real_angle"]) for r in rollouts]
+        pairs = [p for p in pairs if math.isfinite(p[0])]  # a frame model can lose the pole
+        row["angle_mae_deg"] = angle_mae_deg(*zip(*pairs)) if pairs else float("nan")
     row["mse"] = float(np.mean([r["steps"][k - 1]["mse"] for r in rollouts]))
     row["ssim"] = float(np.mean([r["steps"][k - 1]["ssim"] for r in rollouts]))
     predicted = [all(s["pred_safe"] for s in r["steps"][:k]) for r in rollouts]
@@ -125,13 +143,20 @@ def _summarise(world: str, spec, rollouts: list[dict], k: int) -> dict[str, Any]
 def resolve_predictor(name: str, spec, m: int):
     """A predictor from its command-line name.
 
-    ``"llm"``, ``"llamacpp"``, ``"constant-velocity"``, or ``"mlp:PATH"`` / ``"lstm:PATH"`` (a
-    trained baseline; ``{m}`` in PATH is replaced by the history length).
+    ``"llm"``, ``"llamacpp"``, ``"constant-velocity"``, ``"mlp:PATH"`` / ``"lstm:PATH"`` (a
+    trained baseline; ``{m}`` in PATH is replaced by the history length), or ``"vae:PATH"``
+    (the VAE + MDN-LSTM world model with its CNN safety evaluator).
     """
     from fwm_gym.predict import make_predictor
     from fwm_gym.predict.learned import load_baseline
 
     kind, _, path = name.partition(":")
+    if kind == "vae":
+        from fwm_gym.predict.world_model import load_world_model
+
+        if not path:
+            raise ValueError("The VAE + MDN-LSTM baseline needs trained weights: 'vae:PATH'; train them with: fwm-gym train --kind vae --data DATA --m 1 --out PATH")
+        return load_world_model(path)
     if kind in ("mlp", "lstm"):
         if not path:
             raise ValueError(f"The {kind} baseline needs trained weights: '{kind}:PATH'; train them with: fwm-gym train --kind {kind} --data DATA --m {m} --out PATH")

@@ -51,10 +51,12 @@ def test_collect_train_eval_end_to_end(tmp_path, capsys):
     assert ds.frames.shape == (6, 6, 96, 144, 3) and set(ds.split) <= {"upright", "falling"}
     model = tmp_path / "mlp_m{m}.pt"
     assert main(["train", "--kind", "mlp", "--data", str(data), "--m", "2", "--epochs", "2", "--out", str(tmp_path / "mlp_m2.pt")]) == 0
+    assert main(["train", "--kind", "vae", "--data", str(data), "--m", "1", "--epochs", "1", "--out", str(tmp_path / "vae.pt")]) == 0
     out = tmp_path / "results"
-    assert main(["eval", "--worlds", "cartpole", "--predictors", f"constant-velocity,mlp:{model}", "--m", "2", "--k", "2,4", "--sequences", "2", "--out", str(out)]) == 0
+    predictors = f"constant-velocity,mlp:{model},vae:{tmp_path / 'vae.pt'}"
+    assert main(["eval", "--worlds", "cartpole", "--predictors", predictors, "--m", "2", "--k", "2,4", "--sequences", "2", "--out", str(out)]) == 0
     table = (out / "results.md").read_text()
-    assert "| constant-velocity | 2 | 4 | all |" in table and "mlp:" in table
+    assert "| constant-velocity | 2 | 4 | all |" in table and "mlp:" in table and "vae:" in table
     assert (out / "results.csv").exists() and (out / "cartpole_metrics.png").exists()
 
 

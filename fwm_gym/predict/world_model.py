@@ -1,0 +1,208 @@
+"""The paper's standard world model: VAE + MDN-LSTM (Ha & Schmidhuber), with a CNN safety evaluator.
+
+Frames are resized to 64x64; the VAE encodes them into a 32-D latent, an LSTM with a mixture
+density head predicts the next latent from the latent and the action, the decoder draws the
+imagined frame, and a CNN trained on *real* frames judges its safety (the paper's point: the CNN
+meets decoded frames, a shifted distribution). This baseline predicts frames, not centroids, so
+it does not go through ``FoundationWorldEnv``: :class:`FrameWorldModel` steps on its own, and the
+evaluation segments its decoded frames to score centroids.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+__all__ = ["VAE", "MDNLSTM", "SafetyCNN", "FrameWorldModel", "train_world_model", "save_world_model", "load_world_model"]
+
+SIZE = 64
+
+
+def _to64(frames: np.ndarray) -> torch.Tensor:
+    small = np.stack([cv2.resize(f, (SIZE, SIZE), interpolation=cv2.INTER_AREA) for f in frames])
+    return torch.from_numpy(small).permute(0, 3, 1, 2).float() / 255.0
+
+
+class VAE(nn.Module):
+    def __init__(self, latent: int = 32):
+        super().__init__()
+        self.enc = nn.Sequential(
+            nn.Conv2d(3, 32, 4, 2), nn.ReLU(), nn.Conv2d(32, 64, 4, 2), nn.ReLU(),
+            nn.Conv2d(64, 128, 4, 2), nn.ReLU(), nn.Conv2d(128, 256, 4, 2), nn.ReLU(), nn.Flatten(),
+        )
+        self.mu = nn.Linear(1024, latent)
+        self.logvar = nn.Linear(1024, latent)
+        self.fc = nn.Linear(latent, 1024)
+        self.dec = nn.Sequential(
+            nn.ConvTranspose2d(1024, 128, 5, 2), nn.ReLU(), nn.ConvTranspose2d(128, 64, 5, 2), nn.ReLU(),
+            nn.ConvTranspose2d(64, 32, 6, 2), nn.ReLU(), nn.ConvTranspose2d(32, 3, 6, 2), nn.Sigmoid(),
+        )
+
+    def encode(self, x):
+        h = self.enc(x)
+        return self.mu(h), self.logvar(h)
+
+    def decode(self, z):
+        return self.dec(self.fc(z)[:, :, None, None])
+
+
+class MDNLSTM(nn.Module):
+    def __init__(self, latent: int = 32, n_actions: int = 2, hidden: int = 256, mixtures: int = 5):
+        super().__init__()
+        self.latent, self.mixtures, self.n_actions = latent, mixtures, n_actions
+        self.lstm = nn.LSTM(latent + n_actions, hidden, batch_first=True)
+        self.head = nn.Linear(hidden, mixtures * (2 * latent + 1))
+
+    def forward(self, z, a, state=None):
+        x = torch.cat([z, F.one_hot(a.long(), self.n_actions).float()], -1)
+        out, state = self.lstm(x, state)
+        p = self.head(out)
+        k, d = self.mixtures, self.latent
+        logit = p[..., :k]
+        mu = p[..., k : k + k * d].reshape(*p.shape[:-1], k, d)
+        logsig = p[..., k + k * d :].reshape(*p.shape[:-1], k, d).clamp(-7, 3)
+        return logit, mu, logsig, state
+
+    def nll(self, z, a, z_next):
+        logit, mu, logsig, _ = self(z, a)
+        logp = -0.5 * (((z_next[..., None, :] - mu) / logsig.exp()) ** 2) - logsig - 0.5 * np.log(2 * np.pi)
+        return -(torch.logsumexp(F.log_softmax(logit, -1) + logp.sum(-1), -1)).mean()
+
+    def sample(self, logit, mu, logsig, generator, temperature: float = 1.0):
+        probs = F.softmax(logit / max(temperature, 1e-3), -1)
+        idx = torch.multinomial(probs, 1, generator=generator)[..., 0]
+        m = mu[torch.arange(len(idx)), idx]
+        s = logsig[torch.arange(len(idx)), idx].exp() * np.sqrt(temperature)
+        return m + s * torch.randn(m.shape, generator=generator)
+
+
+class SafetyCNN(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(3, 16, 5, 2), nn.ReLU(), nn.Conv2d(16, 32, 5, 2), nn.ReLU(), nn.Conv2d(32, 32, 3, 2), nn.ReLU(),
+            nn.Flatten(), nn.LazyLinear(64), nn.ReLU(), nn.Linear(64, 1),
+        )
+
+    def forward(self, x):
+        return self.net(x)[:, 0]
+
+
+class FrameWorldModel:
+    """Imagines frames: ``reset(frames, actions)`` then ``step(action) -> (frame, safe)``."""
+
+    def __init__(self, vae: VAE, rnn: MDNLSTM, cnn: SafetyCNN, frame_size: tuple[int, int], temperature: float = 1.0, seed: int = 0):
+        self.vae, self.rnn, self.cnn = vae.eval(), rnn.eval(), cnn.eval()
+        self.frame_size = tuple(frame_size)
+        self.temperature = temperature
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def _native(self, x: torch.Tensor) -> np.ndarray:
+        img = (x[0].permute(1, 2, 0).numpy() * 255).round().clip(0, 255).astype(np.uint8)
+        h, w = self.frame_size
+        return cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
+
+    @torch.inference_mode()
+    def reset(self, frames, actions, seed: int | None = None) -> None:
+        if seed is not None:
+            self.generator.manual_seed(seed)
+        mu, _ = self.vae.encode(_to64(np.asarray(frames)))
+        self.z = mu[-1:]
+        self.state = None
+        if len(actions):
+            _, _, _, self.state = self.rnn(mu[None, :-1], torch.as_tensor(np.asarray(actions))[None])
+
+    @torch.inference_mode()
+    def step(self, action) -> tuple[np.ndarray, bool]:
+        logit, mu, logsig, self.state = self.rnn(self.z[None], torch.as_tensor([[int(action)]]), self.state)
+        self.z = self.rnn.sample(logit[0], mu[0], logsig[0], self.generator, self.temperature)
+        x = self.vae.decode(self.z)
+        safe = bool(self.cnn(x)[0] > 0)
+        return self._native(x), safe
+
+
+def train_world_model(dataset, frame_size, epochs: int = 10, seed: int = 0, log_dir: str | None = None, progress: bool = True) -> FrameWorldModel:
+    """Train the VAE, then the MDN-LSTM on its latents, then the CNN evaluator on real frames."""
+    from tqdm.auto import trange
+
+    torch.manual_seed(seed)
+    n, t = dataset.frames.shape[:2]
+    x = _to64(dataset.frames.reshape(-1, *dataset.frames.shape[2:]))
+    vae = VAE()
+    opt = torch.optim.Adam(vae.parameters(), lr=1e-3)
+    writer = None
+    if log_dir:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            writer = SummaryWriter(log_dir)
+        except ImportError:
+            writer = None
+    for epoch in trange(epochs, desc="train VAE", disable=not progress):
+        perm = torch.randperm(len(x))
+        for i in range(0, len(x), 64):
+            b = x[perm[i : i + 64]]
+            mu, logvar = vae.encode(b)
+            z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
+            recon = vae.decode(z)
+            kl = -0.5 * (1 + logvar - mu**2 - logvar.exp()).sum(1).mean()
+            loss = F.mse_loss(recon, b, reduction="sum") / len(b) + max(kl, torch.tensor(0.5 * 32))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        if writer:
+            writer.add_scalar("vae/loss", loss.item(), epoch)
+    with torch.no_grad():
+        z_all = torch.cat([vae.encode(x[i : i + 256])[0] for i in range(0, len(x), 256)]).reshape(n, t, -1)
+    n_actions = int(dataset.actions.max()) + 1
+    rnn = MDNLSTM(n_actions=n_actions)
+    opt = torch.optim.Adam(rnn.parameters(), lr=1e-3)
+    a = torch.as_tensor(dataset.actions)
+    for epoch in trange(epochs * 3, desc="train MDN-LSTM", disable=not progress):
+        loss = rnn.nll(z_all[:, :-1], a[:, :-1], z_all[:, 1:])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if writer:
+            writer.add_scalar("mdn/nll", loss.item(), epoch)
+    cnn = SafetyCNN()
+    cnn(x[:1])  # materialise the lazy layer
+    opt = torch.optim.Adam(cnn.parameters(), lr=1e-3)
+    y = torch.as_tensor(dataset.safe.reshape(-1)).float()
+    for _ in trange(epochs, desc="train safety CNN", disable=not progress):
+        perm = torch.randperm(len(x))
+        for i in range(0, len(x), 128):
+            b = perm[i : i + 128]
+            loss = F.binary_cross_entropy_with_logits(cnn(x[b]), y[b])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    if writer:
+        writer.close()
+    return FrameWorldModel(vae, rnn, cnn, frame_size)
+
+
+def save_world_model(model: FrameWorldModel, path: str | Path) -> None:
+    torch.save(
+        {"frame_size": list(model.frame_size), "n_actions": model.rnn.n_actions, "vae": model.vae.state_dict(), "rnn": model.rnn.state_dict(), "cnn": model.cnn.state_dict()},
+        path,
+    )
+
+
+def load_world_model(path: str | Path) -> FrameWorldModel:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"No trained world model at {path}; train one with: fwm-gym train --kind vae --data DATA --m 1 --out {path}")
+    blob: dict[str, Any] = torch.load(path, weights_only=True)
+    vae, rnn, cnn = VAE(), MDNLSTM(n_actions=blob["n_actions"]), SafetyCNN()
+    cnn(torch.zeros(1, 3, SIZE, SIZE))
+    vae.load_state_dict(blob["vae"])
+    rnn.load_state_dict(blob["rnn"])
+    cnn.load_state_dict(blob["cnn"])
+    return FrameWorldModel(vae, rnn, cnn, tuple(blob["frame_size"]))
