@@ -26,10 +26,12 @@ REAL_WORLDS = {
 # 36x36 minimum of SB3's CnnPolicy, while segmentation, rebuild and CNN training stay cheap.
 SURROGATES = {
     "FWM-CartPole-v0": {"real_id": "fwm/CartPolePixels-v0", "spec": "cartpole_pymunk"},
-    "FWM-LunarLander-v0": {"real_id": "fwm/LunarLanderPixels-v0", "spec": "lunar_lander"},
+    # The lander starts at the top edge and random warm-up fires the main engine: it may take a
+    # while to come into view.
+    "FWM-LunarLander-v0": {"real_id": "fwm/LunarLanderPixels-v0", "spec": "lunar_lander", "max_wait_steps": 300},
     "FWM-Robot-v0": {"real_id": "fwm/RobotObstacles-v0", "spec": "robot", "drop_static": True},
     "FWM-GymCartPole-v0": {"real_id": "CartPole-v1", "spec": "cartpole"},
-    "FWM-GymLunarLander-v0": {"real_id": "LunarLander-v3", "spec": "gym_lunar_lander"},
+    "FWM-GymLunarLander-v0": {"real_id": "LunarLander-v3", "spec": "gym_lunar_lander", "max_wait_steps": 300},
 }
 
 

@@ -222,6 +222,26 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 return frames, actions, obs
         raise RuntimeError(f"The real env ended within {self.m} warm-up steps in 10 tries; lower history m")
 
+    def _segment(self, frames: list[np.ndarray]) -> list[Segmentation]:
+        return self._name_objects(self.segmenter.segment_sequence(frames), frames)
+
+    def _gather_in_view(self, seed: int | None):
+        """:meth:`_gather`, then, while an object is out of view in the last frame (the lander
+        starts at the top edge), run the real env on a frame at a time, the window sliding."""
+        frames, actions, obs = self._gather(seed)
+        segs = self._segment(frames)
+        waited = 0
+        while not all(m.any() for m in segs[-1].masks) and waited < self.max_wait_steps:
+            action = self._warmup_action(frames[-1])
+            obs, _, terminated, truncated, _ = self.env.step(action)
+            frames = frames[1:] + [self.real_frame(obs)]
+            actions = (actions[1:] + [action]) if actions else []
+            waited += 1
+            segs = self._segment(frames)
+            if terminated or truncated:
+                break
+        return frames, actions, obs, segs, waited
+
     def _frames_from_options(self, options: dict[str, Any]) -> tuple[list[np.ndarray], list[Any]]:
         unknown = set(options) - _OPTIONS
         if unknown:
@@ -268,7 +288,8 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             out.append(Segmentation(names, s.masks[idx], s.extents[idx]))
         return out
 
-    def _latents(self, segs: list[Segmentation]) -> np.ndarray:
+    def _latents(self, segs: list[Segmentation]) -> tuple[np.ndarray, int]:
+        """``(T, n, 2)`` centroids of the spec's objects, and how many were backfilled."""
         names = self.world.object_names
         points = [[centroid(s.mask(n)) for n in names] for s in segs]
         last = points[-1]
@@ -276,13 +297,13 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if missing:
             raise ValueError(f"Segmentation found no {missing} in the last reset frame (objects found: {[n for n, p in zip(names, last) if p is not None]})")
         # An object hidden in an earlier reset frame takes its next visible position.
-        self._reset_backfilled = 0
+        backfilled = 0
         for t in range(len(points) - 2, -1, -1):
             for i, p in enumerate(points[t]):
                 if p is None:
                     points[t][i] = points[t + 1][i]
-                    self._reset_backfilled += 1
-        return np.asarray(points, float)
+                    backfilled += 1
+        return np.asarray(points, float), backfilled
 
     # -- gymnasium API -------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
@@ -291,26 +312,13 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         real_state = None
         if options and "frames" in options:
             frames, actions = self._frames_from_options(options)
+            segs, waited = self._segment(frames), 0
         else:
             if options:
                 raise ValueError(f"Unknown reset options {sorted(options)}; expected some of {sorted(_OPTIONS)}")
-            frames, actions, obs = self._gather(seed)
-        segs = self._name_objects(self.segmenter.segment_sequence(frames), frames)
-        waited = 0
-        if not (options and "frames" in options):
-            # An object may be out of view at first (the lander starts at the top edge): run the
-            # real env on, a frame at a time, until every object is in the last frame.
-            while not all(m.any() for m in segs[-1].masks) and waited < self.max_wait_steps:
-                action = self._warmup_action(frames[-1])
-                obs, _, terminated, truncated, _ = self.env.step(action)
-                frames = frames[1:] + [self.real_frame(obs)]
-                actions = (actions[1:] + [action]) if actions else []
-                waited += 1
-                segs = self._name_objects(self.segmenter.segment_sequence(frames), frames)
-                if terminated or truncated:
-                    break
+            frames, actions, obs, segs, waited = self._gather_in_view(seed)
             real_state = None if _is_image_space(self.env.observation_space) else np.asarray(obs)
-        xy = self._latents(segs)
+        xy, backfilled = self._latents(segs)
         names = self.world.object_names
         held = set(static_labels([dict(zip(names, z)) for z in xy])) if self.drop_static else set()
         self._predicted = [n for n in names if n not in held]
@@ -329,7 +337,7 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "real_frames": len(frames),
             "objects": list(names),
             "held_objects": sorted(held),
-            "reset_backfilled": self._reset_backfilled,
+            "reset_backfilled": backfilled,
             "reset_waited": waited,
         }
         if real_state is not None:
