@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--worlds", default="cartpole", help="comma-separated: " + ", ".join(sorted(_worlds())))
     e.add_argument("--predictors", default="constant-velocity,llm", help="comma-separated: llm, llamacpp, constant-velocity, mlp:PATH, lstm:PATH ({m} in PATH: per m), vae:PATH")
     e.add_argument("--m", default="1,2,4,8")
-    e.add_argument("--k", default="10,20,30")
+    e.add_argument("--k", default=None, help="horizons (default: the paper's, cart pole 10,20,30 and lander 10,...,60)")
     e.add_argument("--sequences", type=int, default=8)
     e.add_argument("--out", type=Path, default=Path("results"))
     args = parser.parse_args(argv)
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "eval":
         from fwm_gym.evaluate import evaluate, write_tables
 
-        rows, strips = evaluate(args.worlds.split(","), args.predictors.split(","), [int(v) for v in args.m.split(",")], [int(v) for v in args.k.split(",")], args.sequences)
+        rows, strips = evaluate(args.worlds.split(","), args.predictors.split(","), [int(v) for v in args.m.split(",")], None if args.k is None else [int(v) for v in args.k.split(",")], args.sequences)
         for path in write_tables(rows, strips, args.out):
             print(f"wrote {path}")
         return 0

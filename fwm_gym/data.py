@@ -29,14 +29,19 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["WORLDS", "DatasetError", "Dataset", "collect", "load_dataset", "make_controller"]
+__all__ = ["WORLDS", "DatasetError", "Dataset", "GymnasiumPixels", "collect", "load_dataset", "make_controller", "make_real_world"]
 
-# The experiment worlds: real env, spec, controller and its noise, and how the cart pole's
-# upright/falling split is made.
+# The experiment worlds: real env, spec, controller and its noise. `kind` says how results are
+# read: "cartpole" worlds get the pole-angle error and the upright/falling split, "lander" worlds
+# a CD in world units (the frame spans x in [0, 20]).
 WORLDS: dict[str, dict[str, Any]] = {
-    "cartpole": {"real_id": "fwm/CartPolePixels-v0", "spec": "cartpole_pymunk", "real_kwargs": {"terminate": False}, "controller": "CartPolePDController", "noise": 0.5},
-    "lunar_lander": {"real_id": "fwm/LunarLanderPixels-v0", "spec": "lunar_lander", "real_kwargs": {}, "controller": "LanderHeuristicController", "noise": 0.3},
-    "robot": {"real_id": "fwm/RobotObstacles-v0", "spec": "robot", "real_kwargs": {}, "controller": "RobotAvoidController", "noise": 0.3},
+    "cartpole": {"real_id": "fwm/CartPolePixels-v0", "spec": "cartpole_pymunk", "real_kwargs": {"terminate": False}, "controller": "CartPolePDController", "noise": 0.5, "kind": "cartpole"},
+    "lunar_lander": {"real_id": "fwm/LunarLanderPixels-v0", "spec": "lunar_lander", "real_kwargs": {}, "controller": "LanderHeuristicController", "noise": 0.3, "kind": "lander"},
+    "robot": {"real_id": "fwm/RobotObstacles-v0", "spec": "robot", "real_kwargs": {}, "controller": "RobotAvoidController", "noise": 0.3, "kind": "robot"},
+    # Gymnasium's own envs, observed through their rgb_array frames (pygame; Box2D for the lander).
+    # CartPole-v1 ends its episodes at 12 degrees, so its sequences never reach the unsafe pi/4.
+    "gym_cartpole": {"real_id": "CartPole-v1", "spec": "cartpole", "real_kwargs": {}, "controller": "CartPolePDController", "noise": 0.3, "kind": "cartpole", "gymnasium": True},
+    "gym_lunar_lander": {"real_id": "LunarLander-v3", "spec": "gym_lunar_lander", "real_kwargs": {}, "controller": "LanderHeuristicController", "noise": 0.3, "kind": "lander", "gymnasium": True},
 }
 _MAX_BURN_IN = 40
 
@@ -51,6 +56,49 @@ def make_controller(world: str, seed: int, noise: float | None = None):
     cfg = _world(world)
     cls = getattr(controllers, cfg["controller"])
     return cls(cfg["spec"], noise=cfg["noise"] if noise is None else noise, seed=seed)
+
+
+class GymnasiumPixels(gym.Wrapper):
+    """A Gymnasium env whose observation is its rendered frame at the spec's size, with the true
+    state and the paper's safety label in ``info`` (like this project's own worlds)."""
+
+    def __init__(self, env: gym.Env, spec, kind: str):
+        super().__init__(env)
+        import cv2
+
+        self._resize = lambda f: cv2.resize(f, (spec.frame_size[1], spec.frame_size[0]), interpolation=cv2.INTER_AREA)
+        self.kind = kind
+        self.observation_space = gym.spaces.Box(0, 255, (*spec.frame_size, 3), np.uint8)
+
+    def _safe(self, state) -> bool:
+        if self.kind == "cartpole":
+            return bool(abs(state[2]) < np.pi / 4)
+        x = state[0] * 10.0 + 10.0  # Gymnasium's normalised x back to world units in [0, 20]
+        return bool(8.0 < x < 12.0)
+
+    def _wrap(self, obs, info):
+        info = dict(info, state=np.asarray(obs, np.float32), safe=self._safe(obs))
+        return self._resize(self.env.render()), info
+
+    def reset(self, **kwargs):
+        return self._wrap(*self.env.reset(**kwargs))
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        frame, info = self._wrap(obs, info)
+        return frame, reward, terminated, truncated, info
+
+
+def make_real_world(world: str) -> gym.Env:
+    """The real env of an experiment world, with pixel observations and ``info["state"/"safe"]``."""
+    import fwm_gym  # noqa: F401  (registers the real worlds)
+    from fwm_gym.spec import load_spec
+
+    cfg = _world(world)
+    if cfg.get("gymnasium"):
+        env = gym.make(cfg["real_id"], render_mode="rgb_array", **cfg["real_kwargs"])
+        return GymnasiumPixels(env, load_spec(cfg["spec"]), cfg["kind"])
+    return gym.make(cfg["real_id"], **cfg["real_kwargs"], max_episode_steps=10**6)
 
 
 def _world(world: str) -> dict[str, Any]:
@@ -75,10 +123,7 @@ def _write_json(path: Path, data: dict) -> None:
 
 def record_sequence(world: str, index: int, seed: int, length: int, noise: float | None = None) -> dict[str, Any] | None:
     """One sequence of ``length`` real steps under the world's controller (``None``: ended early)."""
-    import fwm_gym  # noqa: F401  (registers the real worlds)
-
-    cfg = _world(world)
-    env = gym.make(cfg["real_id"], **cfg["real_kwargs"], max_episode_steps=10**6)
+    env = make_real_world(world)
     rng = np.random.default_rng([seed, index])
     controller = make_controller(world, int(rng.integers(2**31)), noise)
     frame, info = env.reset(seed=int(rng.integers(2**31)))
@@ -98,7 +143,7 @@ def record_sequence(world: str, index: int, seed: int, length: int, noise: float
             return None
     states_arr = np.stack(states)
     split = ""
-    if world == "cartpole":
+    if _world(world)["kind"] == "cartpole":
         split = "upright" if np.all(np.abs(states_arr[:, 2]) < np.radians(12)) else "falling"
     return {"frames": np.stack(frames), "actions": np.asarray(actions), "states": states_arr, "safe": np.asarray(safe), "split": split}
 

@@ -24,10 +24,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
-from fwm_gym.data import WORLDS, make_controller
+from fwm_gym.data import WORLDS, make_controller, make_real_world
 from fwm_gym.latent import centroids
 from fwm_gym.metrics import centroid_distance, frame_mse, frame_ssim, safety_f1_fpr
 from fwm_gym.predict.world_model import FrameWorldModel
@@ -36,27 +35,31 @@ from fwm_gym.segment import ColorSegmenter
 from fwm_gym.spec import load_spec
 from fwm_gym.wrapper import FoundationWorldEnv
 
-__all__ = ["rollout", "evaluate", "resolve_predictor", "write_tables", "TEST_SEED"]
+__all__ = ["rollout", "evaluate", "resolve_predictor", "write_tables", "TEST_SEED", "DEFAULT_KS"]
 
 TEST_SEED = 10_000
 
 
 def _cd_scale(world: str, spec) -> float:
     """Units of the CD tables: the lander's world units ([0, 20]), pixels elsewhere."""
-    return 20.0 / spec.frame_size[1] if world == "lunar_lander" else 1.0
+    return 20.0 / spec.frame_size[1] if WORLDS[world]["kind"] == "lander" else 1.0
 
 
 def rollout(world: str, predictor, m: int, horizon: int, index: int, keep_frames: bool = False) -> dict[str, Any]:
     """One closed-loop imagined rollout next to the real one; per-step records."""
-    import fwm_gym  # noqa: F401  (registers the real worlds)
-
     cfg = WORLDS[world]
     spec = load_spec(cfg["spec"])
+    cartpole = cfg["kind"] == "cartpole"
     rng = np.random.default_rng([TEST_SEED, index])
-    real = gym.make(cfg["real_id"], **cfg["real_kwargs"], max_episode_steps=10**6)
+    real = make_real_world(world)
     controller = make_controller(world, int(rng.integers(2**31)))
     frame, info = real.reset(seed=int(rng.integers(2**31)))
-    for _ in range(int(rng.integers(0, 41))):
+    segmenter = ColorSegmenter.from_spec(spec)
+    burn_in = int(rng.integers(0, 41))
+    # ... and on until every object is in view (Gymnasium's lander starts above the frame).
+    for t in range(burn_in + 300):
+        if t >= burn_in and all(m.any() for m in segmenter.segment_frame(frame).masks):
+            break
         frame, _, terminated, _, info = real.step(controller(frame))
         if terminated:
             frame, info = real.reset()
@@ -68,7 +71,8 @@ def rollout(world: str, predictor, m: int, horizon: int, index: int, keep_frames
             return rollout(world, predictor, m, horizon, index + 1_000_003, keep_frames)
         frames.append(frame)
         actions.append(a)
-    segmenter = ColorSegmenter.from_spec(spec)
+    if not all(mask.any() for mask in segmenter.segment_frame(frame).masks):  # flew out of view again
+        return rollout(world, predictor, m, horizon, index + 1_000_003, keep_frames)
     names = spec.object_names
     seed = int(rng.integers(2**31))
     frame_model = isinstance(predictor, FrameWorldModel)
@@ -102,14 +106,14 @@ def rollout(world: str, predictor, m: int, horizon: int, index: int, keep_frames
             "ssim": frame_ssim(imagined, real_frame),
             "fallback": fallback,
         }
-        if world == "cartpole":
+        if cartpole:
             rec["pred_angle"] = pole_angle(latent, "cart", "pole", spec.frame_size, spec.safety.params.get("pivot_dy", 0.0))
             rec["real_angle"] = float(real_info["state"][2])
         if keep_frames:
             rec["frames"] = (imagined.copy(), real_frame.copy())
         steps.append(rec)
     split = ""
-    if world == "cartpole":
+    if cartpole:
         split = "upright" if all(abs(s["real_angle"]) < math.radians(12) for s in steps) else "falling"
     return {"steps": steps, "split": split, "initial_safe": True}
 
@@ -124,7 +128,7 @@ def _summarise(world: str, spec, rollouts: list[dict], k: int) -> dict[str, Any]
             cd = centroid_distance(pred[:, j], real[:, j], norm)
             cd = cd[np.isfinite(cd)]  # an object a frame model lost (counted in "fallbacks")
             row[f"cd_{norm}_{name}"] = float(cd.mean()) * scale if len(cd) else float("nan")
-    if world == "cartpole":
+    if WORLDS[world]["kind"] == "cartpole":
         from fwm_gym.metrics import angle_mae_deg
 
         pairs = [(r["steps"][k - 1]["pred_angle"], r["steps"][k - 1]["real_angle"]) for r in rollouts]
@@ -164,8 +168,12 @@ def resolve_predictor(name: str, spec, m: int):
     return make_predictor(kind, spec)
 
 
-def evaluate(worlds: Sequence[str], predictors: Sequence[str], ms: Sequence[int], ks: Sequence[int], sequences: int, progress: bool = True) -> tuple[list[dict[str, Any]], dict]:
-    """Run the grid for predictor names (see :func:`resolve_predictor`).
+DEFAULT_KS = {"cartpole": (10, 20, 30), "lander": (10, 20, 30, 40, 50, 60), "robot": (10, 20, 30)}
+
+
+def evaluate(worlds: Sequence[str], predictors: Sequence[str], ms: Sequence[int], ks: Sequence[int] | None, sequences: int, progress: bool = True) -> tuple[list[dict[str, Any]], dict]:
+    """Run the grid for predictor names (see :func:`resolve_predictor`); ``ks=None`` takes the
+    paper's horizons per world (cart pole 10-30, lander 10-60).
 
     Returns the table rows and, per world, one kept rollout per predictor for frame strips.
     """
@@ -176,6 +184,7 @@ def evaluate(worlds: Sequence[str], predictors: Sequence[str], ms: Sequence[int]
     bar = tqdm(total=total, desc="eval", disable=not progress)
     for world in worlds:
         spec = load_spec(WORLDS[world]["spec"])
+        world_ks = DEFAULT_KS[WORLDS[world]["kind"]] if ks is None else ks
         for pname in predictors:
             shared = None if pname.split(":")[0] in ("mlp", "lstm") else resolve_predictor(pname, spec, 0)
             for m in ms:
@@ -183,18 +192,18 @@ def evaluate(worlds: Sequence[str], predictors: Sequence[str], ms: Sequence[int]
                 t = time.perf_counter()
                 rollouts = []
                 for i in range(sequences):
-                    rollouts.append(rollout(world, predictor, m, max(ks), i, keep_frames=(i == 0 and m == max(ms))))
+                    rollouts.append(rollout(world, predictor, m, max(world_ks), i, keep_frames=(i == 0 and m == max(ms))))
                     bar.update(1)
                 if rollouts[0]["steps"] and "frames" in rollouts[0]["steps"][0]:
                     strips[(world, pname)] = rollouts[0]
                 groups = {"all": rollouts}
-                if world == "cartpole":
+                if WORLDS[world]["kind"] == "cartpole":
                     for split in ("upright", "falling"):
                         groups[split] = [r for r in rollouts if r["split"] == split]
                 for split, group in groups.items():
                     if not group:
                         continue
-                    for k in ks:
+                    for k in world_ks:
                         row = {"world": world, "predictor": pname, "m": m, "k": k, "split": split}
                         row.update(_summarise(world, spec, group, k))
                         row["seconds_per_sequence"] = (time.perf_counter() - t) / len(rollouts)

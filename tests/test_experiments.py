@@ -65,3 +65,20 @@ def test_eval_of_an_untrained_baseline_says_how_to_train_it(tmp_path):
         main(["eval", "--predictors", "lstm", "--m", "1", "--k", "1", "--sequences", "1", "--out", str(tmp_path)])
     with pytest.raises(FileNotFoundError, match="fwm-gym train"):
         main(["eval", "--predictors", f"mlp:{tmp_path}/none.pt", "--m", "1", "--k", "1", "--sequences", "1", "--out", str(tmp_path)])
+
+
+@pytest.mark.parametrize("world", ["gym_cartpole", "gym_lunar_lander", "robot"])
+def test_eval_on_gymnasium_worlds_and_the_robot(world):
+    if world == "gym_lunar_lander":
+        pytest.importorskip("Box2D")
+    from fwm_gym.evaluate import evaluate
+
+    rows, _ = evaluate([world], ["constant-velocity"], [2], [3], 2, progress=False)
+    assert {r["k"] for r in rows} == {3} and all(r["n"] >= 1 for r in rows)
+    assert all(np.isfinite(r["ssim"]) for r in rows)
+
+
+def test_default_horizons_follow_the_paper():
+    from fwm_gym.evaluate import DEFAULT_KS
+
+    assert DEFAULT_KS["cartpole"] == (10, 20, 30) and DEFAULT_KS["lander"] == (10, 20, 30, 40, 50, 60)
