@@ -18,7 +18,7 @@ from torch import nn
 
 from fwm_gym.predict.base import Prediction, PredictionRequest
 
-__all__ = ["CentroidMLP", "CentroidLSTM", "LearnedPredictor", "train_baseline", "save_baseline", "load_baseline", "dataset_latents"]
+__all__ = ["CentroidMLP", "CentroidLSTM", "LearnedPredictor", "train_baseline", "save_baseline", "tensorboard_writer", "load_baseline", "dataset_latents"]
 
 
 def _action_features(actions, n_actions: int) -> np.ndarray:
@@ -89,6 +89,17 @@ class LearnedPredictor:
         return out
 
 
+def tensorboard_writer(log_dir: str | None):
+    """A TensorBoard ``SummaryWriter`` for ``log_dir`` (``None``: no logging)."""
+    if not log_dir:
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError as exc:
+        raise ImportError('TensorBoard logging needs tensorboard: pip install "fwm-gym[eval]"') from exc
+    return SummaryWriter(log_dir)
+
+
 def dataset_latents(dataset, spec) -> np.ndarray:
     """Centroids ``(N, T, n, 2)`` of every frame of a dataset (colour segmentation; a missing
     object keeps its previous position)."""
@@ -132,14 +143,7 @@ def train_baseline(kind: str, dataset, spec, m: int, epochs: int = 30, lr: float
     y = torch.from_numpy(np.stack(ys).astype(np.float32))
     model = _KINDS[kind](m, len(spec.object_names), n_actions)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
-    writer = None
-    if log_dir:
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            writer = SummaryWriter(log_dir)
-        except ImportError:
-            writer = None
+    writer = tensorboard_writer(log_dir)
     from tqdm.auto import trange
 
     for epoch in trange(epochs, desc=f"train {kind}", disable=not progress):

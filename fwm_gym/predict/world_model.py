@@ -131,19 +131,14 @@ def train_world_model(dataset, frame_size, epochs: int = 10, seed: int = 0, log_
     """Train the VAE, then the MDN-LSTM on its latents, then the CNN evaluator on real frames."""
     from tqdm.auto import trange
 
+    from fwm_gym.predict.learned import tensorboard_writer
+
     torch.manual_seed(seed)
     n, t = dataset.frames.shape[:2]
     x = _to64(dataset.frames.reshape(-1, *dataset.frames.shape[2:]))
     vae = VAE()
     opt = torch.optim.Adam(vae.parameters(), lr=1e-3)
-    writer = None
-    if log_dir:
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            writer = SummaryWriter(log_dir)
-        except ImportError:
-            writer = None
+    writer = tensorboard_writer(log_dir)
     for epoch in trange(epochs, desc="train VAE", disable=not progress):
         perm = torch.randperm(len(x))
         for i in range(0, len(x), 64):
