@@ -2,8 +2,8 @@
 
 ``transformers`` reads the GGUF file and dequantises it, which takes about 50 s here (tokenizer
 included). The dequantised weights and the tokenizer are then written once, as safetensors, to
-a cache folder keyed by the GGUF's checksum and the ``transformers`` version, so that later
-processes load in a few seconds. Set ``FWM_GYM_CACHE`` to move the cache (default
+a cache folder keyed by the GGUF's checksum and the ``transformers`` version (plus a bf16 copy
+on the first bf16 load), so that later processes load in a few seconds with about 1 GiB peak. Set ``FWM_GYM_CACHE`` to move the cache (default
 ``~/.cache/fwm_gym``). Nothing is downloaded: the weights come from the installed package.
 """
 
@@ -52,19 +52,7 @@ def _build_cache(target: Path) -> None:
     model.is_quantized = False
     if hasattr(model.config, "quantization_config"):
         del model.config.quantization_config
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=target.name + ".", dir=target.parent))
-    try:
-        model.save_pretrained(tmp)
-        tokenizer.save_pretrained(tmp)
-        (tmp / "COMPLETE").write_text("ok\n")
-        try:
-            tmp.rename(target)
-        except OSError:  # another process won the race: its copy is as good
-            shutil.rmtree(tmp, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    _save_atomically(target, model, tokenizer)
 
 
 @functools.lru_cache(maxsize=4)
@@ -83,6 +71,30 @@ def load_embedded(dtype: str = "bfloat16"):
     if not (folder / "COMPLETE").exists():
         _build_cache(folder)
     tokenizer = AutoTokenizer.from_pretrained(folder)
-    model = AutoModelForCausalLM.from_pretrained(folder, dtype=getattr(torch, dtype))
+    weights = folder
+    if dtype == "bfloat16":
+        # A bf16 copy next to the fp32 one: loading it reads half the bytes and never holds an
+        # fp32 and a bf16 model at once (peak memory).
+        weights = folder / "bf16"
+        if not (weights / "COMPLETE").exists():
+            _save_atomically(weights, AutoModelForCausalLM.from_pretrained(folder, dtype=torch.bfloat16))
+    model = AutoModelForCausalLM.from_pretrained(weights, dtype=getattr(torch, dtype))
     model.eval()
     return model, tokenizer
+
+
+def _save_atomically(target: Path, *parts) -> None:
+    """``part.save_pretrained`` into a temporary folder, renamed to ``target`` when complete."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=target.name + ".", dir=target.parent))
+    try:
+        for part in parts:
+            part.save_pretrained(tmp)
+        (tmp / "COMPLETE").write_text("ok\n")
+        try:
+            tmp.rename(target)
+        except OSError:  # another process won the race: its copy is as good
+            shutil.rmtree(tmp, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
