@@ -45,8 +45,14 @@ def _cd_scale(world: str, spec) -> float:
     return 20.0 / spec.frame_size[1] if WORLDS[world]["kind"] == "lander" else 1.0
 
 
-def rollout(world: str, predictor, m: int, horizon: int, index: int, keep_frames: bool = False) -> dict[str, Any]:
-    """One closed-loop imagined rollout next to the real one; per-step records."""
+def rollout(world: str, predictor, m: int, horizon: int, index: int, keep_frames: bool = False, attempt: int = 0) -> dict[str, Any]:
+    """One closed-loop imagined rollout next to the real one; per-step records.
+
+    A start that ends, or loses an object from view, within the ``m`` real frames is retried
+    from another seed, at most 20 times.
+    """
+    if attempt >= 20:
+        raise RuntimeError(f"No usable start for sequence {index} of {world} in 20 tries; lower m")
     cfg = WORLDS[world]
     spec = load_spec(cfg["spec"])
     cartpole = cfg["kind"] == "cartpole"
@@ -68,11 +74,11 @@ def rollout(world: str, predictor, m: int, horizon: int, index: int, keep_frames
         a = controller(frame)
         frame, _, terminated, _, info = real.step(a)
         if terminated:  # a short episode: start again from a fresh reset
-            return rollout(world, predictor, m, horizon, index + 1_000_003, keep_frames)
+            return rollout(world, predictor, m, horizon, index + 1_000_003, keep_frames, attempt + 1)
         frames.append(frame)
         actions.append(a)
     if not all(mask.any() for mask in segmenter.segment_frame(frame).masks):  # flew out of view again
-        return rollout(world, predictor, m, horizon, index + 1_000_003, keep_frames)
+        return rollout(world, predictor, m, horizon, index + 1_000_003, keep_frames, attempt + 1)
     names = spec.object_names
     seed = int(rng.integers(2**31))
     frame_model = isinstance(predictor, FrameWorldModel)
