@@ -7,7 +7,11 @@ the ratio is the headline. Usage: ``python benchmarks/bench_step.py [--steps 12]
   then the answer is parsed (the paper's way of asking an LLM);
 * constrained: ``decoding="constrained", speculate=False`` — numbers only, restricted head,
   per-slot prefix KV cache, one forward pass per digit;
-* fast (the default): the same, plus verifying the last line's numbers as a draft in one pass.
+* fast (the default): the same, plus verifying a draft of the numbers (the constant-velocity
+  guess) in the same pass;
+* 16 envs: ``FoundationWorldVecEnv`` (one batched forward pass for all envs per step) against
+  the same 16 envs sharing the predictor but stepped one by one (``DummyVecEnv``), on the same
+  seeds and actions; aggregate env-steps/s.
 """
 
 from __future__ import annotations
@@ -22,6 +26,10 @@ import numpy as np
 import torch
 
 import fwm_gym  # noqa: F401
+
+
+def peak_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def run(m: int, steps: int, **predictor_kwargs) -> dict:
@@ -44,16 +52,39 @@ def run(m: int, steps: int, **predictor_kwargs) -> dict:
     }
 
 
+def run_vec(m: int, steps: int, n: int, batched: bool) -> dict:
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from fwm_gym.vector import make_vec_env
+
+    venv = make_vec_env("FWM-CartPole-v0", n_envs=n, seed=0, history=m, predictor_kwargs={"sampling": {"temperature": 0.0}})
+    if not batched:  # the same envs and shared predictor, each env asking for itself
+        venv = DummyVecEnv([lambda e=e: e for e in venv.envs])
+        venv.seed(0)
+    venv.reset()
+    rng = np.random.default_rng(0)
+    venv.step(rng.integers(0, 2, n))  # warm-up step: every env's prompt is prefilled
+    answers, passes = [], []
+    t = time.perf_counter()
+    for _ in range(steps):
+        _, _, _, infos = venv.step(rng.integers(0, 2, n))
+        answers.append([i["predictor"]["answers"] for i in infos])
+        passes.append(max(i["predictor"].get("forward_passes", 0) for i in infos))
+    wall = time.perf_counter() - t
+    return {"steps_per_s": n * steps / wall, "answers": answers, "passes_per_step": float(np.mean(passes))}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=12)
+    parser.add_argument("--envs", type=int, default=16)
     args = parser.parse_args()
     t = time.perf_counter()
     env = gym.make("FWM-CartPole-v0")
     env.reset(seed=0)
     cold = time.perf_counter() - t
     print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}")
-    print(f"cold start (gym.make + first reset, weights cache warm): {cold:.1f} s")
+    print(f"cold start (gym.make + first reset, weights cache warm): {cold:.1f} s; peak RSS {peak_mib():.0f} MiB")
     print(f"{'m':>2} {'path':<12} {'steps/s':>8} {'tokens/step':>12} {'passes/step':>12} {'predictor s/step':>17}")
     for m in (4, 8):
         base = run(m, args.steps, decoding="free")
@@ -68,7 +99,18 @@ def main() -> None:
             f"m={m}: fast / generate = {fast['steps_per_s'] / base['steps_per_s']:.1f}x, "
             f"constrained / generate = {constrained['steps_per_s'] / base['steps_per_s']:.1f}x"
         )
-    print(f"peak RSS: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
+        print(f"peak RSS after the single-env runs: {peak_mib():.0f} MiB")
+        one = run_vec(m, args.steps, args.envs, batched=False)
+        many = run_vec(m, args.steps, args.envs, batched=True)
+        for name, r in ((f"{args.envs} one by one", one), (f"{args.envs} batched", many)):
+            print(f"{m:>2} {name:<16} {r['steps_per_s']:8.2f} env-steps/s (max passes/step over envs {r['passes_per_step']:.1f})")
+        same = sum(all(a[i] == b[i] for a, b in zip(one["answers"], many["answers"])) for i in range(args.envs))
+        print(
+            f"m={m}: {args.envs} batched / one by one = {many['steps_per_s'] / one['steps_per_s']:.1f}x, "
+            f"/ plain generate (1 env) = {many['steps_per_s'] / base['steps_per_s']:.0f}x; "
+            f"envs whose {args.steps} answers equal the one-by-one run's (bf16): {same}/{args.envs}"
+        )
+    print(f"peak RSS: {peak_mib():.0f} MiB")
 
 
 if __name__ == "__main__":

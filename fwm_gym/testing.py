@@ -1,4 +1,5 @@
-"""Helpers for testing imagined worlds: a local OpenAI-compatible completions server.
+"""Helpers for testing imagined worlds: a local OpenAI-compatible completions server, and the
+reference decoder that the fast LLM paths must agree with.
 
 :class:`CompletionServer` listens on ``127.0.0.1`` (a free port) and answers
 ``POST /v1/completions`` with a function of the prompt, or with a scripted fault, so that the
@@ -20,7 +21,7 @@ from collections.abc import Callable, Iterable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
-__all__ = ["CompletionServer", "copy_last_line", "embedded_answerer", "FAULTS"]
+__all__ = ["CompletionServer", "copy_last_line", "embedded_answerer", "reference_numbers", "FAULTS"]
 
 FAULTS = ("ok", "http500", "garbage", "slow", "drop", "wrong_count", "bad_shape")
 
@@ -142,3 +143,25 @@ class CompletionServer:
     def __exit__(self, *exc) -> None:
         self._httpd.shutdown()
         self._httpd.server_close()
+
+
+def reference_numbers(model, tokenizer, prompt: str, pieces, grammar) -> list[str]:
+    """Greedy numbers for the template's gaps from a cache-free, full-vocabulary decoder masked
+    to the grammar: the whole text is run through ``model`` for every character, with
+    ``transformers``' own attention masks. What the fast decoder must return greedily."""
+    import torch
+
+    text = prompt
+    out = []
+    for piece in pieces:
+        text += piece
+        number = ""
+        while grammar.allowed(number):
+            allowed = sorted(grammar.allowed(number))
+            with torch.inference_mode():
+                logits = model(torch.tensor([tokenizer(text + number).input_ids])).logits[0, -1]
+            ids = [tokenizer(c, add_special_tokens=False).input_ids[0] for c in allowed]
+            number += allowed[int(torch.argmax(logits[ids]))]
+        out.append(number)
+        text += number
+    return out

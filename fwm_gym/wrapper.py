@@ -29,7 +29,7 @@ import numpy as np
 from gymnasium import spaces
 
 from fwm_gym.latent import LatentTrack, centroid, static_labels
-from fwm_gym.predict import Predictor, PredictionRequest, constant_velocity, make_predictor
+from fwm_gym.predict import Prediction, Predictor, PredictionRequest, constant_velocity, make_predictor
 from fwm_gym.render import FrameRebuilder, background_plate
 from fwm_gym.safety import evaluate
 from fwm_gym.segment import Segmentation, Segmenter, make_segmenter
@@ -171,6 +171,7 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._rng = np.random.default_rng()
         self._track: LatentTrack | None = None
         self._frame: np.ndarray | None = None
+        self._provided: tuple[int, Any, Prediction] | None = None
 
     @property
     def render_mode(self) -> str:
@@ -328,6 +329,7 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._rebuilder = FrameRebuilder(frames[-1], extents, background_plate(frames, [s.extents for s in segs], self.world.background))
         self._fallbacks: dict[str, int] = {}
         self._steps = 0
+        self._provided = None
         self.predictor.reset(self.slot, int(self._rng.integers(2**31)))
         self._frame = frames[-1]
         latent = self._track.latest()
@@ -344,19 +346,39 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             info["real_state"] = real_state
         return self._frame.copy(), info
 
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+    def prediction_request(self, action: Any) -> PredictionRequest:
+        """What :meth:`step` with ``action`` will ask the predictor (nothing changes yet).
+
+        A vector env asks the shared predictor for many envs at once with these, then hands
+        each env its answer with :meth:`provide_prediction`.
+        """
         if self._track is None:
             raise gym.error.ResetNeeded("Call reset() before step()")
         if not self.action_space.contains(action):
             raise ValueError(f"Expected an action in {self.action_space}, got {action!r} ({type(action).__name__})")
         track = self._track
+        keep = [track.names.index(n) for n in self._predicted]
+        actions = list(track.actions[:-1]) + [action]
+        return PredictionRequest(tuple(self._predicted), track.xy[:, keep], actions, self.world.frame_size, slot=self.slot)
+
+    def provide_prediction(self, action: Any, prediction: Prediction) -> None:
+        """Let the next :meth:`step`, if it is taken with ``action``, use ``prediction`` (the
+        predictor's answer to ``prediction_request(action)``) instead of asking for it."""
+        self._provided = (self._steps, action, prediction)
+
+    def _provided_for(self, action: Any) -> Prediction | None:
+        provided, self._provided = self._provided, None
+        if provided is None or provided[0] != self._steps or not np.array_equal(provided[1], action):
+            return None
+        return provided[2]
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        request = self.prediction_request(action)
+        track = self._track
         track.actions[-1] = action
         names = track.names
         keep = [names.index(n) for n in self._predicted]
-        request = PredictionRequest(
-            tuple(self._predicted), track.xy[:, keep], list(track.actions), self.world.frame_size, slot=self.slot
-        )
-        pred = self.predictor.predict([request])[0]
+        pred = self._provided_for(action) or self.predictor.predict([request])[0]
         raw = np.asarray(pred.xy, float)
         fallback = pred.fallback
         if raw.shape != (len(keep), 2) or not np.isfinite(raw).all():

@@ -14,6 +14,7 @@ from fwm_gym.predict.llm import SamplingConfig
 from fwm_gym.predict.transformers_backend import TransformersBackend
 from fwm_gym.prompt import PromptFormat
 from fwm_gym.spec import load_spec
+from fwm_gym.testing import reference_numbers
 
 pytestmark = pytest.mark.slow
 
@@ -22,24 +23,6 @@ GREEDY = SamplingConfig(temperature=0.0)
 
 def _history(n=4):
     return [{"cart": (75.0 + 0.5 * t, 75.6), "pole": (75.1 + 0.3 * t, 57.3 + 0.1 * t)} for t in range(n)]
-
-
-def _reference_numbers(model, tokenizer, prompt, pieces, grammar):
-    """Cache-free, full-vocabulary decoder masked to the grammar: what the fast path must equal."""
-    text = prompt
-    out = []
-    for piece in pieces:
-        text += piece
-        number = ""
-        while grammar.allowed(number):
-            allowed = sorted(grammar.allowed(number))
-            with torch.inference_mode():
-                logits = model(torch.tensor([tokenizer(text + number).input_ids])).logits[0, -1]
-            ids = [tokenizer(c, add_special_tokens=False).input_ids[0] for c in allowed]
-            number += allowed[int(torch.argmax(logits[ids]))]
-        out.append(number)
-        text += number
-    return out
 
 
 def _drafts(history, fmt):
@@ -63,7 +46,7 @@ def test_fast_path_returns_what_a_plain_masked_decoder_returns(draft_kind):
         prompt = fmt.build(history, actions)
         draft = list(_drafts(history, fmt))[draft_kind]
         fast, stats = backend.generate_numbers(0, prompt, fmt.pieces(), fmt.grammar, GREEDY, draft)
-        assert fast == _reference_numbers(model, tokenizer, prompt, fmt.pieces(), fmt.grammar)
+        assert fast == reference_numbers(model, tokenizer, prompt, fmt.pieces(), fmt.grammar)
         if step:
             assert stats["tokens_prefilled"] < 40  # only the new line was fed
         values = fmt.parse("".join(p + v for p, v in zip(fmt.pieces(), fast)))
@@ -83,12 +66,12 @@ def test_fast_path_past_the_sliding_window():
     backend.reset(0, 0)
     backend.generate_numbers(0, prompt[: len(prompt) // 2], fmt.pieces(), fmt.grammar, GREEDY)  # a cache to discard
     fast, _ = backend.generate_numbers(0, prompt, fmt.pieces(), fmt.grammar, GREEDY, ["1.0", "2.0", "3.0"])
-    assert fast == _reference_numbers(model, tokenizer, prompt, fmt.pieces(), fmt.grammar)
+    assert fast == reference_numbers(model, tokenizer, prompt, fmt.pieces(), fmt.grammar)
     history.append({"cart": (float(fast[0]), 75.6), "pole": (float(fast[1]), float(fast[2]))})
     prompt = fmt.build(history, [t % 2 for t in range(41)])
     again, stats = backend.generate_numbers(0, prompt, fmt.pieces(), fmt.grammar, GREEDY, fast)
     assert stats["tokens_prefilled"] < 40
-    assert again == _reference_numbers(model, tokenizer, prompt, fmt.pieces(), fmt.grammar)
+    assert again == reference_numbers(model, tokenizer, prompt, fmt.pieces(), fmt.grammar)
 
 
 def test_sampled_draft_verification_keeps_the_distribution():
@@ -170,3 +153,26 @@ def test_check_env_on_the_default_llm_world():
         check_env(gym.make("FWM-CartPole-v0"))
     # Accepted: the recommendation to check `env.unwrapped` (an imagined world is a wrapper).
     assert [str(w.message) for w in caught if "recommend using the raw environment" not in str(w.message)] == []
+
+
+def test_vec_env_batches_the_embedded_model_like_separate_envs():
+    # In float32 a batched pass and one-by-one passes give the same greedy answers; in bf16 the
+    # rounding of differently shaped passes can flip a borderline digit (benchmarks/bench_step.py
+    # counts how often).
+    from fwm_gym.vector import make_vec_env
+
+    kwargs = {"predictor_kwargs": {"dtype": "float32", "sampling": {"temperature": 0.0}}}
+    venv = make_vec_env("FWM-CartPole-v0", n_envs=3, seed=5, **kwargs)
+    envs = [gym.make("FWM-CartPole-v0", **kwargs) for _ in range(3)]
+    venv.reset()
+    for i, env in enumerate(envs):
+        env.reset(seed=5 + i)
+    rng = np.random.default_rng(1)
+    for _ in range(4):
+        actions = rng.integers(0, 2, 3)
+        _, _, _, infos = venv.step(actions)
+        for i, env in enumerate(envs):
+            info = env.step(int(actions[i]))[4]
+            assert infos[i]["predictor"]["answers"] == info["predictor"]["answers"]
+            assert infos[i]["latent"] == info["latent"]
+    assert len(venv.worlds[0].predictor.backend._groups) == 1  # one batched cache for all three

@@ -25,7 +25,7 @@ from fwm_gym.predict.kinematic import constant_velocity
 from fwm_gym.prompt import NumberGrammar, ParseError, PromptFormat, format_number
 from fwm_gym.spec import WorldSpec
 
-__all__ = ["SamplingConfig", "LLMBackend", "LLMPredictor", "BackendError"]
+__all__ = ["SamplingConfig", "LLMBackend", "LLMPredictor", "BackendError", "NumberJob"]
 
 
 class BackendError(RuntimeError):
@@ -54,6 +54,17 @@ class SamplingConfig:
             raise ValueError(f"Expected 0 < top_p <= 1, got {self.top_p!r}")
 
 
+@dataclass
+class NumberJob:
+    """One stream of a batched ``generate_numbers_batch`` call: what ``generate_numbers`` takes."""
+
+    slot: int
+    prompt: str
+    pieces: Sequence[str]
+    grammar: NumberGrammar
+    draft: Sequence[str] | None = None
+
+
 class LLMBackend(Protocol):
     """What :class:`LLMPredictor` needs from a model."""
 
@@ -80,6 +91,10 @@ class LLMBackend(Protocol):
     def complete(self, slot: int, prompt: str, sampling: SamplingConfig) -> tuple[str, dict[str, Any]]:
         """Free-form continuation of ``prompt``."""
         ...
+
+    # Optional: ``generate_numbers_batch(jobs: Sequence[NumberJob], sampling)`` (many slots in
+    # shared forward passes) and ``complete_batch(jobs, sampling)`` (concurrent requests); the
+    # predictor uses them for the first attempts of a batch of requests when present.
 
 
 class LLMPredictor:
@@ -126,6 +141,13 @@ class LLMPredictor:
         self.max_context_steps = max_context_steps
         self._window_start: dict[int, int] = {}
 
+    def __deepcopy__(self, memo: dict) -> LLMPredictor:
+        # Gymnasium deep-copies env specs (in gym.make, in Wrapper.spec), and an env made with
+        # predictor=<this instance> carries it in its spec's kwargs: a copy would duplicate the
+        # model (3.6 GiB per copy measured). A predictor is a handle on a model and its
+        # per-slot caches, so its deep copy is itself.
+        return self
+
     @property
     def deterministic(self) -> bool:
         """Whether a seed fixes the answers (not for a remote server)."""
@@ -144,12 +166,27 @@ class LLMPredictor:
         return fmt.build(latents, list(req.actions[start:]), t0=req.t0 + start)
 
     def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
+        """Predictions for many envs. Their first attempts go to the backend together when it
+        batches (one forward pass for all rows, or one concurrent round of requests);
+        resamples go one by one."""
         first: list[Any] = [None] * len(requests)
-        if self.decoding == "free" and len(requests) > 1 and hasattr(self.backend, "complete_batch"):
-            # One concurrent round for the first attempts of all envs; resamples go one by one.
+        if len(requests) > 1 and self.decoding == "free" and hasattr(self.backend, "complete_batch"):
             jobs = [(r.slot, self._prompt(r, PromptFormat.from_spec(self.spec, r.names)).rstrip(" ")) for r in requests]
             first = self.backend.complete_batch(jobs, self.sampling)
+        elif len(requests) > 1 and self.decoding == "constrained" and hasattr(self.backend, "generate_numbers_batch"):
+            fmts = [PromptFormat.from_spec(self.spec, r.names) for r in requests]
+            jobs = [NumberJob(r.slot, self._prompt(r, f), f.pieces(), f.grammar, self._draft(r, f)) for r, f in zip(requests, fmts)]
+            answers = self.backend.generate_numbers_batch(jobs, self.sampling)
+            first = [("".join(p + v for p, v in zip(f.pieces(), texts)), st) for f, (texts, st) in zip(fmts, answers)]
         return [self._predict_one(r, f) for r, f in zip(requests, first)]
+
+    def _draft(self, req: PredictionRequest, fmt: PromptFormat) -> list[str]:
+        """A draft for a backend that verifies drafts (it never changes the answer): the
+        constant-velocity guess, which is the last line itself where the model has been
+        repeating it (the embedded model mostly does) and its extrapolation where the model has
+        been moving the object."""
+        guess = constant_velocity(req.history)
+        return [format_number(float(guess[req.names.index(f.obj), f.index]), fmt.spec.decimals) for f in fmt.fields]
 
     def _ask(self, req: PredictionRequest, fmt: PromptFormat, prompt: str, draft: list[str]) -> tuple[str, dict[str, Any]]:
         if self.decoding == "constrained":
@@ -166,9 +203,7 @@ class LLMPredictor:
         max_step = self.spec.max_step_fraction * max(req.frame_size)
         stats: dict[str, Any] = {"tokens_generated": 0, "tokens_prefilled": 0, "latency_s": 0.0, "answers": []}
         problems = []
-        # The last line's numbers: the embedded model mostly repeats them, so they make a good
-        # draft for a backend that verifies drafts (it never changes the answer).
-        draft = [format_number(float(last[req.names.index(f.obj), f.index]), fmt.spec.decimals) for f in fmt.fields]
+        draft = self._draft(req, fmt)
         for attempt in range(self.max_resamples + 1):
             t = time.perf_counter()
             try:

@@ -29,12 +29,14 @@ from typing import Any
 
 import torch
 
-from fwm_gym.predict.llm import SamplingConfig
+from fwm_gym.predict.llm import NumberJob, SamplingConfig
+from fwm_gym.predict.row_cache import RowCache
 from fwm_gym.prompt import NumberGrammar
 
-__all__ = ["TransformersBackend", "sample_token"]
+__all__ = ["TransformersBackend", "NumberJob", "sample_token"]
 
 _NUMBER_CHARS = "0123456789.-"
+_ATTENTION = "fwm_grouped"
 
 
 def sample_token(logits: torch.Tensor, sampling: SamplingConfig, generator: torch.Generator | None) -> int:
@@ -51,11 +53,94 @@ def sample_token(logits: torch.Tensor, sampling: SamplingConfig, generator: torc
     return int(order[choice])
 
 
+def grouped_attention(module, query, key, value, attention_mask, scaling=None, dropout=0.0, **kwargs):
+    """SDPA with the key/value heads shared by their query heads (``enable_gqa``).
+
+    ``transformers``' own SDPA path first repeats each key/value head for its query heads (4x
+    for Gemma 3 270M's single KV head); with an explicit mask that copy made attention as slow
+    as all the model's matrix products here. Same kernel family, no copy.
+    """
+    mask = attention_mask[..., : key.shape[2]] if attention_mask is not None else None
+    out = torch.nn.functional.scaled_dot_product_attention(
+        query, key, value, attn_mask=mask, scale=scaling, enable_gqa=key.shape[1] != query.shape[1]
+    )
+    return out.transpose(1, 2).contiguous(), None
+
+
+def _register_attention() -> None:
+    from transformers import AttentionInterface
+
+    AttentionInterface.register(_ATTENTION, grouped_attention)
+
+
+_register_attention()
+
+
 @dataclass
 class _Slot:
-    ids: list[int] = field(default_factory=list)  # tokens whose keys/values are in `cache`
-    cache: Any = None
+    ids: list[int] = field(default_factory=list)  # the tokens whose keys/values are cached
     generator: torch.Generator = field(default_factory=torch.Generator)
+    group: tuple[int, ...] | None = None  # which batched cache holds them
+    row: int = 0
+
+
+class _Row:
+    """One stream's decoding state within a batched call: the fields so far, the tokens to feed
+    next, and the draft's guesses still ahead."""
+
+    def __init__(self, backend: TransformersBackend, state: _Slot, job: NumberJob, pending: list[int]):
+        self.state, self.grammar = state, job.grammar
+        self.pieces = [backend._encode_piece(p) for p in job.pieces]
+        self.draft = list(job.draft) if job.draft is not None else None
+        self.texts: list[str] = []
+        self.text = ""
+        self.pending = pending
+        self.passes = self.accepted = 0
+        self.fed0 = len(state.ids)
+
+    @property
+    def done(self) -> bool:
+        return len(self.texts) == len(self.pieces)
+
+    def plan(self, char_ids: dict[str, int], speculate: bool) -> tuple[list[int], list[tuple[int, str | None]]]:
+        """Tokens to feed now, and the decisions they carry: ``(index whose hidden state draws
+        the next character, the draft's guess of it or None)``. Feeding stops after the first
+        decision without a guess."""
+        seq = list(self.pending)
+        decisions: list[tuple[int, str | None]] = []
+        f, text = len(self.texts), self.text
+        while f < len(self.pieces):
+            guess = None
+            if speculate and self.draft is not None:
+                # The draft's character at this offset, even after the draw left the draft: the
+                # rest of a number ("3.5" after "7" of a drafted "72.5") and the next numbers
+                # are still good guesses, and a guess never changes what is drawn.
+                d = self.draft[f]
+                if len(d) > len(text) and d[len(text)] in self.grammar.allowed(text):
+                    guess = d[len(text)]
+            decisions.append((len(seq) - 1, guess))
+            if guess is None:
+                break
+            seq.append(char_ids[guess])
+            text += guess
+            if not self.grammar.allowed(text):
+                f, text = f + 1, ""
+                if f < len(self.pieces):
+                    seq += self.pieces[f]
+        return seq, decisions
+
+    def close_field(self) -> None:
+        if not self.grammar.allowed(self.text):
+            self.texts.append(self.text)
+            self.text = ""
+
+
+class _Group:
+    """The slots batched together, and their shared cache."""
+
+    def __init__(self, slots: tuple[int, ...], window: int | None, layer_types: Sequence[str]):
+        self.slots = slots
+        self.cache = RowCache(len(slots), window, layer_types)
 
 
 class TransformersBackend:
@@ -66,8 +151,11 @@ class TransformersBackend:
         tokenizer: its tokenizer; every character of ``0123456789.-`` must be one token.
         prefix_cache: keep each slot's KV cache between calls.
         restricted_head: compute logits only over the number tokens.
-        speculate: verify a caller's draft of the numbers in one forward pass.
+        speculate: verify a caller's draft of the numbers in the same forward pass.
         threads: torch intra-op threads (``None``: leave torch's setting).
+        solo_prefill: in a batched call, a row with more than this many tokens to feed (a new
+            episode's prompt) is prefilled alone first, so that the other rows are not padded
+            to its length.
     """
 
     supports_constrained = True
@@ -81,12 +169,14 @@ class TransformersBackend:
         restricted_head: bool = True,
         speculate: bool = True,
         threads: int | None = None,
+        solo_prefill: int = 48,
     ):
         self.model = model.eval()
         self.tokenizer = tokenizer
         self.prefix_cache = prefix_cache
         self.restricted_head = restricted_head
         self.speculate = speculate
+        self.solo_prefill = solo_prefill
         if threads is not None:
             torch.set_num_threads(threads)
         self.char_ids: dict[str, int] = {}
@@ -95,26 +185,58 @@ class TransformersBackend:
             if len(ids) != 1:
                 raise ValueError(f"Expected {ch!r} to be a single token of this tokenizer, got ids {ids}")
             self.char_ids[ch] = ids[0]
-        self._id_char = {i: c for c, i in self.char_ids.items()}
         head = model.get_output_embeddings().weight
         self._num_head = head[[self.char_ids[c] for c in _NUMBER_CHARS]].detach()
         self._char_row = {c: i for i, c in enumerate(_NUMBER_CHARS)}
-        self.softcap = getattr(model.config, "final_logit_softcapping", None)
+        config = model.config
+        self.softcap = getattr(config, "final_logit_softcapping", None)
+        self.layer_types = list(getattr(config, "layer_types", None) or ["full_attention"] * config.num_hidden_layers)
+        kinds = set(self.layer_types)
+        if not kinds <= {"full_attention", "sliding_attention"}:
+            raise ValueError(f"Unsupported attention layer types {sorted(kinds)}")
+        self.window = getattr(config, "sliding_window", None) if "sliding_attention" in kinds else None
         # transformers 5.2x renamed the decoder's `past_key_values` argument to `cache`.
         params = inspect.signature(model.model.forward).parameters
         self._cache_kwarg = "cache" if "cache" in params else "past_key_values"
+        self._pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else 0
         self._slots: dict[int, _Slot] = {}
+        self._groups: dict[tuple[int, ...], _Group] = {}
         self._piece_ids: dict[str, list[int]] = {}
 
-    # -- slots -------------------------------------------------------------------------------
+    # -- slots and groups ------------------------------------------------------------------
+    @torch.inference_mode()  # the cache's tensors are inference tensors
     def reset(self, slot: int, seed: int | None) -> None:
-        state = self._slots.setdefault(slot, _Slot())
-        state.ids, state.cache = [], None
+        state = self._slot(slot)
+        self._forget(state)
         if seed is not None:
             state.generator.manual_seed(int(seed))
 
     def _slot(self, slot: int) -> _Slot:
         return self._slots.setdefault(slot, _Slot())
+
+    def _forget(self, state: _Slot) -> None:
+        """Drop a slot's cached tokens (its row's columns become holes)."""
+        if state.group is not None and state.group in self._groups:
+            self._groups[state.group].cache.keep(state.row, 0)
+        state.ids = []
+
+    def _group_for(self, slots: list[int]) -> _Group:
+        """The batched cache that holds all of ``slots`` (other rows sit the call out), or a new
+        one for exactly them; slots moved out of an old group lose their cache."""
+        states = [self._slot(s) for s in slots]
+        keys = {s.group for s in states}
+        if len(keys) == 1 and None not in keys and all(k in self._groups for k in keys):
+            return self._groups[next(iter(keys))]
+        key = tuple(slots)
+        group = _Group(key, self.window, self.layer_types)
+        for row, state in enumerate(states):
+            state.ids, state.group, state.row = [], key, row
+        self._groups[key] = group
+        live = {s.group for s in self._slots.values()}
+        for k in list(self._groups):
+            if k not in live:
+                del self._groups[k]
+        return group
 
     def _encode_piece(self, text: str) -> list[int]:
         if text not in self._piece_ids:
@@ -122,24 +244,42 @@ class TransformersBackend:
         return self._piece_ids[text]
 
     # -- model calls -------------------------------------------------------------------------
-    def _forward(self, state: _Slot, ids: list[int]) -> torch.Tensor:
-        """Feed ``ids`` after the slot's cached tokens; the final hidden state of each of them."""
-        from transformers import DynamicCache
+    def _forward(self, cache: RowCache, feeds: dict[int, list[int]]) -> torch.Tensor:
+        """Feed ``feeds[row]`` after each row's cached tokens (other rows: padding); the final
+        hidden states ``(rows, T, hidden)``.
 
-        if state.cache is None:
-            # A plain (non-sliding) cache: it can be cropped back after a rejected draft at
-            # any length; the model's sliding-window layers still mask to their window.
-            state.cache = DynamicCache()
-        out = self.model.model(input_ids=torch.tensor([ids]), use_cache=True, **{self._cache_kwarg: state.cache})
-        state.ids.extend(ids)
-        return out.last_hidden_state[0]
-
-    def _crop(self, state: _Slot, keep: int) -> None:
-        """Drop the cached tokens after the first ``keep``."""
-        drop = len(state.ids) - keep
-        if drop > 0:
-            state.cache.crop(-drop)
-            del state.ids[keep:]
+        When only a few rows take part (the last digits of a rejected draft, say), they are
+        run as a batch of their own, on a copy of their cache rows, instead of padding all.
+        """
+        if 1 < cache.rows and len(feeds) <= cache.rows // 4:
+            rows = sorted(feeds)
+            sub = cache.select(rows)
+            hidden = self._forward(sub, {i: feeds[r] for i, r in enumerate(rows)})
+            cache.merge(sub, rows)
+            out = hidden.new_zeros((cache.rows, *hidden.shape[1:]))
+            out[rows] = hidden
+            return out
+        t = max(len(ids) for ids in feeds.values())
+        lengths = cache.lengths()
+        input_ids = torch.full((cache.rows, t), self._pad_id, dtype=torch.long)
+        qpos = torch.full((cache.rows, t), -1, dtype=torch.long)
+        for row, ids in feeds.items():
+            input_ids[row, : len(ids)] = torch.tensor(ids)
+            qpos[row, : len(ids)] = torch.arange(len(ids)) + lengths[row]
+        config = self.model.config
+        saved, config._attn_implementation = config._attn_implementation, _ATTENTION
+        try:
+            out = self.model.model(
+                input_ids=input_ids,
+                position_ids=qpos.clamp(min=0),
+                attention_mask=cache.masks(qpos),
+                use_cache=True,
+                **{self._cache_kwarg: cache},
+            )
+        finally:
+            config._attn_implementation = saved
+        cache.commit(qpos)
+        return out.last_hidden_state
 
     def _number_logits(self, hidden: torch.Tensor, chars: list[str]) -> torch.Tensor:
         if self.restricted_head:
@@ -152,51 +292,109 @@ class TransformersBackend:
             logits = torch.tanh(logits / self.softcap) * self.softcap
         return logits
 
-    def _choose(self, hidden: torch.Tensor, text: str, grammar: NumberGrammar, sampling: SamplingConfig, state: _Slot) -> str:
+    def _draw(self, hidden: torch.Tensor, text: str, grammar: NumberGrammar, sampling: SamplingConfig, state: _Slot) -> str:
         allowed = sorted(grammar.allowed(text))
         return allowed[sample_token(self._number_logits(hidden, allowed), sampling, state.generator)]
 
-    def _start(self, state: _Slot, ids: list[int]) -> list[int]:
+    def _pending(self, state: _Slot, cache: RowCache, ids: list[int]) -> list[int]:
         """The tokens still to feed for ``ids``: all of them unless the cache holds a prefix."""
         n = len(state.ids)
-        if self.prefix_cache and state.cache is not None and 0 < n < len(ids) and ids[:n] == state.ids:
+        if self.prefix_cache and 0 < n < len(ids) and ids[:n] == state.ids:
             return ids[n:]
-        state.ids, state.cache = [], None
+        cache.keep(state.row, 0)
+        state.ids = []
         return ids
 
-    def _speculate(self, state, pending, pieces, draft, grammar, sampling, texts) -> tuple[int, bool, list[int]]:
-        """Feed the draft's numbers in one forward pass and keep the prefix the model agrees with.
+    def _prefill_alone(self, row: _Row, cache: RowCache) -> None:
+        """Feed all but the last pending token of ``row`` in a cache of its own, then move it in."""
+        solo = RowCache(1, self.window, self.layer_types, initial_capacity=0)
+        ids = row.pending[:-1]
+        self._forward(solo, {0: ids})
+        cache.load_row(row.state.row, solo)
+        row.state.ids.extend(ids)
+        row.pending = row.pending[-1:]
 
-        Each number position is drawn from the model's own distribution given the tokens before
-        it (exactly as sequential decoding would draw it); while the draw equals the draft, the
-        draft token's keys and values are already cached. At the first disagreement the cache is
-        cropped back. Returns ``(field, piece_fed, pending)`` to continue sequential decoding
-        (``texts`` then ends with that field's digits so far).
-        """
-        seq = list(pending)
-        slots = []  # per field: positions in seq of its draft digits
-        for f, number in enumerate(draft):
-            if f > 0:
-                seq += self._encode_piece(pieces[f])
-            slots.append(list(range(len(seq), len(seq) + len(number))))
-            seq += [self.char_ids[c] for c in number]
+    def _verify(self, row: _Row, hidden: torch.Tensor, seq: list[int], decisions, sampling: SamplingConfig, cache: RowCache) -> None:
+        """Draw each decision's character from the model; keep the fed tokens up to the first
+        draw that differs from the draft's guess (or has none)."""
+        state = row.state
         base = len(state.ids)
-        hidden = self._forward(state, seq)
-        for f, number in enumerate(draft):
-            text = ""
-            # Draft numbers are complete under the grammar, so a draw that agrees with every
-            # digit ends exactly where the draft does.
-            for k, p in enumerate(slots[f]):
-                ch = self._choose(hidden[p - 1], text, grammar, sampling, state)
-                text += ch
-                if ch != number[k]:
-                    self._crop(state, base + p)
-                    texts.append(text)
-                    return f, True, [self.char_ids[ch]]
-            texts.append(text)
-        return len(pieces), True, []
+        for index, guess in decisions:
+            ch = self._draw(hidden[index], row.text, row.grammar, sampling, state)
+            row.text += ch
+            row.close_field()
+            if ch == guess:
+                row.accepted += 1
+                continue
+            state.ids.extend(seq[: index + 1])
+            cache.keep(state.row, base + index + 1)
+            row.pending = [self.char_ids[ch]]
+            if not row.done and row.text == "":
+                row.pending += row.pieces[len(row.texts)]
+            return
+        state.ids.extend(seq)  # every guess held: the whole draft is cached
+        row.pending = []
 
     @torch.inference_mode()
+    def generate_numbers_batch(self, jobs: Sequence[NumberJob], sampling: SamplingConfig) -> list[tuple[list[str], dict[str, Any]]]:
+        """:meth:`generate_numbers` for many slots at once, in shared forward passes.
+
+        Each row decodes exactly as it would alone (its own positions, cache and random
+        stream); a row that needs more passes than the others pads the rest. ``latency_s`` in
+        the stats is the whole batch's.
+        """
+        t0 = time.perf_counter()
+        slots = [j.slot for j in jobs]
+        if len(set(slots)) != len(slots):
+            raise ValueError(f"Expected distinct slots in one batch, got {slots}")
+        group = self._group_for(slots)
+        cache = group.cache
+        rows = []
+        for job in jobs:
+            state = self._slots[job.slot]
+            # The first piece is tokenised with the prompt: the open line ends in a space that
+            # merges with the next word (" cart"), exactly as it will in the next step's prompt.
+            ids = self.tokenizer(job.prompt + job.pieces[0]).input_ids
+            row = _Row(self, state, job, self._pending(state, cache, ids))
+            usable = self.speculate and row.draft is not None and len(row.draft) == len(row.pieces)
+            if not (usable and all(job.grammar.is_complete(d) for d in row.draft)):
+                row.draft = None
+            rows.append(row)
+        if len(rows) > 1 or cache.rows > 1:
+            for row in rows:
+                if len(row.pending) > self.solo_prefill:
+                    self._prefill_alone(row, cache)
+        while True:
+            cache.trim()  # alone, a rejected draft's columns are simply dropped
+            active = [r for r in rows if not r.done]
+            if not active:
+                break
+            plans = {r.state.row: r.plan(self.char_ids, self.speculate) for r in active}
+            hidden = self._forward(cache, {k: seq for k, (seq, _) in plans.items()})
+            for r in active:
+                seq, decisions = plans[r.state.row]
+                r.passes += 1
+                self._verify(r, hidden[r.state.row], seq, decisions, sampling, cache)
+        cache.trim()
+        cache.compact()
+        latency = time.perf_counter() - t0
+        results = []
+        for row in rows:
+            generated = sum(len(x) for x in row.texts)
+            fed = len(row.state.ids) - row.fed0
+            if not self.prefix_cache:
+                self._forget(row.state)
+            # A character drawn last may not be in the cache yet: the next prompt feeds it first.
+            stats = {
+                "tokens_generated": generated,
+                "tokens_prefilled": fed - generated + len(row.pending),
+                "forward_passes": row.passes,
+                "draft_accepted": row.accepted,
+                "latency_s": latency,
+            }
+            results.append((row.texts, stats))
+        return results
+
     def generate_numbers(
         self,
         slot: int,
@@ -206,49 +404,11 @@ class TransformersBackend:
         sampling: SamplingConfig,
         draft: Sequence[str] | None = None,
     ) -> tuple[list[str], dict[str, Any]]:
-        """Numbers for the template's gaps; ``draft`` (one guess per gap) is verified at once.
+        """Numbers for the template's gaps; ``draft`` (one guess per gap) is verified on the way.
 
         A draft never changes the answer, only how many forward passes it takes.
         """
-        t = time.perf_counter()
-        state = self._slot(slot)
-        # The first piece is tokenised with the prompt: the open line ends in a space that
-        # merges with the next word (" cart"), exactly as it will in the next step's prompt.
-        pending = self._start(state, self.tokenizer(prompt + pieces[0]).input_ids)
-        fed0 = len(state.ids)
-        passes = 0
-        texts: list[str] = []
-        field, piece_fed = 0, True
-        usable = draft is not None and self.speculate and len(draft) == len(pieces)
-        if usable and all(grammar.is_complete(d) for d in draft) and len(pending) > 0:
-            field, piece_fed, pending = self._speculate(state, pending, pieces, list(draft), grammar, sampling, texts)
-            passes += 1
-        accepted = sum(len(x) for x in texts) - len(pending)
-        for f in range(field, len(pieces)):
-            if not piece_fed:
-                pending = pending + self._encode_piece(pieces[f])
-            piece_fed = False
-            text = texts.pop() if len(texts) > f else ""
-            while grammar.allowed(text):
-                hidden = self._forward(state, pending)[-1]
-                passes += 1
-                ch = self._choose(hidden, text, grammar, sampling, state)
-                text += ch
-                pending = [self.char_ids[ch]]
-            texts.append(text)
-        generated = sum(len(x) for x in texts)
-        fed = len(state.ids) - fed0
-        if not self.prefix_cache:
-            state.ids, state.cache = [], None
-        # A token drawn last may not be in the cache yet: the next prompt feeds it first.
-        stats = {
-            "tokens_generated": generated,
-            "tokens_prefilled": fed - generated + len(pending),
-            "forward_passes": passes,
-            "draft_accepted": accepted if usable else 0,
-            "latency_s": time.perf_counter() - t,
-        }
-        return texts, stats
+        return self.generate_numbers_batch([NumberJob(slot, prompt, pieces, grammar, draft)], sampling)[0]
 
     @torch.inference_mode()
     def complete(self, slot: int, prompt: str, sampling: SamplingConfig) -> tuple[str, dict[str, Any]]:

@@ -1,0 +1,219 @@
+"""A KV cache of many token streams in one batch, with per-row holes instead of per-row crops.
+
+Batching several imagined envs into one forward pass means their KV caches share one tensor
+``(rows, kv_heads, storage, head_dim)`` per layer, yet each row has its own length, and draft
+verification rejects a different number of tokens in each row. ``RowCache`` therefore keeps,
+for every storage column of every row, the *real* position of the token stored there, or -1
+for a hole (a padding token, or a rejected draft token). Attention masks are built from those
+positions, not from storage columns:
+
+* full-attention layers: key position ``<=`` query position;
+* sliding-window layers: additionally query position ``-`` key position ``< window``;
+
+and each token is fed with its real position id (RoPE), so a row's stream sees exactly what it
+would see alone: holes are invisible. Holes are squeezed out (:meth:`compact`) when they grow
+to a large share of the storage.
+
+The model calls :meth:`update` from each attention layer (the ``transformers`` cache protocol's
+one method that Gemma 3's attention uses); the prepared masks are handed to the model as its
+``attention_mask`` mapping, so ``transformers`` builds none of its own.
+
+Example:
+    >>> import torch
+    >>> cache = RowCache(rows=2, window=4)
+    >>> qpos = torch.tensor([[0, 1, 2], [0, 1, -1]])  # row 1 feeds two tokens and a pad
+    >>> masks = cache.masks(qpos)
+    >>> masks["full_attention"][1, 0].int().tolist()  # the pad attends to itself only
+    [[1, 0, 0], [1, 1, 0], [0, 0, 1]]
+    >>> cache.commit(qpos); cache.lengths().tolist()
+    [3, 2]
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+
+__all__ = ["RowCache"]
+
+
+class RowCache:
+    """Batched KV storage with a real position (or -1, a hole) per row and storage column.
+
+    Args:
+        rows: the batch size.
+        window: the sliding window of the model's local layers (``None``: no sliding layers).
+        layer_types: each layer's kind (``"full_attention"`` or ``"sliding_attention"``); the
+            sliding layers are given only the storage columns inside some row's window.
+        initial_capacity: storage columns reserved at first (address space; memory is used
+            only as columns fill).
+    """
+
+    def __init__(self, rows: int, window: int | None = None, layer_types: Sequence[str] = (), initial_capacity: int = 4096):
+        self.rows = rows
+        self.initial_capacity = initial_capacity
+        self.window = window
+        self.sliding = {i for i, kind in enumerate(layer_types) if kind == "sliding_attention"}
+        self._slide_from = 0  # sliding layers of this pass see storage columns from here on
+        self.keys: dict[int, torch.Tensor] = {}  # layer -> (rows, heads, capacity, dim)
+        self.values: dict[int, torch.Tensor] = {}
+        self.pos = torch.full((rows, 0), -1, dtype=torch.long)  # (rows, storage)
+        self._feeding = 0  # tokens of the forward pass in progress
+
+    # -- the protocol transformers' attention layers call -----------------------------------
+    def update(self, key: torch.Tensor, value: torch.Tensor, layer_idx: int, *args: Any, **kwargs: Any):
+        """Store this pass's keys/values after the committed columns; all of them, for attention."""
+        s, t = self.storage, key.shape[2]
+        if layer_idx not in self.keys or self.keys[layer_idx].shape[2] < s + t:
+            self._grow(layer_idx, key, s + t)
+        k, v = self.keys[layer_idx], self.values[layer_idx]
+        k[:, :, s : s + t] = key
+        v[:, :, s : s + t] = value
+        self._feeding = t
+        start = self._slide_from if layer_idx in self.sliding else 0
+        return k[:, :, start : s + t], v[:, :, start : s + t]
+
+    def get_seq_length(self, layer_idx: int = 0) -> int:
+        return self.storage
+
+    def _grow(self, layer_idx: int, like: torch.Tensor, need: int) -> None:
+        old_k, old_v = self.keys.get(layer_idx), self.values.get(layer_idx)
+        capacity = max(need + 64, self.initial_capacity, 2 * (old_k.shape[2] if old_k is not None else 0))
+        shape = (self.rows, like.shape[1], capacity, like.shape[3])
+        # Uninitialised: a column is written before any pass reads it (every row by `update`;
+        # the other rows' new columns are zeroed by `merge` and `load_row`), and the memory of
+        # columns never used is never touched, so a large initial capacity costs address space,
+        # not memory. (Zero-filling the whole capacity cost up to 1.5 s per growth here, and
+        # even copying into fresh pages costs 0.25-0.5 s for 16 rows: growth should be rare.)
+        k = torch.empty(shape, dtype=like.dtype)
+        v = torch.empty(shape, dtype=like.dtype)
+        if old_k is not None:
+            n = min(self.storage, old_k.shape[2])
+            k[:, :, :n] = old_k[:, :, :n]
+            v[:, :, :n] = old_v[:, :, :n]
+        self.keys[layer_idx], self.values[layer_idx] = k, v
+
+    # -- bookkeeping -------------------------------------------------------------------------
+    @property
+    def storage(self) -> int:
+        return self.pos.shape[1]
+
+    def lengths(self) -> torch.Tensor:
+        """Valid tokens per row (positions 0 .. length-1 are stored, in storage order)."""
+        return (self.pos >= 0).sum(1)
+
+    def masks(self, qpos: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Boolean ``(rows, 1, T, storage + T)`` masks for a pass feeding tokens at ``qpos``.
+
+        ``qpos`` is ``(rows, T)``, -1 for padding. A padding query attends to itself only, so
+        that no row of the softmax is empty (an all-masked row would be NaN, and a NaN value
+        poisons later layers even behind a zero weight).
+        """
+        rows, t = qpos.shape
+        kpos = torch.cat([self.pos, qpos], 1)  # (rows, S + T)
+        q = qpos[:, :, None]
+        k = kpos[:, None, :]
+        valid = (k >= 0) & (q >= 0)
+        full = valid & (k <= q)
+        pad = torch.zeros_like(full)
+        cols = torch.arange(self.storage, self.storage + t)
+        pad[:, torch.arange(t), cols] = qpos < 0
+        out = {"full_attention": (full | pad)[:, None]}
+        self._slide_from = 0
+        if self.window is not None:
+            sliding = (full & (q - k < self.window)) | pad
+            if self.sliding:
+                # The columns no query of this pass can see (behind every row's window) are
+                # left out of the sliding layers' keys altogether: their cost stays bounded
+                # by the window however long the history grows.
+                seen = sliding.any(1).any(0).nonzero()
+                self._slide_from = int(seen.min()) if len(seen) else 0
+            out["sliding_attention"] = sliding[:, None, :, self._slide_from :]
+        return out
+
+    def commit(self, qpos: torch.Tensor) -> None:
+        """The pass feeding ``qpos`` is done: its columns become storage (pads as holes)."""
+        self.pos = torch.cat([self.pos, qpos.clone()], 1)
+        self._feeding = 0
+
+    def keep(self, row: int, length: int) -> None:
+        """Row ``row`` keeps its first ``length`` tokens; later ones become holes."""
+        self.pos[row][self.pos[row] >= length] = -1
+
+    def trim(self) -> None:
+        """Drop the storage columns at the end that are holes in every row (no copy)."""
+        if self.storage == 0:
+            return
+        used = (self.pos >= 0).any(0).nonzero()
+        end = int(used.max()) + 1 if len(used) else 0
+        self.pos = self.pos[:, :end]
+
+    def compact(self, slack: float = 0.5, minimum: int = 256) -> bool:
+        """Squeeze holes out when they are more than ``slack`` of the storage (and it is over
+        ``minimum`` columns). Returns whether it compacted."""
+        longest = int(self.lengths().max()) if self.rows else 0
+        if self.storage <= max(minimum, longest * (1 + slack)):
+            return False
+        # Each row's valid columns, in storage (= position) order, moved to the front.
+        order = torch.argsort((self.pos < 0).to(torch.int8), dim=1, stable=True)[:, :longest]
+        for layer in list(self.keys):
+            for store in (self.keys, self.values):
+                old = store[layer]
+                idx = order[:, None, :, None].expand(-1, old.shape[1], -1, old.shape[3])
+                old[:, :, :longest] = old[:, :, : self.storage].gather(2, idx)  # in place: no fresh pages
+        self.pos = self.pos.gather(1, order)
+        return True
+
+    def load_row(self, row: int, other: RowCache) -> None:
+        """Replace row ``row`` with the (single) row of ``other``, e.g. a prompt prefilled alone."""
+        n, s = other.storage, self.storage
+        if n > s:
+            self.pos = torch.cat([self.pos, torch.full((self.rows, n - s), -1, dtype=torch.long)], 1)
+        for layer, k in other.keys.items():
+            if layer not in self.keys or self.keys[layer].shape[2] < self.storage:
+                self._grow(layer, k, self.storage)
+            if n > s:  # new columns: holes (finite, see `merge`) in the other rows
+                self.keys[layer][:, :, s:n] = 0
+                self.values[layer][:, :, s:n] = 0
+            self.keys[layer][row, :, :n] = k[0, :, :n]
+            self.values[layer][row, :, :n] = other.values[layer][0, :, :n]
+        self.pos[row] = -1
+        self.pos[row, :n] = other.pos[0]
+
+    def select(self, rows: Sequence[int]) -> RowCache:
+        """A copy of some rows (for a pass only they take part in); :meth:`merge` takes back
+        the columns that pass adds."""
+        idx = torch.as_tensor(list(rows), dtype=torch.long)
+        sub = RowCache(len(idx), self.window, (), initial_capacity=0)
+        sub.sliding = self.sliding
+        s = self.storage
+        for layer in self.keys:
+            for mine, theirs in ((self.keys, sub.keys), (self.values, sub.values)):
+                old = mine[layer]
+                new = old.new_empty((len(idx), old.shape[1], s + 64, old.shape[3]))
+                new[:, :, :s] = old[idx, :, :s]
+                theirs[layer] = new
+        sub.pos = self.pos[idx].clone()
+        return sub
+
+    def merge(self, sub: RowCache, rows: Sequence[int]) -> None:
+        """Append the columns a pass added to ``sub`` (made by :meth:`select` of ``rows``); the
+        other rows get holes there."""
+        idx = torch.as_tensor(list(rows), dtype=torch.long)
+        s, t = self.storage, sub.storage - self.storage
+        pos = torch.full((self.rows, t), -1, dtype=torch.long)
+        pos[idx] = sub.pos[:, s:]
+        for layer in sub.keys:
+            if layer not in self.keys or self.keys[layer].shape[2] < s + t:
+                self._grow(layer, sub.keys[layer], s + t)
+            for mine, theirs in ((self.keys, sub.keys), (self.values, sub.values)):
+                # Holes of the other rows must hold finite numbers: a masked NaN still poisons
+                # attention (0 * NaN).
+                mine[layer][:, :, s : s + t] = 0
+                mine[layer][idx, :, s : s + t] = theirs[layer][:, :, s : s + t]
+        self.pos = torch.cat([self.pos, pos], 1)
+
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for store in (self.keys, self.values) for t in store.values())

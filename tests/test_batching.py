@@ -1,0 +1,225 @@
+"""Many envs in one forward pass: the row cache, the batched decoder, the batching VecEnv.
+
+The decoder tests run a tiny, randomly initialised Gemma 3 built from ``transformers``' own
+classes (two layers, one of them with a sliding window of 4 tokens, so that the window and
+the hole bookkeeping are exercised on short prompts) in float32, with a character-level
+tokenizer; the embedded Gemma 3 270M runs the same checks in ``tests/test_llm_slow.py``.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import fwm_gym  # noqa: F401
+from fwm_gym.predict import LLMPredictor, PredictionRequest, SamplingConfig
+from fwm_gym.predict.llm import NumberJob
+from fwm_gym.predict.row_cache import RowCache
+from fwm_gym.predict.transformers_backend import TransformersBackend
+from fwm_gym.prompt import PromptFormat, format_number
+from fwm_gym.spec import load_spec
+from fwm_gym.testing import reference_numbers
+from fwm_gym.vector import FoundationWorldVecEnv, find_world, make_vec_env
+
+GREEDY = SamplingConfig(temperature=0.0)
+
+
+class CharTokenizer:
+    """One token per character (ids 2..), BOS = 1, pad = 0: enough for the backend's needs."""
+
+    pad_token_id = 0
+
+    class _Enc:
+        def __init__(self, ids):
+            self.input_ids = ids
+
+    def __call__(self, text, add_special_tokens=True):
+        ids = [2 + (ord(c) % 120) for c in text]
+        return self._Enc(([1] if add_special_tokens else []) + ids)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    from transformers import Gemma3ForCausalLM, Gemma3TextConfig
+
+    torch.manual_seed(0)
+    config = Gemma3TextConfig(
+        vocab_size=128,
+        hidden_size=64,
+        intermediate_size=128,
+        num_hidden_layers=2,
+        num_attention_heads=4,
+        num_key_value_heads=1,
+        head_dim=16,
+        sliding_window=4,
+        layer_types=["sliding_attention", "full_attention"],
+        max_position_embeddings=4096,
+    )
+    model = Gemma3ForCausalLM(config).eval()
+    with torch.no_grad():  # random weights give near-uniform logits: sharpen them a little
+        model.lm_head.weight.mul_(8.0)
+    return model, CharTokenizer()
+
+
+def _history(i, n):
+    return [{"cart": (60.0 + 3 * i + (0.5 + 0.1 * i) * t, 75.6), "pole": (61.1 + 3 * i + 0.3 * t, 57.3 - 0.2 * i * t)} for t in range(n)]
+
+
+def _draft(history, fmt, kind):
+    last = history[-1]
+    copy_ = [format_number(last[f.obj][f.index], 1) for f in fmt.fields]
+    return [None, copy_, ["9.9", copy_[1], "-1.0"]][kind % 3]
+
+
+@pytest.mark.parametrize("sampling", [GREEDY, SamplingConfig(temperature=1.0, top_p=0.9)])
+def test_batched_decoding_equals_each_slot_alone(tiny, sampling):
+    model, tok = tiny
+    fmt = PromptFormat.from_spec(load_spec("cartpole"))
+    n = 5
+    histories = [_history(i, 3 + i) for i in range(n)]
+    actions = [[(t + i) % 2 for t in range(len(h))] for i, h in enumerate(histories)]
+    alone, batched = TransformersBackend(model, tok), TransformersBackend(model, tok)
+    for i in range(n):
+        alone.reset(i, 100 + i)
+        batched.reset(i, 100 + i)
+    for step in range(6):
+        if step == 3:  # slot 2 starts a new episode: its cache is dropped and refilled alone
+            histories[2], actions[2] = _history(7, 4), [0, 1, 0, 1]
+            alone.reset(2, 7)
+            batched.reset(2, 7)
+        jobs = [NumberJob(i, fmt.build(histories[i], actions[i]), fmt.pieces(), fmt.grammar, _draft(histories[i], fmt, i + step)) for i in range(n)]
+        one = [alone.generate_numbers(j.slot, j.prompt, j.pieces, j.grammar, sampling, j.draft) for j in jobs]
+        together = batched.generate_numbers_batch(jobs, sampling)
+        assert [t for t, _ in together] == [t for t, _ in one]
+        if sampling.temperature == 0 and step in (0, 5):  # alone = transformers' own masks, no cache
+            for j, (texts, _) in zip(jobs, one):
+                assert texts == reference_numbers(model, tok, j.prompt, j.pieces, j.grammar)
+        if step == 4:  # a resample of one slot, inside the group, the others sitting it out
+            again = batched.generate_numbers(1, jobs[1].prompt, jobs[1].pieces, jobs[1].grammar, sampling, None)
+            assert again[0] == alone.generate_numbers(1, jobs[1].prompt, jobs[1].pieces, jobs[1].grammar, sampling, None)[0]
+        for i, (texts, _) in enumerate(together):
+            v = [float(x) for x in texts]
+            histories[i].append({"cart": (v[0], 75.6), "pole": (v[1], v[2])})
+            actions[i].append(step % 2)
+    cache = batched._groups[tuple(range(n))].cache
+    assert cache.storage < 2 * int(cache.lengths().max()) + 64  # holes are squeezed out
+
+
+def test_row_cache_bookkeeping_keeps_every_rows_stream():
+    torch.manual_seed(1)
+    cache = RowCache(3, window=4, layer_types=["sliding_attention"], initial_capacity=0)
+
+    def feed(qpos):
+        cache.masks(qpos)
+        key = torch.randn(3, 1, qpos.shape[1], 2)
+        cache.update(key, key + 1, 0)
+        cache.commit(qpos)
+        return key
+
+    feed(torch.tensor([[0, 1, 2], [0, 1, -1], [0, -1, -1]]))
+    feed(torch.tensor([[3, 4], [2, -1], [1, 2]]))
+    cache.keep(0, 4)  # row 0 rejects its last token
+    assert cache.lengths().tolist() == [4, 3, 3]
+
+    def streams():
+        out = []
+        for r in range(3):
+            cols = (cache.pos[r] >= 0).nonzero()[:, 0]
+            out.append((cache.pos[r, cols].tolist(), cache.keys[0][r, 0, cols].clone()))
+        return out
+
+    before = streams()
+    sub = cache.select([1])
+    sub.masks(torch.tensor([[3]]))
+    sub.update(torch.ones(1, 1, 1, 2), torch.ones(1, 1, 1, 2), 0)
+    sub.commit(torch.tensor([[3]]))
+    cache.merge(sub, [1])
+    assert cache.lengths().tolist() == [4, 4, 3]
+    assert torch.isfinite(cache.keys[0][:, :, : cache.storage]).all()  # holes hold finite numbers
+    cache.compact(slack=0.0, minimum=0)
+    after = streams()
+    assert cache.storage == 4
+    for r in (0, 2):
+        assert after[r][0] == before[r][0] and torch.equal(after[r][1], before[r][1])
+    assert after[1][0] == [0, 1, 2, 3]
+    # The sliding layer's masks: a query at position 5 sees positions 2..5 only (window 4).
+    masks = cache.masks(torch.tensor([[4, 5], [4, -1], [3, -1]]))
+    seen = masks["sliding_attention"][0, 0, 1]
+    visible = torch.cat([cache.pos, torch.tensor([[4, 5], [4, -1], [3, -1]])], 1)[0, cache._slide_from :][seen]
+    assert sorted(visible.tolist()) == [2, 3, 4, 5]
+
+
+def test_predictor_deep_copy_is_itself():
+    # Gymnasium deep-copies env specs; an env made with predictor=<instance> must not copy a model.
+    class Backend:
+        supports_constrained = True
+
+    predictor = LLMPredictor(load_spec("cartpole"), Backend())
+    assert copy.deepcopy(predictor) is predictor
+
+
+def test_llm_predictor_batches_first_attempts(tiny):
+    model, tok = tiny
+    spec = load_spec("cartpole")
+    backend = TransformersBackend(model, tok)
+    calls = []
+    original = backend.generate_numbers_batch
+    backend.generate_numbers_batch = lambda jobs, s: calls.append(len(jobs)) or original(jobs, s)
+    predictor = LLMPredictor(spec, backend, sampling=GREEDY, max_resamples=0)
+    names = spec.object_names
+    requests = []
+    for i in range(3):
+        h = _history(i, 4)
+        xy = np.array([[[z[n][0], z[n][1]] for n in names] for z in h])
+        requests.append(PredictionRequest(names, xy, [0, 1, 0, 1], (100, 150), slot=i))
+        predictor.reset(i, i)
+    out = predictor.predict(requests)
+    assert calls == [3] and len(out) == 3
+    assert all(p.stats["tokens_generated"] > 0 for p in out)
+
+
+def test_vec_env_steps_like_separate_envs_and_auto_resets():
+    kwargs = {"predictor": "constant-velocity"}
+    venv = make_vec_env("FWM-CartPole-v0", n_envs=3, seed=4, **kwargs)
+    plain = [gym.make("FWM-CartPole-v0", slot=i, **kwargs) for i in range(3)]
+    obs = venv.reset()
+    assert np.array_equal(obs, np.stack([e.reset(seed=4 + i)[0] for i, e in enumerate(plain)]))
+    rng = np.random.default_rng(0)
+    done_seen = False
+    for _ in range(60):
+        actions = rng.integers(0, 2, 3)
+        obs, rewards, dones, infos = venv.step(actions)
+        for i, e in enumerate(plain):
+            o, _, term, trunc, info = e.step(int(actions[i]))
+            if dones[i]:
+                done_seen = True
+                assert np.array_equal(infos[i]["terminal_observation"], o)
+                assert infos[i]["TimeLimit.truncated"] == (trunc and not term)
+                o, _ = e.reset()
+                break  # after an auto-reset the seeds of the two differ: stop comparing this env
+            assert np.array_equal(obs[i], o) and infos[i]["latent"] == info["latent"]
+        if done_seen:
+            break
+    assert done_seen, "constant velocity should topple the pole within 60 steps"
+
+
+def test_vec_env_refuses_shared_slots():
+    from fwm_gym.predict import ConstantVelocityPredictor
+
+    shared = ConstantVelocityPredictor()
+    with pytest.raises(ValueError, match="distinct slots"):
+        FoundationWorldVecEnv([lambda: gym.make("FWM-CartPole-v0", predictor=shared) for _ in range(2)])
+
+
+def test_vec_env_trains_ppo():
+    from stable_baselines3 import PPO
+
+    venv = make_vec_env("FWM-CartPole-v0", n_envs=2, seed=0, predictor="constant-velocity")
+    assert isinstance(find_world(venv.envs[0]), fwm_gym.FoundationWorldEnv)
+    model = PPO("CnnPolicy", venv, n_steps=16, batch_size=16, n_epochs=1, seed=0)
+    model.learn(32)
+    assert model.num_timesteps >= 32
