@@ -1,7 +1,7 @@
 """Imagined steps per second of FWM-CartPole-v0: the fast LLM path against plain ``generate``.
 
 Both run in this process on the same model, the same reset frames and the same action sequence;
-the ratio is the headline. Usage: ``python benchmarks/bench_step.py [--steps 12]``.
+the ratio is the headline. Usage: ``python benchmarks/bench_step.py [--steps 12] [--envs 16]``.
 
 * baseline: ``decoding="free"`` — ``model.generate`` on the whole prompt every step, greedy,
   then the answer is parsed (the paper's way of asking an LLM);
@@ -19,6 +19,8 @@ from __future__ import annotations
 import argparse
 import platform
 import resource
+import subprocess
+import sys
 import time
 
 import gymnasium as gym
@@ -29,7 +31,13 @@ import fwm_gym  # noqa: F401
 
 
 def peak_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    """This process's peak resident memory. (``VmHWM``, not ``ru_maxrss``: a child started from
+    this process would inherit that high-water mark across fork + exec.)"""
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("VmHWM")) / 1024
+    except (OSError, StopIteration):  # not Linux
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (1024 * 1024 if sys.platform == "darwin" else 1024)
 
 
 def run(m: int, steps: int, **predictor_kwargs) -> dict:
@@ -78,7 +86,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=12)
     parser.add_argument("--envs", type=int, default=16)
+    parser.add_argument("--memory-steps", type=int, default=100, help="steps of the separate peak-RSS run of the batched envs")
+    parser.add_argument("--only-batched", type=int, metavar="M", help="(internal) only run the batched envs at history M, print peak RSS")
     args = parser.parse_args()
+    if args.only_batched:
+        r = run_vec(args.only_batched, args.steps, args.envs, batched=True)
+        print(f"{args.envs} batched envs, m={args.only_batched}, {args.steps} steps: {r['steps_per_s']:.1f} env-steps/s, peak RSS {peak_mib():.0f} MiB")
+        return
     t = time.perf_counter()
     env = gym.make("FWM-CartPole-v0")
     env.reset(seed=0)
@@ -110,7 +124,12 @@ def main() -> None:
             f"/ plain generate (1 env) = {many['steps_per_s'] / base['steps_per_s']:.0f}x; "
             f"envs whose {args.steps} answers equal the one-by-one run's (bf16): {same}/{args.envs}"
         )
-    print(f"peak RSS: {peak_mib():.0f} MiB")
+    print(f"peak RSS of this process (all of the above): {peak_mib():.0f} MiB")
+    # The imagined world's own footprint, without the baselines' allocations: a fresh process
+    # running only the batched envs, for longer (the KV cache grows with the history).
+    cmd = [sys.executable, __file__, "--only-batched", "8", "--steps", str(args.memory_steps), "--envs", str(args.envs)]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
+    print(f"separate process: {out}")
 
 
 if __name__ == "__main__":

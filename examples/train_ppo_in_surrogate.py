@@ -2,6 +2,8 @@
 
     python examples/train_ppo_in_surrogate.py --total-timesteps 2048
     python examples/train_ppo_in_surrogate.py --predictor llm --total-timesteps 256   # slow: an LLM call per step
+    python examples/train_ppo_in_surrogate.py --predictor llm --n-envs 16 --n-steps 16 --total-timesteps 1024
+        # 16 imagined envs batched into one LLM forward pass per step
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import numpy as np
 from stable_baselines3 import PPO
 
 import fwm_gym  # noqa: F401  (registers FWM-CartPole-v0)
+from fwm_gym.vector import make_vec_env
 
 
 @dataclass
@@ -23,7 +26,9 @@ class Args:
     total_timesteps: int = 2048
     """imagined environment steps to train for"""
     n_steps: int = 256
-    """PPO rollout length"""
+    """PPO rollout length (per env)"""
+    n_envs: int = 1
+    """imagined envs stepped together (one batched predictor call per step)"""
     seed: int = 0
     """seed of the surrogate, the agent and the evaluation"""
     eval_episodes: int = 3
@@ -33,7 +38,10 @@ class Args:
 
 
 def main(args: Args) -> None:
-    surrogate = gym.make("FWM-CartPole-v0", predictor=args.predictor)
+    if args.n_envs > 1:
+        surrogate = make_vec_env("FWM-CartPole-v0", n_envs=args.n_envs, seed=args.seed, predictor=args.predictor)
+    else:
+        surrogate = gym.make("FWM-CartPole-v0", predictor=args.predictor)
     tensorboard = None
     try:
         import tensorboard as _  # noqa: F401
@@ -41,7 +49,7 @@ def main(args: Args) -> None:
         tensorboard = args.log_dir
     except ImportError:
         pass
-    model = PPO("CnnPolicy", surrogate, n_steps=args.n_steps, batch_size=64, seed=args.seed, verbose=1, tensorboard_log=tensorboard)
+    model = PPO("CnnPolicy", surrogate, n_steps=args.n_steps, batch_size=min(64, args.n_steps * args.n_envs), seed=args.seed, verbose=1, tensorboard_log=tensorboard)
     model.learn(args.total_timesteps)
     real = gym.make("fwm/CartPolePixels-v0")  # the world the surrogate imagines
     returns = []

@@ -95,7 +95,7 @@ def test_batched_decoding_equals_each_slot_alone(tiny, sampling):
         one = [alone.generate_numbers(j.slot, j.prompt, j.pieces, j.grammar, sampling, j.draft) for j in jobs]
         together = batched.generate_numbers_batch(jobs, sampling)
         assert [t for t, _ in together] == [t for t, _ in one]
-        if sampling.temperature == 0 and step in (0, 5):  # alone = transformers' own masks, no cache
+        if sampling.temperature == 0:  # alone = transformers' own masks, no cache
             for j, (texts, _) in zip(jobs, one):
                 assert texts == reference_numbers(model, tok, j.prompt, j.pieces, j.grammar)
         if step == 4:  # a resample of one slot, inside the group, the others sitting it out
@@ -127,9 +127,10 @@ def test_row_cache_bookkeeping_keeps_every_rows_stream():
 
     def streams():
         out = []
+        store = cache.slide  # the layer is a sliding one: it has its own storage
         for r in range(3):
-            cols = (cache.pos[r] >= 0).nonzero()[:, 0]
-            out.append((cache.pos[r, cols].tolist(), cache.keys[0][r, 0, cols].clone()))
+            cols = (store.pos[r] >= 0).nonzero()[:, 0]
+            out.append((store.pos[r, cols].tolist(), store.keys[0][r, 0, cols].clone()))
         return out
 
     before = streams()
@@ -139,18 +140,26 @@ def test_row_cache_bookkeeping_keeps_every_rows_stream():
     sub.commit(torch.tensor([[3]]))
     cache.merge(sub, [1])
     assert cache.lengths().tolist() == [4, 4, 3]
-    assert torch.isfinite(cache.keys[0][:, :, : cache.storage]).all()  # holes hold finite numbers
+    assert torch.isfinite(cache.slide.keys[0][:, :, : cache.slide.storage]).all()  # holes hold finite numbers
     cache.compact(slack=0.0, minimum=0)
     after = streams()
-    assert cache.storage == 4
+    assert cache.storage == cache.slide.storage == 4
     for r in (0, 2):
         assert after[r][0] == before[r][0] and torch.equal(after[r][1], before[r][1])
     assert after[1][0] == [0, 1, 2, 3]
     # The sliding layer's masks: a query at position 5 sees positions 2..5 only (window 4).
-    masks = cache.masks(torch.tensor([[4, 5], [4, -1], [3, -1]]))
+    qpos = torch.tensor([[4, 5], [4, -1], [3, -1]])
+    masks = cache.masks(qpos)
     seen = masks["sliding_attention"][0, 0, 1]
-    visible = torch.cat([cache.pos, torch.tensor([[4, 5], [4, -1], [3, -1]])], 1)[0, cache._slide_from :][seen]
+    visible = torch.cat([cache.slide.pos, qpos], 1)[0, cache._slide_from :][seen]
     assert sorted(visible.tolist()) == [2, 3, 4, 5]
+    # Eviction: once row 0 is 9 tokens long, positions before 5 can never be seen again.
+    cache.update(torch.zeros(3, 1, 2, 2), torch.zeros(3, 1, 2, 2), 0)
+    cache.commit(qpos)
+    feed(torch.tensor([[6, 7, 8], [-1, -1, -1], [-1, -1, -1]]))
+    assert cache.lengths().tolist() == [9, 5, 4]
+    cache.compact(slack=0.0, minimum=0)
+    assert min(p for p in cache.slide.pos[0].tolist() if p >= 0) == 5
 
 
 def test_predictor_deep_copy_is_itself():
@@ -223,3 +232,26 @@ def test_vec_env_trains_ppo():
     model = PPO("CnnPolicy", venv, n_steps=16, batch_size=16, n_epochs=1, seed=0)
     model.learn(32)
     assert model.num_timesteps >= 32
+
+
+def test_predictor_prompt_reuses_lines_yet_equals_a_fresh_build():
+    class Backend:
+        supports_constrained = True
+
+    spec = load_spec("cartpole")
+    predictor = LLMPredictor(spec, Backend(), max_context_steps=6)
+    fmt = PromptFormat.from_spec(spec)
+    names = spec.object_names
+    rng = np.random.default_rng(0)
+    xy, actions = rng.uniform(0, 100, (1, 2, 2)), [0]
+    for step in range(14):
+        request = PredictionRequest(names, xy, actions, (100, 150), slot=3)
+        got = predictor._prompt(request, fmt)
+        start = predictor._window_start.get(3, 0)  # the window moves past 6 lines
+        assert got == fmt.build([dict(zip(names, z)) for z in xy[start:]], actions[start:], t0=start)
+        xy = np.concatenate([xy, rng.uniform(0, 100, (1, 2, 2))])
+        actions = actions + [int(rng.integers(2))]
+        if step == 4:
+            actions[-3] = 1 - actions[-3]  # an earlier line changed: it is written anew
+        if step == 9:
+            xy[-3] += 1.0

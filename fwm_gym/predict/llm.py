@@ -140,6 +140,7 @@ class LLMPredictor:
         self.max_resamples = max_resamples
         self.max_context_steps = max_context_steps
         self._window_start: dict[int, int] = {}
+        self._lines: dict[int, tuple] = {}  # slot -> (key, latents, actions, formatted lines)
 
     def __deepcopy__(self, memo: dict) -> LLMPredictor:
         # Gymnasium deep-copies env specs (in gym.make, in Wrapper.spec), and an env made with
@@ -155,6 +156,7 @@ class LLMPredictor:
 
     def reset(self, slot: int, seed: int | None) -> None:
         self._window_start[slot] = 0
+        self._lines.pop(slot, None)
         self.backend.reset(slot, seed)
 
     def _prompt(self, req: PredictionRequest, fmt: PromptFormat) -> str:
@@ -162,8 +164,22 @@ class LLMPredictor:
         if len(req.history) - start > self.max_context_steps:
             start = len(req.history) - self.max_context_steps // 2 - 1
             self._window_start[req.slot] = start
-        latents = [dict(zip(req.names, z)) for z in req.history[start:]]
-        return fmt.build(latents, list(req.actions[start:]), t0=req.t0 + start)
+        rows, actions, t0 = req.history[start:], list(req.actions[start:]), req.t0 + start
+        # The history only grows by a line a step: the lines written for this slot's previous
+        # prompt are reused as far as their latents and actions are unchanged (formatting
+        # every line of a long episode for 16 envs took 15% of a batched step).
+        key = (t0, req.names, fmt.spec)
+        old = self._lines.get(req.slot)
+        n = 0
+        if old is not None and old[0] == key:
+            k = min(len(old[1]), len(rows))
+            same = (old[1][:k] == rows[:k]).all(axis=(1, 2)) & np.array([a is b or np.array_equal(a, b) for a, b in zip(old[2], actions)], bool)
+            n = k if same.all() else int(np.argmin(same))
+        lines = (old[3][:n] if n else []) + [
+            fmt.format_line(t0 + i, dict(zip(req.names, rows[i])), actions[i]) for i in range(n, len(rows))
+        ]
+        self._lines[req.slot] = (key, rows.copy(), actions, lines)
+        return fmt.spec.r1 + "".join(line + "\n" for line in lines) + fmt.spec.r3.format(t=t0 + len(lines))
 
     def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
         """Predictions for many envs. Their first attempts go to the backend together when it

@@ -14,6 +14,11 @@ and each token is fed with its real position id (RoPE), so a row's stream sees e
 would see alone: holes are invisible. Holes are squeezed out (:meth:`compact`) when they grow
 to a large share of the storage.
 
+The sliding-window layers (15 of Gemma 3 270M's 18) keep their own storage, from which tokens
+that have fallen behind every future query's window are evicted: their memory and attention
+cost stay bounded by the window however long an episode's history grows; only the full
+layers keep the whole history.
+
 The model calls :meth:`update` from each attention layer (the ``transformers`` cache protocol's
 one method that Gemma 3's attention uses); the prepared masks are handed to the model as its
 ``attention_mask`` mapping, so ``transformers`` builds none of its own.
@@ -39,50 +44,25 @@ import torch
 __all__ = ["RowCache"]
 
 
-class RowCache:
-    """Batched KV storage with a real position (or -1, a hole) per row and storage column.
+class _Store:
+    """Keys/values of some layers, and the real position held in each (row, column)."""
 
-    Args:
-        rows: the batch size.
-        window: the sliding window of the model's local layers (``None``: no sliding layers).
-        layer_types: each layer's kind (``"full_attention"`` or ``"sliding_attention"``); the
-            sliding layers are given only the storage columns inside some row's window.
-        initial_capacity: storage columns reserved at first (address space; memory is used
-            only as columns fill).
-    """
-
-    def __init__(self, rows: int, window: int | None = None, layer_types: Sequence[str] = (), initial_capacity: int = 4096):
+    def __init__(self, rows: int, initial_capacity: int):
         self.rows = rows
         self.initial_capacity = initial_capacity
-        self.window = window
-        self.sliding = {i for i, kind in enumerate(layer_types) if kind == "sliding_attention"}
-        self._slide_from = 0  # sliding layers of this pass see storage columns from here on
         self.keys: dict[int, torch.Tensor] = {}  # layer -> (rows, heads, capacity, dim)
         self.values: dict[int, torch.Tensor] = {}
         self.pos = torch.full((rows, 0), -1, dtype=torch.long)  # (rows, storage)
-        self._feeding = 0  # tokens of the forward pass in progress
 
-    # -- the protocol transformers' attention layers call -----------------------------------
-    def update(self, key: torch.Tensor, value: torch.Tensor, layer_idx: int, *args: Any, **kwargs: Any):
-        """Store this pass's keys/values after the committed columns; all of them, for attention."""
-        s, t = self.storage, key.shape[2]
-        if layer_idx not in self.keys or self.keys[layer_idx].shape[2] < s + t:
-            self._grow(layer_idx, key, s + t)
-        k, v = self.keys[layer_idx], self.values[layer_idx]
-        k[:, :, s : s + t] = key
-        v[:, :, s : s + t] = value
-        self._feeding = t
-        start = self._slide_from if layer_idx in self.sliding else 0
-        return k[:, :, start : s + t], v[:, :, start : s + t]
+    @property
+    def storage(self) -> int:
+        return self.pos.shape[1]
 
-    def get_seq_length(self, layer_idx: int = 0) -> int:
-        return self.storage
-
-    def _grow(self, layer_idx: int, like: torch.Tensor, need: int) -> None:
-        old_k, old_v = self.keys.get(layer_idx), self.values.get(layer_idx)
+    def grow(self, layer: int, like: torch.Tensor, need: int) -> None:
+        old_k, old_v = self.keys.get(layer), self.values.get(layer)
         capacity = max(need + 64, self.initial_capacity, 2 * (old_k.shape[2] if old_k is not None else 0))
         shape = (self.rows, like.shape[1], capacity, like.shape[3])
-        # Uninitialised: a column is written before any pass reads it (every row by `update`;
+        # Uninitialised: a column is written before any pass reads it (every row by `write`;
         # the other rows' new columns are zeroed by `merge` and `load_row`), and the memory of
         # columns never used is never touched, so a large initial capacity costs address space,
         # not memory. (Zero-filling the whole capacity cost up to 1.5 s per growth here, and
@@ -93,67 +73,32 @@ class RowCache:
             n = min(self.storage, old_k.shape[2])
             k[:, :, :n] = old_k[:, :, :n]
             v[:, :, :n] = old_v[:, :, :n]
-        self.keys[layer_idx], self.values[layer_idx] = k, v
+        self.keys[layer], self.values[layer] = k, v
 
-    # -- bookkeeping -------------------------------------------------------------------------
-    @property
-    def storage(self) -> int:
-        return self.pos.shape[1]
+    def write(self, layer: int, key: torch.Tensor, value: torch.Tensor, start: int):
+        s, t = self.storage, key.shape[2]
+        if layer not in self.keys or self.keys[layer].shape[2] < s + t:
+            self.grow(layer, key, s + t)
+        k, v = self.keys[layer], self.values[layer]
+        k[:, :, s : s + t] = key
+        v[:, :, s : s + t] = value
+        return k[:, :, start : s + t], v[:, :, start : s + t]
 
-    def lengths(self) -> torch.Tensor:
-        """Valid tokens per row (positions 0 .. length-1 are stored, in storage order)."""
+    def valid(self) -> torch.Tensor:
         return (self.pos >= 0).sum(1)
 
-    def masks(self, qpos: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Boolean ``(rows, 1, T, storage + T)`` masks for a pass feeding tokens at ``qpos``.
-
-        ``qpos`` is ``(rows, T)``, -1 for padding. A padding query attends to itself only, so
-        that no row of the softmax is empty (an all-masked row would be NaN, and a NaN value
-        poisons later layers even behind a zero weight).
-        """
-        rows, t = qpos.shape
-        kpos = torch.cat([self.pos, qpos], 1)  # (rows, S + T)
-        q = qpos[:, :, None]
-        k = kpos[:, None, :]
-        valid = (k >= 0) & (q >= 0)
-        full = valid & (k <= q)
-        pad = torch.zeros_like(full)
-        cols = torch.arange(self.storage, self.storage + t)
-        pad[:, torch.arange(t), cols] = qpos < 0
-        out = {"full_attention": (full | pad)[:, None]}
-        self._slide_from = 0
-        if self.window is not None:
-            sliding = (full & (q - k < self.window)) | pad
-            if self.sliding:
-                # The columns no query of this pass can see (behind every row's window) are
-                # left out of the sliding layers' keys altogether: their cost stays bounded
-                # by the window however long the history grows.
-                seen = sliding.any(1).any(0).nonzero()
-                self._slide_from = int(seen.min()) if len(seen) else 0
-            out["sliding_attention"] = sliding[:, None, :, self._slide_from :]
-        return out
-
     def commit(self, qpos: torch.Tensor) -> None:
-        """The pass feeding ``qpos`` is done: its columns become storage (pads as holes)."""
         self.pos = torch.cat([self.pos, qpos.clone()], 1)
-        self._feeding = 0
 
     def keep(self, row: int, length: int) -> None:
-        """Row ``row`` keeps its first ``length`` tokens; later ones become holes."""
         self.pos[row][self.pos[row] >= length] = -1
 
     def trim(self) -> None:
-        """Drop the storage columns at the end that are holes in every row (no copy)."""
-        if self.storage == 0:
-            return
         used = (self.pos >= 0).any(0).nonzero()
-        end = int(used.max()) + 1 if len(used) else 0
-        self.pos = self.pos[:, :end]
+        self.pos = self.pos[:, : int(used.max()) + 1 if len(used) else 0]
 
-    def compact(self, slack: float = 0.5, minimum: int = 256) -> bool:
-        """Squeeze holes out when they are more than ``slack`` of the storage (and it is over
-        ``minimum`` columns). Returns whether it compacted."""
-        longest = int(self.lengths().max()) if self.rows else 0
+    def compact(self, slack: float, minimum: int) -> bool:
+        longest = int(self.valid().max()) if self.rows else 0
         if self.storage <= max(minimum, longest * (1 + slack)):
             return False
         # Each row's valid columns, in storage (= position) order, moved to the front.
@@ -166,28 +111,8 @@ class RowCache:
         self.pos = self.pos.gather(1, order)
         return True
 
-    def load_row(self, row: int, other: RowCache) -> None:
-        """Replace row ``row`` with the (single) row of ``other``, e.g. a prompt prefilled alone."""
-        n, s = other.storage, self.storage
-        if n > s:
-            self.pos = torch.cat([self.pos, torch.full((self.rows, n - s), -1, dtype=torch.long)], 1)
-        for layer, k in other.keys.items():
-            if layer not in self.keys or self.keys[layer].shape[2] < self.storage:
-                self._grow(layer, k, self.storage)
-            if n > s:  # new columns: holes (finite, see `merge`) in the other rows
-                self.keys[layer][:, :, s:n] = 0
-                self.values[layer][:, :, s:n] = 0
-            self.keys[layer][row, :, :n] = k[0, :, :n]
-            self.values[layer][row, :, :n] = other.values[layer][0, :, :n]
-        self.pos[row] = -1
-        self.pos[row, :n] = other.pos[0]
-
-    def select(self, rows: Sequence[int]) -> RowCache:
-        """A copy of some rows (for a pass only they take part in); :meth:`merge` takes back
-        the columns that pass adds."""
-        idx = torch.as_tensor(list(rows), dtype=torch.long)
-        sub = RowCache(len(idx), self.window, (), initial_capacity=0)
-        sub.sliding = self.sliding
+    def select(self, idx: torch.Tensor) -> _Store:
+        sub = _Store(len(idx), 0)
         s = self.storage
         for layer in self.keys:
             for mine, theirs in ((self.keys, sub.keys), (self.values, sub.values)):
@@ -198,16 +123,13 @@ class RowCache:
         sub.pos = self.pos[idx].clone()
         return sub
 
-    def merge(self, sub: RowCache, rows: Sequence[int]) -> None:
-        """Append the columns a pass added to ``sub`` (made by :meth:`select` of ``rows``); the
-        other rows get holes there."""
-        idx = torch.as_tensor(list(rows), dtype=torch.long)
+    def merge(self, sub: _Store, idx: torch.Tensor) -> None:
         s, t = self.storage, sub.storage - self.storage
         pos = torch.full((self.rows, t), -1, dtype=torch.long)
         pos[idx] = sub.pos[:, s:]
         for layer in sub.keys:
             if layer not in self.keys or self.keys[layer].shape[2] < s + t:
-                self._grow(layer, sub.keys[layer], s + t)
+                self.grow(layer, sub.keys[layer], s + t)
             for mine, theirs in ((self.keys, sub.keys), (self.values, sub.values)):
                 # Holes of the other rows must hold finite numbers: a masked NaN still poisons
                 # attention (0 * NaN).
@@ -215,5 +137,157 @@ class RowCache:
                 mine[layer][idx, :, s : s + t] = theirs[layer][:, :, s : s + t]
         self.pos = torch.cat([self.pos, pos], 1)
 
+    def load_row(self, row: int, other: _Store) -> None:
+        n, s = other.storage, self.storage
+        if n > s:
+            self.pos = torch.cat([self.pos, torch.full((self.rows, n - s), -1, dtype=torch.long)], 1)
+        for layer, k in other.keys.items():
+            if layer not in self.keys or self.keys[layer].shape[2] < self.storage:
+                self.grow(layer, k, self.storage)
+            for mine, theirs in ((self.keys, other.keys), (self.values, other.values)):
+                if n > s:  # new columns: holes (finite, see `merge`) in the other rows
+                    mine[layer][:, :, s:n] = 0
+                mine[layer][row, :, :n] = theirs[layer][0, :, :n]
+        self.pos[row] = -1
+        self.pos[row, :n] = other.pos[0]
+
     def nbytes(self) -> int:
         return sum(t.numel() * t.element_size() for store in (self.keys, self.values) for t in store.values())
+
+
+class RowCache:
+    """Batched KV storage with a real position (or -1, a hole) per row and storage column.
+
+    Args:
+        rows: the batch size.
+        window: the sliding window of the model's local layers (``None``: no sliding layers).
+        layer_types: each layer's kind (``"full_attention"`` or ``"sliding_attention"``); the
+            sliding layers get a storage of their own, bounded by the window.
+        initial_capacity: storage columns reserved at first (address space; memory is used
+            only as columns fill).
+    """
+
+    def __init__(self, rows: int, window: int | None = None, layer_types: Sequence[str] = (), initial_capacity: int = 4096):
+        self.rows = rows
+        self.window = window
+        self.sliding = {i for i, kind in enumerate(layer_types) if kind == "sliding_attention"} if window is not None else set()
+        self.full = _Store(rows, initial_capacity)
+        # The sliding layers' storage stays near the window: reserve that, not the whole history.
+        self.slide = _Store(rows, min(initial_capacity, 2 * window + 256)) if self.sliding else None
+        self._slide_from = 0  # sliding layers of this pass see their storage from this column
+
+    # -- the protocol transformers' attention layers call -----------------------------------
+    def update(self, key: torch.Tensor, value: torch.Tensor, layer_idx: int, *args: Any, **kwargs: Any):
+        """Store this pass's keys/values after the committed columns; return what the layer
+        attends over (for a sliding layer, only the columns some query can see)."""
+        if layer_idx in self.sliding:
+            return self.slide.write(layer_idx, key, value, self._slide_from)
+        return self.full.write(layer_idx, key, value, 0)
+
+    def get_seq_length(self, layer_idx: int = 0) -> int:
+        return self.storage
+
+    # -- bookkeeping -------------------------------------------------------------------------
+    def _stores(self) -> list[_Store]:
+        return [self.full] + ([self.slide] if self.slide is not None else [])
+
+    @property
+    def storage(self) -> int:
+        """Columns of the full layers' storage (tokens and holes)."""
+        return self.full.storage
+
+    @property
+    def pos(self) -> torch.Tensor:
+        """``(rows, storage)`` real positions of the full layers' columns (-1: hole)."""
+        return self.full.pos
+
+    def lengths(self) -> torch.Tensor:
+        """Tokens per row (positions 0 .. length-1 are cached, in storage order)."""
+        return self.full.valid()
+
+    @staticmethod
+    def _mask(pos: torch.Tensor, qpos: torch.Tensor, window: int | None) -> torch.Tensor:
+        s, t = pos.shape[1], qpos.shape[1]
+        kpos = torch.cat([pos, qpos], 1)
+        q, k = qpos[:, :, None], kpos[:, None, :]
+        mask = (k >= 0) & (q >= 0) & (k <= q)
+        if window is not None:
+            mask &= q - k < window
+        pad = torch.zeros_like(mask)
+        pad[:, torch.arange(t), torch.arange(s, s + t)] = qpos < 0
+        return mask | pad
+
+    def masks(self, qpos: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Boolean ``(rows, 1, T, columns)`` masks for a pass feeding tokens at ``qpos``.
+
+        ``qpos`` is ``(rows, T)``, -1 for padding. A padding query attends to itself only, so
+        that no row of the softmax is empty (an all-masked row would be NaN, and a NaN value
+        poisons later layers even behind a zero weight).
+        """
+        out = {"full_attention": self._mask(self.full.pos, qpos, None)[:, None]}
+        self._slide_from = 0
+        if self.window is not None:
+            if self.slide is not None:
+                sliding = self._mask(self.slide.pos, qpos, self.window)
+                # The columns no query of this pass can see are left out of the keys altogether.
+                seen = sliding.any(1).any(0).nonzero()
+                self._slide_from = int(seen.min()) if len(seen) else 0
+                out["sliding_attention"] = sliding[:, None, :, self._slide_from :]
+            else:  # no sliding layer is fed from this cache; the model may still ask
+                out["sliding_attention"] = self._mask(self.full.pos, qpos, self.window)[:, None]
+        return out
+
+    def commit(self, qpos: torch.Tensor) -> None:
+        """The pass feeding ``qpos`` is done: its columns become storage (pads as holes)."""
+        for store in self._stores():
+            store.commit(qpos)
+
+    def keep(self, row: int, length: int) -> None:
+        """Row ``row`` keeps its first ``length`` tokens; later ones become holes."""
+        for store in self._stores():
+            store.keep(row, length)
+
+    def trim(self) -> None:
+        """Drop the storage columns at the end that are holes in every row (no copy)."""
+        for store in self._stores():
+            store.trim()
+
+    def compact(self, slack: float = 0.5, minimum: int = 256) -> bool:
+        """Evict from the sliding layers' storage what no future query can see (a row of
+        length n will only ask from position n on), then squeeze holes out of each storage
+        where they are more than ``slack`` of it (and it is over ``minimum`` columns).
+        Returns whether the full layers' storage was compacted."""
+        if self.slide is not None:
+            horizon = self.lengths()[:, None] - self.window
+            self.slide.pos[self.slide.pos < horizon] = -1
+            self.slide.trim()
+            self.slide.compact(slack, minimum)
+        return self.full.compact(slack, minimum)
+
+    def select(self, rows: Sequence[int]) -> RowCache:
+        """A copy of some rows (for a pass only they take part in); :meth:`merge` takes back
+        the columns that pass adds."""
+        idx = torch.as_tensor(list(rows), dtype=torch.long)
+        sub = RowCache.__new__(RowCache)
+        sub.rows, sub.window, sub.sliding, sub._slide_from = len(idx), self.window, self.sliding, 0
+        sub.full = self.full.select(idx)
+        sub.slide = self.slide.select(idx) if self.slide is not None else None
+        return sub
+
+    def merge(self, sub: RowCache, rows: Sequence[int]) -> None:
+        """Append the columns a pass added to ``sub`` (made by :meth:`select` of ``rows``); the
+        other rows get holes there."""
+        idx = torch.as_tensor(list(rows), dtype=torch.long)
+        self.full.merge(sub.full, idx)
+        if self.slide is not None:
+            self.slide.merge(sub.slide, idx)
+
+    def load_row(self, row: int, other: RowCache) -> None:
+        """Replace row ``row`` with the (single) row of ``other``, e.g. a prompt prefilled alone."""
+        self.full.load_row(row, other.full)
+        if self.slide is not None:
+            self.slide.load_row(row, other.slide)
+
+    def nbytes(self) -> int:
+        """Bytes reserved for keys and values (resident memory is what has been written)."""
+        return sum(store.nbytes() for store in self._stores())
