@@ -9,6 +9,8 @@ the ratio is the headline. Usage: ``python benchmarks/bench_step.py [--steps 12]
   per-slot prefix KV cache, one forward pass per digit;
 * fast (the default): the same, plus verifying a draft of the numbers (the constant-velocity
   guess) in the same pass;
+* llama.cpp (when ``llama-cpp-python`` is installed): the GGUF itself, grammar-constrained,
+  one context per env;
 * 16 envs: ``FoundationWorldVecEnv`` (one batched forward pass for all envs per step) against
   the same 16 envs sharing the predictor but stepped one by one (``DummyVecEnv``), on the same
   seeds and actions; aggregate env-steps/s.
@@ -17,6 +19,7 @@ the ratio is the headline. Usage: ``python benchmarks/bench_step.py [--steps 12]
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import platform
 import resource
 import subprocess
@@ -40,8 +43,9 @@ def peak_mib() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (1024 * 1024 if sys.platform == "darwin" else 1024)
 
 
-def run(m: int, steps: int, **predictor_kwargs) -> dict:
-    env = gym.make("FWM-CartPole-v0", history=m, info_latency=True, predictor_kwargs={"sampling": {"temperature": 0.0, "max_new_tokens": 24}, **predictor_kwargs})
+def run(m: int, steps: int, predictor: str = "llm", **predictor_kwargs) -> dict:
+    kwargs = {"sampling": {"temperature": 0.0, "max_new_tokens": 24}, **predictor_kwargs}
+    env = gym.make("FWM-CartPole-v0", history=m, info_latency=True, predictor=predictor, predictor_kwargs=kwargs)
     env.reset(seed=0)
     env.step(0)  # warm-up step (first-call overheads)
     tokens, latency, passes = [], [], []
@@ -104,7 +108,10 @@ def main() -> None:
         base = run(m, args.steps, decoding="free")
         constrained = run(m, args.steps, decoding="constrained", speculate=False)
         fast = run(m, args.steps, decoding="constrained")
-        for name, r in (("generate", base), ("constrained", constrained), ("fast", fast)):
+        rows = [("generate", base), ("constrained", constrained), ("fast", fast)]
+        if importlib.util.find_spec("llama_cpp") is not None:  # the optional extra, if built
+            rows.append(("llama.cpp", run(m, args.steps, predictor="llamacpp")))
+        for name, r in rows:
             print(
                 f"{m:>2} {name:<12} {r['steps_per_s']:8.2f} {r['tokens_per_step']:12.1f} "
                 f"{r['passes_per_step']:12.1f} {r['predictor_s']:17.3f}"
