@@ -25,7 +25,13 @@ def _register_all() -> None:
     for env_id, kwargs in SURROGATES.items():
         if env_id not in registry:
             steps = load_spec(kwargs["spec"]).max_episode_steps
-            register(id=env_id, entry_point="fwm_gym.registration:make_surrogate", kwargs=kwargs, max_episode_steps=steps)
+            register(
+                id=env_id,
+                entry_point="fwm_gym.registration:make_surrogate",
+                vector_entry_point="fwm_gym.vector:vector_entry_point",  # gym.make_vec: one batched predictor
+                kwargs=kwargs,
+                max_episode_steps=steps,
+            )
 
 
 _register_all()

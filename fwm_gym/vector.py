@@ -1,12 +1,17 @@
 """Many imagined worlds stepped together: one predictor call (one batched LLM pass) per step.
 
-:class:`FoundationWorldVecEnv` is a stable-baselines3 ``VecEnv`` (``DummyVecEnv``'s
-conventions: auto-reset, ``terminal_observation`` and ``TimeLimit.truncated`` in ``info``).
-Before stepping its envs it collects each one's :meth:`~fwm_gym.wrapper.FoundationWorldEnv.prediction_request`,
-asks their shared predictor for all of them at once, and hands each env its answer; then every
-env steps through its own wrappers (time limit, ``Monitor``) as usual. Envs that do not share
-a predictor are asked per predictor; an env whose action is changed by a wrapper on the way
-asks for itself (correct, only not batched).
+Two vector envs, one idea: before stepping its envs, each collects every env's
+:meth:`~fwm_gym.wrapper.FoundationWorldEnv.prediction_request`, asks their shared predictor for
+all of them at once, and hands each env its answer; then every env steps through its own
+wrappers (time limit, ``Monitor``) as usual. Envs that do not share a predictor are asked per
+predictor; an env whose action is changed by a wrapper on the way asks for itself (correct,
+only not batched).
+
+* :class:`FoundationWorldVecEnv`: a stable-baselines3 ``VecEnv`` (``DummyVecEnv``'s
+  conventions: auto-reset, ``terminal_observation`` and ``TimeLimit.truncated`` in ``info``),
+  built by :func:`make_vec_env`;
+* :class:`FoundationWorldVectorEnv`: a Gymnasium ``SyncVectorEnv`` (its auto-reset modes),
+  what ``gym.make_vec("FWM-CartPole-v0", num_envs=16)`` returns (the ids' vector entry point).
 
 Example:
     >>> from fwm_gym.vector import make_vec_env
@@ -31,7 +36,7 @@ from fwm_gym.predict import make_predictor
 from fwm_gym.spec import load_spec
 from fwm_gym.wrapper import FoundationWorldEnv
 
-__all__ = ["FoundationWorldVecEnv", "make_vec_env", "find_world"]
+__all__ = ["FoundationWorldVecEnv", "FoundationWorldVectorEnv", "make_vec_env", "vector_entry_point", "find_world"]
 
 
 def find_world(env: gym.Env) -> FoundationWorldEnv:
@@ -45,8 +50,34 @@ def find_world(env: gym.Env) -> FoundationWorldEnv:
         e = e.env
 
 
+class _Batcher:
+    """The worlds of a vector env, grouped by shared predictor."""
+
+    def __init__(self, envs: list[gym.Env]):
+        self.worlds = [find_world(e) for e in envs]
+        self.groups: dict[int, list[int]] = {}
+        for i, world in enumerate(self.worlds):
+            self.groups.setdefault(id(world.predictor), []).append(i)
+        for idx in self.groups.values():
+            slots = [self.worlds[i].slot for i in idx]
+            if len(set(slots)) != len(slots):
+                raise ValueError(f"Envs sharing a predictor need distinct slots, got slots {slots}")
+
+    def ask(self, actions: list[Any], stepping: list[bool]) -> None:
+        """One predictor call per group for the envs about to step with ``actions``."""
+        for idx in self.groups.values():
+            idx = [i for i in idx if stepping[i]]
+            if not idx:
+                continue
+            requests = [self.worlds[i].prediction_request(actions[i]) for i in idx]
+            predictions = self.worlds[idx[0]].predictor.predict(requests)
+            for i, prediction in zip(idx, predictions):
+                self.worlds[i].provide_prediction(actions[i], prediction)
+
+
 class FoundationWorldVecEnv(DummyVecEnv):
-    """A ``DummyVecEnv`` of imagined worlds whose predictor is asked once per step for all.
+    """A stable-baselines3 ``DummyVecEnv`` of imagined worlds whose predictor is asked once per
+    step for all.
 
     Args:
         env_fns: functions returning the envs (each a :class:`FoundationWorldEnv`, possibly
@@ -55,22 +86,65 @@ class FoundationWorldVecEnv(DummyVecEnv):
 
     def __init__(self, env_fns: list[Callable[[], gym.Env]]):
         super().__init__(env_fns)
-        self.worlds = [find_world(e) for e in self.envs]
-        self._groups: dict[int, list[int]] = {}
-        for i, world in enumerate(self.worlds):
-            self._groups.setdefault(id(world.predictor), []).append(i)
-        for idx in self._groups.values():
-            slots = [self.worlds[i].slot for i in idx]
-            if len(set(slots)) != len(slots):
-                raise ValueError(f"Envs sharing a predictor need distinct slots, got slots {slots}")
+        self._batcher = _Batcher(self.envs)
+        self.worlds = self._batcher.worlds
 
     def step_wait(self):
-        for idx in self._groups.values():
-            requests = [self.worlds[i].prediction_request(self.actions[i]) for i in idx]
-            predictions = self.worlds[idx[0]].predictor.predict(requests)
-            for i, prediction in zip(idx, predictions):
-                self.worlds[i].provide_prediction(self.actions[i], prediction)
+        self._batcher.ask(list(self.actions), [True] * self.num_envs)
         return super().step_wait()
+
+
+class FoundationWorldVectorEnv(gym.vector.SyncVectorEnv):
+    """A Gymnasium ``SyncVectorEnv`` of imagined worlds whose predictor is asked once per step
+    for all (the envs being auto-reset this step are not asked).
+
+    Args:
+        env_fns: as for :class:`FoundationWorldVecEnv`.
+        **kwargs: of ``SyncVectorEnv`` (``autoreset_mode``, ...).
+    """
+
+    def __init__(self, env_fns: list[Callable[[], gym.Env]], **kwargs: Any):
+        super().__init__(env_fns, **kwargs)
+        self._batcher = _Batcher(self.envs)
+        self.worlds = self._batcher.worlds
+
+    def step(self, actions):
+        from gymnasium.vector import AutoresetMode
+        from gymnasium.vector.utils import iterate
+
+        resetting = self._autoreset_envs if self.autoreset_mode == AutoresetMode.NEXT_STEP else [False] * self.num_envs
+        self._batcher.ask(list(iterate(self.action_space, actions)), [not r for r in resetting])
+        return super().step(actions)
+
+
+def vector_entry_point(
+    num_envs: int,
+    real_id: str,
+    spec: Any,
+    max_episode_steps: int | None = None,
+    predictor: str = "llm",
+    predictor_kwargs: dict[str, Any] | None = None,
+    autoreset_mode: Any = None,
+    **kwargs: Any,
+) -> FoundationWorldVectorEnv:
+    """What ``gym.make_vec(<FWM id>, num_envs)`` calls: ``num_envs`` surrogates of ``real_id``
+    sharing one predictor, each under a ``TimeLimit``; keyword arguments as for
+    :func:`~fwm_gym.registration.make_surrogate`."""
+    from gymnasium.wrappers import TimeLimit
+
+    from fwm_gym.registration import make_surrogate
+
+    shared = make_predictor(predictor, load_spec(spec), **(predictor_kwargs or {})) if isinstance(predictor, str) else predictor
+
+    def factory(i: int) -> Callable[[], gym.Env]:
+        def make() -> gym.Env:
+            env = make_surrogate(real_id, spec, predictor=shared, slot=i, **kwargs)
+            return TimeLimit(env, max_episode_steps) if max_episode_steps else env
+
+        return make
+
+    vector_kwargs = {} if autoreset_mode is None else {"autoreset_mode": autoreset_mode}
+    return FoundationWorldVectorEnv([factory(i) for i in range(num_envs)], **vector_kwargs)
 
 
 def make_vec_env(

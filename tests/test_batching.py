@@ -255,3 +255,25 @@ def test_predictor_prompt_reuses_lines_yet_equals_a_fresh_build():
             actions[-3] = 1 - actions[-3]  # an earlier line changed: it is written anew
         if step == 9:
             xy[-3] += 1.0
+
+
+def test_gymnasium_make_vec_batches_the_predictor_calls():
+    from gymnasium.vector import AutoresetMode
+
+    venv = gym.make_vec("FWM-CartPole-v0", num_envs=3, predictor="constant-velocity")
+    assert type(venv).__name__ == "FoundationWorldVectorEnv"
+    predictor = venv.worlds[0].predictor
+    assert all(w.predictor is predictor for w in venv.worlds) and [w.slot for w in venv.worlds] == [0, 1, 2]
+    calls = []
+    original = predictor.predict
+    predictor.predict = lambda requests: calls.append(len(requests)) or original(requests)
+    obs, _ = venv.reset(seed=0)
+    assert obs.shape == (3, 96, 144, 3) and venv.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    ended = np.zeros(3, bool)
+    for _ in range(80):
+        obs, rewards, terminated, truncated, infos = venv.step(venv.action_space.sample())
+        ended |= terminated | truncated
+        if ended.any() and len(calls) > 1 and calls[-1] < 3:
+            break
+    assert calls[0] == 3, calls  # one call for all envs
+    assert ended.any() and min(calls) < 3  # an env being auto-reset is not asked
