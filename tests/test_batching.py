@@ -75,14 +75,17 @@ def _draft(history, fmt, kind):
     return [None, copy_, ["9.9", copy_[1], "-1.0"]][kind % 3]
 
 
-@pytest.mark.parametrize("sampling", [GREEDY, SamplingConfig(temperature=1.0, top_p=0.9)])
-def test_batched_decoding_equals_each_slot_alone(tiny, sampling):
+@pytest.mark.parametrize(
+    "sampling, solo_prefill",
+    [(GREEDY, 48), (SamplingConfig(temperature=1.0, top_p=0.9), 48), (GREEDY, 4)],  # 4: every step's new line is long
+)
+def test_batched_decoding_equals_each_slot_alone(tiny, sampling, solo_prefill):
     model, tok = tiny
     fmt = PromptFormat.from_spec(load_spec("cartpole"))
     n = 5
     histories = [_history(i, 3 + i) for i in range(n)]
     actions = [[(t + i) % 2 for t in range(len(h))] for i, h in enumerate(histories)]
-    alone, batched = TransformersBackend(model, tok), TransformersBackend(model, tok)
+    alone, batched = TransformersBackend(model, tok), TransformersBackend(model, tok, solo_prefill=solo_prefill)
     for i in range(n):
         alone.reset(i, 100 + i)
         batched.reset(i, 100 + i)

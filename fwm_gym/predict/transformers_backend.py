@@ -11,12 +11,18 @@ Constrained decoding (``generate_numbers``) runs its own token loop instead of `
 * **prefix cache** — each slot keeps the KV cache of the tokens it has seen; when the next
   prompt extends them (the imagined history only grows), only the new tokens are fed;
 * **draft verification** — a small model mostly repeats the motion it has seen, so the caller
-  may pass a draft of the numbers (the last line's, say); all its tokens are fed in one
-  forward pass, each number position is still drawn from the model's own distribution, and
-  the cache is cropped back at the first position where the draw differs from the draft.
+  may pass a draft of the numbers (a constant-velocity guess, say); its tokens are fed in the
+  same forward pass, each number position is still drawn from the model's own distribution,
+  and the tokens after the first position where the draw differs are dropped; the next pass
+  feeds the drawn character and the rest of the draft again;
+* **batching** — :meth:`TransformersBackend.generate_numbers_batch` decodes many slots in
+  shared forward passes; their caches are rows of one :class:`~fwm_gym.predict.row_cache.RowCache`,
+  where rows of different lengths and rejected drafts are masked holes.
 
 None of these change the answer: greedy decoding gives what a full-vocabulary, cache-free
-masked decoder gives (``tests/test_llm_slow.py``).
+masked decoder gives (``tests/test_llm_slow.py``), and a batched row what the slot gives alone
+(``tests/test_batching.py``; exactly in float32, up to bf16 rounding of differently shaped
+passes in bf16).
 """
 
 from __future__ import annotations
@@ -306,11 +312,16 @@ class TransformersBackend:
         return ids
 
     def _prefill_alone(self, row: _Row, cache: RowCache) -> None:
-        """Feed all but the last pending token of ``row`` in a cache of its own, then move it in."""
-        solo = RowCache(1, self.window, self.layer_types, initial_capacity=0)
+        """Feed all but the last pending token of ``row`` without the other rows: a new prompt
+        in a cache of its own, then moved into the row; more tokens after a cached prefix in a
+        pass of this row only."""
         ids = row.pending[:-1]
-        self._forward(solo, {0: ids})
-        cache.load_row(row.state.row, solo)
+        if row.state.ids:
+            self._forward(cache, {row.state.row: ids})
+        else:
+            solo = RowCache(1, self.window, self.layer_types, initial_capacity=0)
+            self._forward(solo, {0: ids})
+            cache.load_row(row.state.row, solo)
         row.state.ids.extend(ids)
         row.pending = row.pending[-1:]
 
