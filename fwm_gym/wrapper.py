@@ -352,14 +352,17 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         A vector env asks the shared predictor for many envs at once with these, then hands
         each env its answer with :meth:`provide_prediction`.
         """
-        if self._track is None:
-            raise gym.error.ResetNeeded("Call reset() before step()")
-        if not self.action_space.contains(action):
-            raise ValueError(f"Expected an action in {self.action_space}, got {action!r} ({type(action).__name__})")
+        self._check_action(action)
         track = self._track
         keep = [track.names.index(n) for n in self._predicted]
         actions = list(track.actions[:-1]) + [action]
         return PredictionRequest(tuple(self._predicted), track.xy[:, keep], actions, self.world.frame_size, slot=self.slot)
+
+    def _check_action(self, action: Any) -> None:
+        if self._track is None:
+            raise gym.error.ResetNeeded("Call reset() before step()")
+        if not self.action_space.contains(action):
+            raise ValueError(f"Expected an action in {self.action_space}, got {action!r} ({type(action).__name__})")
 
     def provide_prediction(self, action: Any, prediction: Prediction) -> None:
         """Let the next :meth:`step`, if it is taken with ``action``, use ``prediction`` (the
@@ -373,16 +376,19 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return provided[2]
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        request = self.prediction_request(action)
+        pred = self._provided_for(action)  # a vector env may have asked for this step already
+        if pred is None:
+            pred = self.predictor.predict([self.prediction_request(action)])[0]
+        else:
+            self._check_action(action)
         track = self._track
         track.actions[-1] = action
         names = track.names
         keep = [names.index(n) for n in self._predicted]
-        pred = self._provided_for(action) or self.predictor.predict([request])[0]
         raw = np.asarray(pred.xy, float)
         fallback = pred.fallback
         if raw.shape != (len(keep), 2) or not np.isfinite(raw).all():
-            raw = constant_velocity(request.history)
+            raw = constant_velocity(track.xy[:, keep])
             fallback = "constant_velocity"
         xy = track.xy[-1].copy()
         for j, i in enumerate(keep):

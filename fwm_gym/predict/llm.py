@@ -185,16 +185,25 @@ class LLMPredictor:
         """Predictions for many envs. Their first attempts go to the backend together when it
         batches (one forward pass for all rows, or one concurrent round of requests);
         resamples go one by one."""
+        asks = [self._prepare(r) for r in requests]
         first: list[Any] = [None] * len(requests)
         if len(requests) > 1 and self.decoding == "free" and hasattr(self.backend, "complete_batch"):
-            jobs = [(r.slot, self._prompt(r, PromptFormat.from_spec(self.spec, r.names)).rstrip(" ")) for r in requests]
-            first = self.backend.complete_batch(jobs, self.sampling)
+            first = self.backend.complete_batch([(r.slot, prompt.rstrip(" ")) for r, (_, prompt, _) in zip(requests, asks)], self.sampling)
         elif len(requests) > 1 and self.decoding == "constrained" and hasattr(self.backend, "generate_numbers_batch"):
-            fmts = [PromptFormat.from_spec(self.spec, r.names) for r in requests]
-            jobs = [NumberJob(r.slot, self._prompt(r, f), f.pieces(), f.grammar, self._draft(r, f)) for r, f in zip(requests, fmts)]
+            jobs = [NumberJob(r.slot, prompt, fmt.pieces(), fmt.grammar, draft) for r, (fmt, prompt, draft) in zip(requests, asks)]
             answers = self.backend.generate_numbers_batch(jobs, self.sampling)
-            first = [("".join(p + v for p, v in zip(f.pieces(), texts)), st) for f, (texts, st) in zip(fmts, answers)]
-        return [self._predict_one(r, f) for r, f in zip(requests, first)]
+            first = [(self._joined(fmt, texts), st) for (fmt, _, _), (texts, st) in zip(asks, answers)]
+        return [self._predict_one(r, a, f) for r, a, f in zip(requests, asks, first)]
+
+    def _prepare(self, req: PredictionRequest) -> tuple[PromptFormat, str, list[str]]:
+        """The request's prompt format, prompt and draft."""
+        fmt = PromptFormat.from_spec(self.spec, req.names)
+        return fmt, self._prompt(req, fmt), self._draft(req, fmt)
+
+    @staticmethod
+    def _joined(fmt: PromptFormat, texts: Sequence[str]) -> str:
+        """The answer line of constrained decoding: the template's pieces and the numbers."""
+        return "".join(p + v for p, v in zip(fmt.pieces(), texts))
 
     def _draft(self, req: PredictionRequest, fmt: PromptFormat) -> list[str]:
         """A draft for a backend that verifies drafts (it never changes the answer): the
@@ -207,19 +216,17 @@ class LLMPredictor:
     def _ask(self, req: PredictionRequest, fmt: PromptFormat, prompt: str, draft: list[str]) -> tuple[str, dict[str, Any]]:
         if self.decoding == "constrained":
             texts, s = self.backend.generate_numbers(req.slot, prompt, fmt.pieces(), fmt.grammar, self.sampling, draft)
-            return "".join(p + v for p, v in zip(fmt.pieces(), texts)), s
+            return self._joined(fmt, texts), s
         # A completion prompt must not end in a space: the tokenizer would split it off the
         # next word (" cart"), and the model then writes something else.
         return self.backend.complete(req.slot, prompt.rstrip(" "), self.sampling)
 
-    def _predict_one(self, req: PredictionRequest, prefetched: Any = None) -> Prediction:
-        fmt = PromptFormat.from_spec(self.spec, req.names)
-        prompt = self._prompt(req, fmt)
+    def _predict_one(self, req: PredictionRequest, ask: tuple[PromptFormat, str, list[str]], prefetched: Any = None) -> Prediction:
+        fmt, prompt, draft = ask
         last = req.history[-1]
         max_step = self.spec.max_step_fraction * max(req.frame_size)
         stats: dict[str, Any] = {"tokens_generated": 0, "tokens_prefilled": 0, "latency_s": 0.0, "answers": []}
         problems = []
-        draft = self._draft(req, fmt)
         for attempt in range(self.max_resamples + 1):
             t = time.perf_counter()
             try:

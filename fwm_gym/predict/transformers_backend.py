@@ -142,11 +142,10 @@ class _Row:
 
 
 class _Group:
-    """The slots batched together, and their shared cache."""
+    """The shared cache of slots batched together (row i: the group key's i-th slot)."""
 
-    def __init__(self, slots: tuple[int, ...], window: int | None, layer_types: Sequence[str]):
-        self.slots = slots
-        self.cache = RowCache(len(slots), window, layer_types)
+    def __init__(self, rows: int, window: int | None, layer_types: Sequence[str]):
+        self.cache = RowCache(rows, window, layer_types)
 
 
 class TransformersBackend:
@@ -234,7 +233,7 @@ class TransformersBackend:
         if len(keys) == 1 and None not in keys and all(k in self._groups for k in keys):
             return self._groups[next(iter(keys))]
         key = tuple(slots)
-        group = _Group(key, self.window, self.layer_types)
+        group = _Group(len(key), self.window, self.layer_types)
         for row, state in enumerate(states):
             state.ids, state.group, state.row = [], key, row
         self._groups[key] = group
