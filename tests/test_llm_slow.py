@@ -34,9 +34,14 @@ def _drafts(history, fmt):
     yield [copy[0], copy[1][:-1] + str((int(copy[1][-1]) + 1) % 10), copy[2]]  # wrong last digit
 
 
+# Exactness is tested in float32, where the fast path is the same computation as the cache-free
+# decoder. In bf16 the rounding of differently shaped passes (a 200-token prefill against
+# per-character passes) can flip a borderline digit either way: on 2026-12-13, on this
+# project's CI machine, the bf16 reference wrote 76.5 where the bf16 fast path and both float32
+# decoders wrote 77.0 (the CPU's bf16 kernels decide which way a near-tie falls).
 @pytest.mark.parametrize("draft_kind", range(4))
 def test_fast_path_returns_what_a_plain_masked_decoder_returns(draft_kind):
-    model, tokenizer = load_embedded()
+    model, tokenizer = load_embedded("float32")
     spec = load_spec("cartpole")
     fmt = PromptFormat.from_spec(spec)
     backend = TransformersBackend(model, tokenizer)
@@ -57,7 +62,7 @@ def test_fast_path_returns_what_a_plain_masked_decoder_returns(draft_kind):
 def test_fast_path_past_the_sliding_window():
     # Gemma 3's local layers attend to 512 tokens: a 40-line prompt (~900 tokens) with a cropped
     # draft must still decode exactly like the cache-free reference.
-    model, tokenizer = load_embedded()
+    model, tokenizer = load_embedded("float32")
     fmt = PromptFormat.from_spec(load_spec("cartpole"))
     history = _history(40)
     prompt = fmt.build(history, [t % 2 for t in range(40)])
@@ -98,16 +103,44 @@ def test_sampled_draft_verification_keeps_the_distribution():
     assert drafted.get("76.5", 0) <= plain.get("76.5", 0) + 1
 
 
-def test_constrained_first_number_matches_plain_generate():
-    model, tokenizer = load_embedded()
+def _plain_generate_numbers(model, tokenizer, prompt, fmt):
+    """Each gap's number from plain greedy ``model.generate`` on the text so far (template
+    pieces in between, as the fast path gets them)."""
+    text, out = prompt, []
+    for piece in fmt.pieces():
+        text += piece
+        enc = tokenizer(text, return_tensors="pt")
+        with torch.inference_mode():
+            ids = model.generate(**enc, max_new_tokens=8, do_sample=False, pad_token_id=tokenizer.pad_token_id)
+        free = tokenizer.decode(ids[0, enc.input_ids.shape[1] :], skip_special_tokens=True)
+        m = re.match(fmt.grammar.pattern, free)
+        assert m is not None, f"plain generate did not start with a number: {free!r}"
+        out.append(m.group(0))
+        text += m.group(0)
+    return out
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_fast_path_returns_what_plain_generate_returns(seed):
+    # A set of prompts (histories moving at random speeds, random actions), each decoded as in
+    # a rollout: the line before was the fast path's own answer, so its cache holds the prefix,
+    # and the draft is the constant-velocity guess. Every number equals plain greedy `generate`.
+    model, tokenizer = load_embedded("float32")
     fmt = PromptFormat.from_spec(load_spec("cartpole"))
-    prompt = fmt.build(_history(), [1, 0, 1, 1])
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(4, 9))
+    v = rng.uniform(-2, 2, 3)
+    history = [{"cart": (70 + v[0] * t, 75.6), "pole": (70 + v[1] * t, 57.3 + v[2] * t)} for t in range(n)]
+    actions = rng.integers(0, 2, n + 1).tolist()
     backend = TransformersBackend(model, tokenizer)
-    fast, _ = backend.generate_numbers(0, prompt, fmt.pieces(), fmt.grammar, GREEDY)
-    free, _ = backend.complete(0, prompt + fmt.pieces()[0], SamplingConfig(temperature=0.0, max_new_tokens=6))
-    m = re.match(fmt.grammar.pattern, free)
-    assert m is not None, f"plain generate did not start with a number: {free!r}"
-    assert m.group(0) == fast[0]
+    backend.reset(0, 0)
+    first, _ = backend.generate_numbers(0, fmt.build(history, actions[:n]), fmt.pieces(), fmt.grammar, GREEDY)
+    history.append({"cart": (float(first[0]), 75.6), "pole": (float(first[1]), float(first[2]))})
+    prompt = fmt.build(history, actions)
+    draft = [f"{2 * history[-1][f.obj][f.index] - history[-2][f.obj][f.index]:.1f}" for f in fmt.fields]
+    fast, stats = backend.generate_numbers(0, prompt, fmt.pieces(), fmt.grammar, GREEDY, draft)
+    assert stats["tokens_prefilled"] < 40  # the cached prefix was reused
+    assert fast == _plain_generate_numbers(model, tokenizer, prompt, fmt)
 
 
 def test_llm_rollout_predicts_numbers_near_the_last_ones():
