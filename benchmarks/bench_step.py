@@ -1,7 +1,8 @@
 """Imagined steps per second of FWM-CartPole-v0: the fast LLM path against plain ``generate``.
 
 Both run in this process on the same model, the same reset frames and the same action sequence;
-the ratio is the headline. Usage: ``python benchmarks/bench_step.py [--steps 12] [--envs 16]``.
+the ratio is the headline. Usage: ``python benchmarks/bench_step.py [--steps 12] [--envs 16] [--dtype auto]``;
+``--compare-dtypes`` times only the fast path in bf16 against fp32.
 
 * baseline: ``decoding="free"`` — ``model.generate`` on the whole prompt every step, greedy,
   then the answer is parsed (the paper's way of asking an LLM);
@@ -31,6 +32,15 @@ import numpy as np
 import torch
 
 import fwm_gym  # noqa: F401
+from fwm_gym.predict.embedded import native_bf16, resolve_dtype
+
+
+def cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
 
 
 def peak_mib() -> float:
@@ -43,8 +53,11 @@ def peak_mib() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (1024 * 1024 if sys.platform == "darwin" else 1024)
 
 
+DTYPE = "auto"  # --dtype
+
+
 def run(m: int, steps: int, predictor: str = "llm", **predictor_kwargs) -> dict:
-    kwargs = {"sampling": {"temperature": 0.0, "max_new_tokens": 24}, **predictor_kwargs}
+    kwargs = {"sampling": {"temperature": 0.0, "max_new_tokens": 24}, **({"dtype": DTYPE} if predictor == "llm" else {}), **predictor_kwargs}
     env = gym.make("FWM-CartPole-v0", history=m, info_latency=True, predictor=predictor, predictor_kwargs=kwargs)
     env.reset(seed=0)
     env.step(0)  # warm-up step (first-call overheads)
@@ -69,7 +82,7 @@ def run_vec(m: int, steps: int, n: int, batched: bool) -> dict:
 
     from fwm_gym.vector import make_vec_env
 
-    venv = make_vec_env("FWM-CartPole-v0", n_envs=n, seed=0, history=m, predictor_kwargs={"sampling": {"temperature": 0.0}})
+    venv = make_vec_env("FWM-CartPole-v0", n_envs=n, seed=0, history=m, predictor_kwargs={"sampling": {"temperature": 0.0}, "dtype": DTYPE})
     if not batched:  # the same envs and shared predictor, each env asking for itself
         venv = DummyVecEnv([lambda e=e: e for e in venv.envs])
         venv.seed(0)
@@ -86,22 +99,47 @@ def run_vec(m: int, steps: int, n: int, batched: bool) -> dict:
     return {"steps_per_s": n * steps / wall, "answers": answers, "passes_per_step": float(np.mean(passes))}
 
 
+def compare_dtypes(steps: int, n: int, rounds: int = 2) -> None:
+    """The fast path (1 env and ``n`` batched envs, m=4) in bf16 and fp32, alternating, so that
+    both see the same machine load; the bf16 / fp32 ratio is what ``dtype="auto"`` decides."""
+    global DTYPE
+    print(f"CPU: {cpu_name()}; native bf16 (AMX / AVX512-BF16): {native_bf16()}; auto picks {resolve_dtype('auto')}")
+    timings: dict[str, dict[str, list[float]]] = {"bfloat16": {"1": [], "n": []}, "float32": {"1": [], "n": []}}
+    for _ in range(rounds):
+        for dtype in timings:
+            DTYPE = dtype
+            timings[dtype]["1"].append(run(4, steps, decoding="constrained")["steps_per_s"])
+            timings[dtype]["n"].append(run_vec(4, steps, n, batched=True)["steps_per_s"])
+            print(f"{dtype:>9}: 1 env {timings[dtype]['1'][-1]:6.2f} steps/s, {n} batched {timings[dtype]['n'][-1]:6.2f} env-steps/s", flush=True)
+    for key, label in (("1", "1 env"), ("n", f"{n} batched envs")):
+        bf, fp = np.median(timings["bfloat16"][key]), np.median(timings["float32"][key])
+        print(f"{label}: bf16 {bf:.2f}, fp32 {fp:.2f} (medians); bf16 / fp32 = {bf / fp:.2f}x")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=12)
     parser.add_argument("--envs", type=int, default=16)
     parser.add_argument("--memory-steps", type=int, default=100, help="steps of the separate peak-RSS run of the batched envs")
     parser.add_argument("--only-batched", type=int, metavar="M", help="(internal) only run the batched envs at history M, print peak RSS")
+    parser.add_argument("--dtype", default="auto", choices=["auto", "bfloat16", "float32"], help="the embedded model's dtype")
+    parser.add_argument("--compare-dtypes", action="store_true", help="only time the fast path in bf16 and fp32, alternating, m=4")
     args = parser.parse_args()
+    global DTYPE
+    DTYPE = args.dtype
+    if args.compare_dtypes:
+        compare_dtypes(args.steps, args.envs)
+        return
     if args.only_batched:
         r = run_vec(args.only_batched, args.steps, args.envs, batched=True)
         print(f"{args.envs} batched envs, m={args.only_batched}, {args.steps} steps: {r['steps_per_s']:.1f} env-steps/s, peak RSS {peak_mib():.0f} MiB")
         return
     t = time.perf_counter()
-    env = gym.make("FWM-CartPole-v0")
+    env = gym.make("FWM-CartPole-v0", predictor_kwargs={"dtype": DTYPE})
     env.reset(seed=0)
     cold = time.perf_counter() - t
     print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}")
+    print(f"CPU: {cpu_name()}; native bf16 (AMX / AVX512-BF16): {native_bf16()}; model dtype: {resolve_dtype(DTYPE)}")
     print(f"cold start (gym.make + first reset, weights cache warm): {cold:.1f} s; peak RSS {peak_mib():.0f} MiB")
     print(f"{'m':>2} {'path':<12} {'steps/s':>8} {'tokens/step':>12} {'passes/step':>12} {'predictor s/step':>17}")
     for m in (4, 8):
@@ -129,12 +167,12 @@ def main() -> None:
         print(
             f"m={m}: {args.envs} batched / one by one = {many['steps_per_s'] / one['steps_per_s']:.1f}x, "
             f"/ plain generate (1 env) = {many['steps_per_s'] / base['steps_per_s']:.0f}x; "
-            f"envs whose {args.steps} answers equal the one-by-one run's (bf16): {same}/{args.envs}"
+            f"envs whose {args.steps} answers equal the one-by-one run's ({resolve_dtype(DTYPE)}): {same}/{args.envs}"
         )
     print(f"peak RSS of this process (all of the above): {peak_mib():.0f} MiB")
     # The imagined world's own footprint, without the baselines' allocations: a fresh process
     # running only the batched envs, for longer (the KV cache grows with the history).
-    cmd = [sys.executable, __file__, "--only-batched", "8", "--steps", str(args.memory_steps), "--envs", str(args.envs)]
+    cmd = [sys.executable, __file__, "--only-batched", "8", "--steps", str(args.memory_steps), "--envs", str(args.envs), "--dtype", DTYPE]
     out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
     print(f"separate process: {out}")
 

@@ -9,6 +9,7 @@ tokenizer; the embedded Gemma 3 270M runs the same checks in ``tests/test_llm_sl
 from __future__ import annotations
 
 import copy
+import os
 
 import gymnasium as gym
 import numpy as np
@@ -280,3 +281,53 @@ def test_gymnasium_make_vec_batches_the_predictor_calls():
             break
     assert calls[0] == 3, calls  # one call for all envs
     assert ended.any() and min(calls) < 3  # an env being auto-reset is not asked
+
+
+def test_a_prompt_past_the_models_context_is_a_clear_error(tiny):
+    # A tiny Gemma 3 whose context holds the header and two history lines (one token per
+    # character) plus the answer: a 6-line prompt does not fit. The backend refuses it before
+    # touching any cache; the predictor raises it, or with on_backend_error="fallback" counts
+    # it and falls back to constant velocity; with max_context_steps=2 the oldest lines are
+    # dropped and the episode fits.
+    from transformers import Gemma3ForCausalLM
+
+    from fwm_gym.predict.llm import BackendError
+
+    model, tok = tiny
+    spec = load_spec("cartpole")
+    fmt = PromptFormat.from_spec(spec)
+    history = _history(0, 6)
+    context = len(tok(fmt.build(history[:2], [0, 0])).input_ids) + 50
+    short = Gemma3ForCausalLM(copy.deepcopy(model.config)).eval()
+    short.config.max_position_embeddings = context
+    backend = TransformersBackend(short, tok)
+    prompt = fmt.build(history, [0] * 6)
+    with pytest.raises(BackendError, match=rf"does not fit the model's context of {context} positions; lower the predictor's max_context_steps"):
+        backend.generate_numbers(0, prompt, fmt.pieces(), fmt.grammar, GREEDY)
+    assert backend._groups == {}  # nothing was cached for the refused prompt
+
+    names = spec.object_names
+    xy = np.array([[h[o] for o in names] for h in history])
+    requests = [PredictionRequest(names, xy, [0] * 6, (100, 150), slot=s) for s in (0, 1)]
+    with pytest.raises(BackendError, match=f"context of {context}"):
+        LLMPredictor(spec, backend).predict(requests)
+    predictions = LLMPredictor(spec, backend, on_backend_error="fallback").predict(requests)
+    assert [p.fallback for p in predictions] == ["constant_velocity"] * 2
+    assert [p.stats["backend_errors"] for p in predictions] == [3, 3]  # the first try and two resamples
+    fits = LLMPredictor(spec, backend, max_context_steps=2).predict(requests)
+    assert all("backend_errors" not in p.stats and p.stats["tokens_generated"] > 0 for p in fits)
+
+
+def test_auto_dtype_follows_the_cpus_bf16_support(monkeypatch):
+    from fwm_gym.predict import embedded
+
+    for native, expected in ((True, "bfloat16"), (False, "float32")):
+        monkeypatch.setattr(embedded, "native_bf16", lambda native=native: native)
+        assert embedded.resolve_dtype("auto") == expected
+    assert embedded.resolve_dtype("bfloat16") == "bfloat16" and embedded.resolve_dtype("float32") == "float32"
+    with pytest.raises(ValueError, match="Expected dtype 'auto', 'bfloat16' or 'float32', got 'float16'"):
+        embedded.resolve_dtype("float16")
+    monkeypatch.undo()
+    flags = open("/proc/cpuinfo").read().split() if os.path.exists("/proc/cpuinfo") else []
+    if flags:  # torch's probe and the kernel's flags agree about this machine
+        assert embedded.native_bf16() == ("amx_bf16" in flags or "avx512_bf16" in flags)

@@ -30,7 +30,7 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
     """A predictor by name, with JSON-safe keyword arguments.
 
     * ``"llm"`` — the embedded Gemma 3 270M on ``transformers``. Keywords: ``dtype``
-      (``"bfloat16"``), ``sampling`` (dict of :class:`SamplingConfig` fields), ``decoding``
+      (``"auto"``: bf16 where the CPU has native bf16, else ``"float32"``), ``sampling`` (dict of :class:`SamplingConfig` fields), ``decoding``
       (``"constrained"`` or ``"free"``), ``max_resamples``, ``max_context_steps``,
       ``prefix_cache``, ``restricted_head``, ``speculate``.
     * ``"llamacpp"`` — the embedded GGUF on llama.cpp (optional extra ``llamacpp``). Keywords:
@@ -52,7 +52,7 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
 
         kwargs = dict(kwargs)
         backend_kwargs = {k: kwargs.pop(k) for k in ("prefix_cache", "restricted_head", "speculate") if k in kwargs}
-        model, tokenizer = load_embedded(kwargs.pop("dtype", "bfloat16"))
+        model, tokenizer = load_embedded(kwargs.pop("dtype", "auto"))
         sampling = SamplingConfig(**kwargs.pop("sampling", {}))
         return LLMPredictor(spec, TransformersBackend(model, tokenizer, **backend_kwargs), sampling=sampling, **kwargs)
     if name == "llamacpp":

@@ -15,7 +15,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-__all__ = ["cache_root", "embedded_model_dir", "load_embedded"]
+__all__ = ["cache_root", "embedded_model_dir", "load_embedded", "native_bf16", "resolve_dtype"]
 
 _MODEL_KEY = "gemma-3-270m-q4_k_m"
 
@@ -55,18 +55,51 @@ def _build_cache(target: Path) -> None:
     _save_atomically(target, model, tokenizer)
 
 
-@functools.lru_cache(maxsize=4)
-def load_embedded(dtype: str = "bfloat16"):
+def native_bf16() -> bool:
+    """Whether this CPU multiplies bf16 matrices in hardware (AMX tiles or AVX512-BF16).
+
+    Without them torch converts bf16 to fp32 on the fly: measured on a 2-core Xeon with AVX512
+    but neither, a bf16 matmul of the model's shapes ran at 47 GFLOP/s against fp32's 126, and
+    imagined steps were 2-7x slower in bf16; with AMX, bf16 reached ~1.4 TFLOP/s.
+    """
+    import torch
+
+    probes = [getattr(torch.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+    if any(p is not None for p in probes):
+        return any(bool(p()) for p in probes if p is not None)
+    try:  # older torch: the kernel's flags
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_dtype(dtype: str) -> str:
+    """``"auto"`` becomes ``"bfloat16"`` where the CPU has native bf16 (see
+    :func:`native_bf16`) and ``"float32"`` elsewhere; the others are checked and kept."""
+    if dtype == "auto":
+        return "bfloat16" if native_bf16() else "float32"
+    if dtype not in ("bfloat16", "float32"):
+        raise ValueError(f"Expected dtype 'auto', 'bfloat16' or 'float32', got {dtype!r}")
+    return dtype
+
+
+def load_embedded(dtype: str = "auto"):
     """``(model, tokenizer)`` of the embedded Gemma 3 270M, shared within a process.
 
     Args:
-        dtype: ``"bfloat16"`` (default: faster on this kind of CPU) or ``"float32"``.
+        dtype: ``"auto"`` (default: bf16 where the CPU multiplies bf16 natively, else fp32;
+            :func:`resolve_dtype`), ``"bfloat16"`` or ``"float32"``. The two dtypes can
+            round a borderline digit differently, so greedy answers may differ between them.
     """
+    return _load(resolve_dtype(dtype))
+
+
+@functools.lru_cache(maxsize=4)
+def _load(dtype: str):
     import torch
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
-    if dtype not in ("bfloat16", "float32"):
-        raise ValueError(f"Expected dtype 'bfloat16' or 'float32', got {dtype!r}")
     folder = embedded_model_dir()
     if not (folder / "COMPLETE").exists():
         _build_cache(folder)

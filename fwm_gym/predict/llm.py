@@ -191,8 +191,14 @@ class LLMPredictor:
             first = self.backend.complete_batch([(r.slot, prompt.rstrip(" ")) for r, (_, prompt, _) in zip(requests, asks)], self.sampling)
         elif len(requests) > 1 and self.decoding == "constrained" and hasattr(self.backend, "generate_numbers_batch"):
             jobs = [NumberJob(r.slot, prompt, fmt.pieces(), fmt.grammar, draft) for r, (fmt, prompt, draft) in zip(requests, asks)]
-            answers = self.backend.generate_numbers_batch(jobs, self.sampling)
-            first = [(self._joined(fmt, texts), st) for (fmt, _, _), (texts, st) in zip(asks, answers)]
+            try:
+                answers = self.backend.generate_numbers_batch(jobs, self.sampling)
+            except BackendError:
+                if self.on_backend_error == "raise":
+                    raise
+                answers = None  # each request asks again alone, and its failure is counted there
+            if answers is not None:
+                first = [(self._joined(fmt, texts), st) for (fmt, _, _), (texts, st) in zip(asks, answers)]
         return [self._predict_one(r, a, f) for r, a, f in zip(requests, asks, first)]
 
     def _prepare(self, req: PredictionRequest) -> tuple[PromptFormat, str, list[str]]:

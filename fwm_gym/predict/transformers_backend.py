@@ -35,7 +35,7 @@ from typing import Any
 
 import torch
 
-from fwm_gym.predict.llm import NumberJob, SamplingConfig
+from fwm_gym.predict.llm import BackendError, NumberJob, SamplingConfig
 from fwm_gym.predict.row_cache import RowCache
 from fwm_gym.prompt import NumberGrammar
 
@@ -204,6 +204,7 @@ class TransformersBackend:
         params = inspect.signature(model.model.forward).parameters
         self._cache_kwarg = "cache" if "cache" in params else "past_key_values"
         self._pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else 0
+        self.context = getattr(config, "max_position_embeddings", None)  # positions the model has
         self._slots: dict[int, _Slot] = {}
         self._groups: dict[tuple[int, ...], _Group] = {}
         self._piece_ids: dict[str, list[int]] = {}
@@ -242,6 +243,14 @@ class TransformersBackend:
             if k not in live:
                 del self._groups[k]
         return group
+
+    def _check_context(self, n_prompt: int, n_more: int) -> None:
+        """A clear error, not silently wrong positions, when the text outgrows the model."""
+        if self.context is not None and n_prompt + n_more > self.context:
+            raise BackendError(
+                f"The prompt ({n_prompt} tokens, {n_more} more to generate) does not fit the model's context of "
+                f"{self.context} positions; lower the predictor's max_context_steps"
+            )
 
     def _encode_piece(self, text: str) -> list[int]:
         if text not in self._piece_ids:
@@ -357,14 +366,17 @@ class TransformersBackend:
         slots = [j.slot for j in jobs]
         if len(set(slots)) != len(slots):
             raise ValueError(f"Expected distinct slots in one batch, got {slots}")
+        # The first piece is tokenised with the prompt: the open line ends in a space that
+        # merges with the next word (" cart"), exactly as it will in the next step's prompt.
+        encoded = [self.tokenizer(job.prompt + job.pieces[0]).input_ids for job in jobs]
+        for job, ids in zip(jobs, encoded):  # before any cache is touched
+            longest = 1 + job.grammar.max_int_digits + 1 + job.grammar.decimals  # "-1234.5"
+            self._check_context(len(ids), sum(len(self._encode_piece(p)) for p in job.pieces[1:]) + longest * len(job.pieces))
         group = self._group_for(slots)
         cache = group.cache
         rows = []
-        for job in jobs:
+        for job, ids in zip(jobs, encoded):
             state = self._slots[job.slot]
-            # The first piece is tokenised with the prompt: the open line ends in a space that
-            # merges with the next word (" cart"), exactly as it will in the next step's prompt.
-            ids = self.tokenizer(job.prompt + job.pieces[0]).input_ids
             row = _Row(self, state, job, self._pending(state, cache, ids))
             usable = self.speculate and row.draft is not None and len(row.draft) == len(row.pieces)
             if not (usable and all(job.grammar.is_complete(d) for d in row.draft)):
@@ -426,6 +438,7 @@ class TransformersBackend:
         t = time.perf_counter()
         state = self._slot(slot)
         enc = self.tokenizer(prompt, return_tensors="pt")
+        self._check_context(enc.input_ids.shape[1], sampling.max_new_tokens)
         kwargs: dict[str, Any] = {"max_new_tokens": sampling.max_new_tokens, "pad_token_id": self.tokenizer.pad_token_id}
         if sampling.temperature == 0:
             kwargs.update(do_sample=False)
