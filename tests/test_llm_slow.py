@@ -81,8 +81,9 @@ def test_fast_path_past_the_sliding_window():
 
 def test_sampled_draft_verification_keeps_the_distribution():
     # With a fixed seed the same random stream decides every draw, so with and without a draft
-    # the draws agree except where bf16 logits of a many-token forward pass and of one-token
-    # passes differ enough to flip a borderline draw. A verifier biased towards its draft
+    # the draws agree except where the rounded logits of a many-token forward pass and of
+    # one-token passes differ enough to flip a borderline draw (the model runs in the default
+    # dtype, bf16 or fp32 by the CPU). A verifier biased towards its draft
     # would inflate the draft's count.
     model, tokenizer = load_embedded()
     fmt = PromptFormat.from_spec(load_spec("cartpole"))

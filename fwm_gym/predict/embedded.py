@@ -60,7 +60,8 @@ def native_bf16() -> bool:
 
     Without them torch converts bf16 to fp32 on the fly: measured on a 2-core Xeon with AVX512
     but neither, a bf16 matmul of the model's shapes ran at 47 GFLOP/s against fp32's 126, and
-    imagined steps were 2-7x slower in bf16; with AMX, bf16 reached ~1.4 TFLOP/s.
+    imagined steps were 1.7x (one env) to 2.9x (16 batched envs) slower in bf16 than in fp32
+    (benchmarks/bench_step.py --compare-dtypes); with AMX, bf16 reached ~1.4 TFLOP/s.
     """
     import torch
 
