@@ -138,8 +138,8 @@ def main() -> None:
     env = gym.make("FWM-CartPole-v0", predictor_kwargs={"dtype": DTYPE})
     env.reset(seed=0)
     cold = time.perf_counter() - t
-    print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}")
-    print(f"CPU: {cpu_name()}; native bf16 (AMX / AVX512-BF16): {native_bf16()}; model dtype: {resolve_dtype(DTYPE)}")
+    print(f"machine: {cpu_name()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}")
+    print(f"native bf16 (AMX / AVX512-BF16): {native_bf16()}; model dtype: {resolve_dtype(DTYPE)}")
     print(f"cold start (gym.make + first reset, weights cache warm): {cold:.1f} s; peak RSS {peak_mib():.0f} MiB")
     print(f"{'m':>2} {'path':<12} {'steps/s':>8} {'tokens/step':>12} {'passes/step':>12} {'predictor s/step':>17}")
     for m in (4, 8):

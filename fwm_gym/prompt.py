@@ -81,6 +81,11 @@ class NumberGrammar:
         return bool(text) and not self.allowed(text)
 
     @property
+    def max_length(self) -> int:
+        """Characters of the longest number (sign, integer digits, point, decimals)."""
+        return 1 + self.max_int_digits + 1 + self.decimals
+
+    @property
     def pattern(self) -> str:
         return rf"-?[0-9]{{1,{self.max_int_digits}}}\.[0-9]{{{self.decimals}}}"
 

@@ -370,8 +370,8 @@ class TransformersBackend:
         # merges with the next word (" cart"), exactly as it will in the next step's prompt.
         encoded = [self.tokenizer(job.prompt + job.pieces[0]).input_ids for job in jobs]
         for job, ids in zip(jobs, encoded):  # before any cache is touched
-            longest = 1 + job.grammar.max_int_digits + 1 + job.grammar.decimals  # "-1234.5"
-            self._check_context(len(ids), sum(len(self._encode_piece(p)) for p in job.pieces[1:]) + longest * len(job.pieces))
+            more = sum(len(self._encode_piece(p)) for p in job.pieces[1:]) + job.grammar.max_length * len(job.pieces)
+            self._check_context(len(ids), more)
         group = self._group_for(slots)
         cache = group.cache
         rows = []
