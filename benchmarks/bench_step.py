@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 import fwm_gym  # noqa: F401
-from fwm_gym.predict.embedded import native_bf16, resolve_dtype
+from fwm_gym.predict.llm.embedded import native_bf16, resolve_dtype
 
 
 def cpu_name() -> str:
@@ -82,7 +82,9 @@ def run_vec(m: int, steps: int, n: int, batched: bool) -> dict:
 
     from fwm_gym.vector import make_vec_env
 
-    venv = make_vec_env("FWM-CartPole-v0", n_envs=n, seed=0, history=m, predictor_kwargs={"sampling": {"temperature": 0.0}, "dtype": DTYPE})
+    venv = make_vec_env(
+        "FWM-CartPole-v0", n_envs=n, seed=0, history=m, monitor=False, predictor_kwargs={"sampling": {"temperature": 0.0}, "dtype": DTYPE}
+    )
     if not batched:  # the same envs and shared predictor, each env asking for itself
         venv = DummyVecEnv([lambda e=e: e for e in venv.envs])
         venv.seed(0)
@@ -132,7 +134,9 @@ def main() -> None:
         return
     if args.only_batched:
         r = run_vec(args.only_batched, args.steps, args.envs, batched=True)
-        print(f"{args.envs} batched envs, m={args.only_batched}, {args.steps} steps: {r['steps_per_s']:.1f} env-steps/s, peak RSS {peak_mib():.0f} MiB")
+        print(
+            f"{args.envs} batched envs, m={args.only_batched}, {args.steps} steps: {r['steps_per_s']:.1f} env-steps/s, peak RSS {peak_mib():.0f} MiB"
+        )
         return
     t = time.perf_counter()
     env = gym.make("FWM-CartPole-v0", predictor_kwargs={"dtype": DTYPE})
@@ -150,10 +154,7 @@ def main() -> None:
         if importlib.util.find_spec("llama_cpp") is not None:  # the optional extra, if built
             rows.append(("llama.cpp", run(m, args.steps, predictor="llamacpp")))
         for name, r in rows:
-            print(
-                f"{m:>2} {name:<12} {r['steps_per_s']:8.2f} {r['tokens_per_step']:12.1f} "
-                f"{r['passes_per_step']:12.1f} {r['predictor_s']:17.3f}"
-            )
+            print(f"{m:>2} {name:<12} {r['steps_per_s']:8.2f} {r['tokens_per_step']:12.1f} {r['passes_per_step']:12.1f} {r['predictor_s']:17.3f}")
         print(
             f"m={m}: fast / generate = {fast['steps_per_s'] / base['steps_per_s']:.1f}x, "
             f"constrained / generate = {constrained['steps_per_s'] / base['steps_per_s']:.1f}x"

@@ -12,9 +12,9 @@ import time
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
-import gymnasium as gym  # noqa: E402
+import gymnasium as gym
 
-import fwm_gym  # noqa: E402,F401
+import fwm_gym  # noqa: F401
 
 
 def steps_per_second(env: gym.Env, steps: int, render: bool) -> float:

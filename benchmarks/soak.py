@@ -46,7 +46,14 @@ def soak(env_id: str, steps: int, seed: int = 0, **kwargs) -> dict:
         fallbacks[kind] = fallbacks.get(kind, 0) + n
     wall = time.perf_counter() - t
     end = rss_mib()
-    return {"steps": steps, "episodes": episodes, "steps_per_s": steps / wall, "fallbacks": fallbacks, "rss_first_episode_mib": rss_first or end, "rss_end_mib": end}
+    return {
+        "steps": steps,
+        "episodes": episodes,
+        "steps_per_s": steps / wall,
+        "fallbacks": fallbacks,
+        "rss_first_episode_mib": rss_first or end,
+        "rss_end_mib": end,
+    }
 
 
 def main() -> None:

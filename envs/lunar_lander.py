@@ -67,6 +67,7 @@ class LunarLanderPixelsEnv(gym.Env):
 
     # -- construction ----------------------------------------------------------------------
     def _terrain(self) -> None:
+        assert self.space is not None  # built by reset
         height = self.np_random.uniform(0, H / 2, size=(CHUNKS + 1,))
         chunk_x = [W / (CHUNKS - 1) * i for i in range(CHUNKS)]
         self.helipad_x1, self.helipad_x2 = chunk_x[CHUNKS // 2 - 1], chunk_x[CHUNKS // 2 + 1]
@@ -83,6 +84,7 @@ class LunarLanderPixelsEnv(gym.Env):
         self._ground_set = set(self.ground_shapes)
 
     def _lander(self, position, velocity) -> None:
+        assert self.space is not None  # built by reset
         body = pymunk.Body()
         body.position = position
         hull = pymunk.Poly(body, [(x / SCALE, y / SCALE) for x, y in LANDER_POLY])
@@ -91,7 +93,12 @@ class LunarLanderPixelsEnv(gym.Env):
         self.legs = []
         for i in (-1, +1):
             cx, cy = -i * LEG_AWAY / SCALE, -LEG_DOWN / SCALE
-            pts = [(cx - LEG_W / SCALE, cy - LEG_H / SCALE), (cx + LEG_W / SCALE, cy - LEG_H / SCALE), (cx + LEG_W / SCALE, cy + LEG_H / SCALE), (cx - LEG_W / SCALE, cy + LEG_H / SCALE)]
+            pts = [
+                (cx - LEG_W / SCALE, cy - LEG_H / SCALE),
+                (cx + LEG_W / SCALE, cy - LEG_H / SCALE),
+                (cx + LEG_W / SCALE, cy + LEG_H / SCALE),
+                (cx - LEG_W / SCALE, cy + LEG_H / SCALE),
+            ]
             leg = pymunk.Poly(body, pts)
             leg.density = 1.0
             leg.friction = 2.0
@@ -141,6 +148,7 @@ class LunarLanderPixelsEnv(gym.Env):
         return 0.0, 0.0
 
     def _touching(self, shape) -> bool:
+        assert self.space is not None  # built by reset
         # Space.shape_query, not Shape.shapes_collide: the latter asserts on separated shapes in
         # pymunk 7.4.
         return any(hit.shape in self._ground_set for hit in self.space.shape_query(shape))

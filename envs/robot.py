@@ -83,7 +83,9 @@ class RobotObstaclesEnv(gym.Env):
             seg.elasticity = 1.0
             space.add(seg)
         for (cx, cy), (w, h) in _BOXES.values():
-            box = pymunk.Poly(space.static_body, [(cx - w / 2, cy - h / 2), (cx + w / 2, cy - h / 2), (cx + w / 2, cy + h / 2), (cx - w / 2, cy + h / 2)])
+            box = pymunk.Poly(
+                space.static_body, [(cx - w / 2, cy - h / 2), (cx + w / 2, cy - h / 2), (cx + w / 2, cy + h / 2), (cx - w / 2, cy + h / 2)]
+            )
             box.elasticity = 1.0
             space.add(box)
         robot = pymunk.Body(1.0, float("inf"))
@@ -111,7 +113,7 @@ class RobotObstaclesEnv(gym.Env):
                 raise ValueError(f"Expected options['robot'] = (x, y) outside every obstacle, got {options['robot']!r}")
             attempts = 1
         else:
-            for attempts in range(1, 1001):
+            for attempts in range(1, 1001):  # noqa: B007  (the count is reported)
                 robot = tuple(self.np_random.uniform(self.robot_radius + 0.1, ROOM - self.robot_radius - 0.1, 2))
                 if min(self._gaps(robot).values()) > 2 * self.safe_distance:
                     break

@@ -16,7 +16,7 @@ import gymnasium as gym
 
 import fwm_gym  # noqa: F401  (registers fwm/CartPolePixels-v0)
 from fwm_gym import FoundationWorldEnv
-from fwm_gym.controllers import CartPolePDController
+from fwm_gym.experiments.controllers import CartPolePDController
 from fwm_gym.safety import horizon_verdict
 
 
@@ -37,10 +37,10 @@ class Args:
 def main(args: Args) -> None:
     # The pymunk cart pole without termination: the pole may fall past pi/4 (unsafe).
     real = gym.make("fwm/CartPolePixels-v0", terminate=False)
-    env = FoundationWorldEnv(real, "cartpole_pymunk", predictor=args.predictor)
+    env = FoundationWorldEnv(real, world_spec="cartpole_pymunk", predictor=args.predictor)
     tp = fp = fn = tn = 0
     for i in range(args.sequences):
-        controller = CartPolePDController(env.world, noise=args.noise, seed=args.seed + i)
+        controller = CartPolePDController(env.world_spec, noise=args.noise, seed=args.seed + i)
         frame, info = env.reset(seed=args.seed + i)
         predicted, actual = [info["safe"]], [info["safe"]]
         for _ in range(args.horizon):

@@ -1,9 +1,9 @@
 """Train a PPO CnnPolicy inside the imagined cart pole, then run it on the real (pymunk) cart pole.
 
-    python examples/train_ppo_in_surrogate.py --total-timesteps 2048
-    python examples/train_ppo_in_surrogate.py --predictor llm --total-timesteps 256   # slow: an LLM call per step
-    python examples/train_ppo_in_surrogate.py --predictor llm --n-envs 16 --n-steps 16 --total-timesteps 1024
-        # 16 imagined envs batched into one LLM forward pass per step
+python examples/train_ppo_in_surrogate.py --total-timesteps 2048
+python examples/train_ppo_in_surrogate.py --predictor llm --total-timesteps 256   # slow: an LLM call per step
+python examples/train_ppo_in_surrogate.py --predictor llm --n-envs 16 --n-steps 16 --total-timesteps 1024
+    # 16 imagined envs batched into one LLM forward pass per step
 """
 
 from __future__ import annotations
@@ -44,12 +44,20 @@ def main(args: Args) -> None:
         surrogate = gym.make("FWM-CartPole-v0", predictor=args.predictor)
     tensorboard = None
     try:
-        import tensorboard as _  # noqa: F401
+        import tensorboard as _
 
         tensorboard = args.log_dir
     except ImportError:
         pass
-    model = PPO("CnnPolicy", surrogate, n_steps=args.n_steps, batch_size=min(64, args.n_steps * args.n_envs), seed=args.seed, verbose=1, tensorboard_log=tensorboard)
+    model = PPO(
+        "CnnPolicy",
+        surrogate,
+        n_steps=args.n_steps,
+        batch_size=min(64, args.n_steps * args.n_envs),
+        seed=args.seed,
+        verbose=1,
+        tensorboard_log=tensorboard,
+    )
     model.learn(args.total_timesteps)
     real = gym.make("fwm/CartPolePixels-v0")  # the world the surrogate imagines
     returns = []

@@ -8,11 +8,15 @@ import json
 import math
 import sys
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-__all__ = ["main", "demo"]
+from fwm_gym.worlds import get_world, world_names
+
+__all__ = ["demo", "main"]
 
 
 def demo(steps: int, out: Path, predictor: str, seed: int, history: int | None, temperature: float | None) -> int:
@@ -20,19 +24,19 @@ def demo(steps: int, out: Path, predictor: str, seed: int, history: int | None, 
     import cv2
     import gymnasium as gym
 
-    from fwm_gym.controllers import PoleLeanController
+    from fwm_gym.experiments.controllers import PoleLeanController
     from fwm_gym.latent import centroids
-    from fwm_gym.safety import evaluate, pole_angle
+    from fwm_gym.predicates import holds, pole_angle
     from fwm_gym.wrapper import FoundationWorldEnv
 
-    kwargs = {}
+    kwargs: dict[str, Any] = {}
     if predictor == "llm" and temperature is not None:
         kwargs["sampling"] = {"temperature": temperature}
     t0 = time.perf_counter()
     real = gym.make("CartPole-v1", render_mode="rgb_array")
-    env = FoundationWorldEnv(real, "cartpole", predictor=predictor, predictor_kwargs=kwargs, history=history, info_latency=True)
+    env = FoundationWorldEnv(real, world_spec="cartpole", predictor=predictor, predictor_kwargs=kwargs, history=history, info_latency=True)
     frame, info = env.reset(seed=seed)
-    spec = env.world
+    spec = env.world_spec
     print(f"reset from {info['real_frames']} real frames in {time.perf_counter() - t0:.1f} s (model load included)")
     print(f"real latent at reset: {_fmt(info['latent'])}  safe={info['safe']}")
     controller = PoleLeanController(spec)
@@ -47,14 +51,14 @@ def demo(steps: int, out: Path, predictor: str, seed: int, history: int | None, 
         obs, _, real_done, _, _ = real.step(action)
         real_frame = env.real_frame(obs)
         z_real = centroids(segment.segment_frame(real_frame))
-        real_safe = None if None in z_real.values() else evaluate(spec.safety, z_real, spec.frame_size)
+        seen = {name: xy for name, xy in z_real.items() if xy is not None}
+        real_safe = holds(spec.safety, seen, spec.frame_size) if len(seen) == len(z_real) else None
         z = info["latent"]
         angle = math.degrees(pole_angle(z, "cart", "pole", spec.frame_size, pivot))
         fb = info["prediction"]["fallback"]
         print(
             f"step {t:2d} action={action} predicted {_fmt(z)} angle={angle:+5.1f} deg "
-            f"safe={info['safe']} (real: {real_safe}) predictor {dt:.2f} s"
-            + (f" fallback={fb}" if fb else "")
+            f"safe={info['safe']} (real: {real_safe}) predictor {dt:.2f} s" + (f" fallback={fb}" if fb else "")
         )
         imagined.append(frame)
         truth.append(real_frame)
@@ -71,17 +75,12 @@ def demo(steps: int, out: Path, predictor: str, seed: int, history: int | None, 
     return 0
 
 
-def _worlds() -> dict:
-    from fwm_gym.data import WORLDS
-
-    return WORLDS
-
-
-def _fmt(latent) -> str:
+def _fmt(latent: Mapping[str, Sequence[float]]) -> str:
     return ", ".join(f"{k}=({v[0]:.1f}, {v[1]:.1f})" for k, v in latent.items())
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line on ``argv`` (default: ``sys.argv[1:]``); the exit status."""
     parser = argparse.ArgumentParser(prog="fwm-gym", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="imagined CartPole rollout from real frames, with the embedded LLM, offline")
@@ -92,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--history", type=int, default=None, help="m, real frames at reset (default: the spec's)")
     d.add_argument("--temperature", type=float, default=None, help="LLM sampling temperature (0: greedy)")
     c = sub.add_parser("collect", help="sequences of a real world under its image-based controller -> .npz shards")
-    c.add_argument("--world", required=True, choices=sorted(_worlds()))
+    c.add_argument("--world", required=True, choices=world_names())
     c.add_argument("--sequences", type=int, default=200)
     c.add_argument("--m", type=int, default=8, help="longest history the dataset must serve")
     c.add_argument("--k", type=int, default=30, help="longest horizon the dataset must serve")
@@ -107,29 +106,35 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--out", type=Path, required=True)
     t.add_argument("--log-dir", default=None, help="TensorBoard folder")
     e = sub.add_parser("eval", help="the paper's grid: closed-loop imagined rollouts scored against the real world")
-    e.add_argument("--worlds", default="cartpole", help="comma-separated: " + ", ".join(sorted(_worlds())))
-    e.add_argument("--predictors", default="constant-velocity,llm", help="comma-separated: llm, llamacpp, constant-velocity, mlp:PATH, lstm:PATH ({m} in PATH: per m), vae:PATH")
+    e.add_argument("--worlds", default="cartpole", help="comma-separated: " + ", ".join(world_names()))
+    e.add_argument(
+        "--predictors",
+        default="constant-velocity,llm",
+        help="comma-separated: llm, llamacpp, constant-velocity, mlp:PATH, lstm:PATH ({m} in PATH: per m), vae:PATH",
+    )
     e.add_argument("--m", default="1,2,4,8")
     e.add_argument("--k", default=None, help="horizons (default: the paper's, cart pole 10,20,30 and lander 10,...,60)")
     e.add_argument("--sequences", type=int, default=8)
     e.add_argument("--out", type=Path, default=Path("results"))
     args = parser.parse_args(argv)
     if args.command == "collect":
-        from fwm_gym.data import collect
+        from fwm_gym.experiments.data import collect
 
         path = collect(args.world, args.sequences, args.m, args.k, args.out, args.seed, args.shard_size)
         print(f"dataset at {path}")
         return 0
     if args.command == "train":
-        from fwm_gym.data import load_dataset
+        from fwm_gym.experiments.data import load_dataset
         from fwm_gym.predict.learned import save_baseline, train_baseline
-        from fwm_gym.spec import load_spec
 
         data = load_dataset(args.data, m=args.m, k=1)
-        spec = load_spec(_worlds()[data.config["world"]]["spec"])
+        spec = get_world(data.config["world"]).world_spec
         args.out.parent.mkdir(parents=True, exist_ok=True)
         if args.kind == "vae":
-            from fwm_gym.predict.world_model import save_world_model, train_world_model
+            from fwm_gym.experiments.world_model import (
+                save_world_model,
+                train_world_model,
+            )
 
             save_world_model(train_world_model(data, spec.frame_size, epochs=args.epochs, log_dir=args.log_dir), args.out)
         else:
@@ -137,9 +142,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"saved {args.kind} (m={args.m}) to {args.out}")
         return 0
     if args.command == "eval":
-        from fwm_gym.evaluate import evaluate, write_tables
+        from fwm_gym.experiments.evaluate import run_grid, write_tables
 
-        rows, strips = evaluate(args.worlds.split(","), args.predictors.split(","), [int(v) for v in args.m.split(",")], None if args.k is None else [int(v) for v in args.k.split(",")], args.sequences)
+        worlds = args.worlds.split(",")
+        unknown = [w for w in worlds if w not in world_names()]
+        if unknown:
+            parser.error(f"--worlds: expected names among {', '.join(world_names())}, got {', '.join(map(repr, unknown))}")
+        rows, strips = run_grid(
+            worlds,
+            args.predictors.split(","),
+            [int(v) for v in args.m.split(",")],
+            None if args.k is None else [int(v) for v in args.k.split(",")],
+            args.sequences,
+        )
         for path in write_tables(rows, strips, args.out):
             print(f"wrote {path}")
         return 0

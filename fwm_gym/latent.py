@@ -36,6 +36,13 @@ def centroids(seg: Segmentation) -> dict[str, tuple[float, float] | None]:
     return {label: centroid(m) for label, m in zip(seg.labels, seg.masks)}
 
 
+def _centroid_of_component(mask: np.ndarray) -> tuple[float, float]:
+    point = centroid(mask)
+    if point is None:
+        raise ValueError("Expected a non-empty component mask, got an empty one")
+    return point
+
+
 def match_identities(frames: Sequence[Sequence[tuple[str, np.ndarray, np.ndarray]]], max_distance: float | None = None) -> list[Segmentation]:
     """Give components stable labels across frames.
 
@@ -57,12 +64,10 @@ def match_identities(frames: Sequence[Sequence[tuple[str, np.ndarray, np.ndarray
         comps = sorted(comps, key=lambda c: (-int(c[1].sum()), centroid(c[1]) or (0.0, 0.0)))
         for key in dict.fromkeys(c[0] for c in comps):
             mine = [c for c in comps if c[0] == key]
-            cents = [centroid(c[1]) for c in mine]
+            cents = [_centroid_of_component(c[1]) for c in mine]
             known = [lab for lab, (k, _) in last.items() if k == key]
             pairs = sorted(
-                (np.hypot(cents[i][0] - last[lab][1][0], cents[i][1] - last[lab][1][1]), i, lab)
-                for i in range(len(mine))
-                for lab in known
+                (np.hypot(cents[i][0] - last[lab][1][0], cents[i][1] - last[lab][1][1]), i, lab) for i in range(len(mine)) for lab in known
             )
             used_c: set[int] = set()
             used_l: set[str] = set()
@@ -79,7 +84,7 @@ def match_identities(frames: Sequence[Sequence[tuple[str, np.ndarray, np.ndarray
                     assigned[f"{key}_{n}"] = (c[1], c[2])
         for lab, (mask, _) in assigned.items():
             key = lab.rsplit("_", 1)[0]
-            last[lab] = (key, centroid(mask))
+            last[lab] = (key, _centroid_of_component(mask))
             shape = mask.shape
         per_frame.append(assigned)
     if shape is None:

@@ -1,7 +1,8 @@
-"""Factories behind the registered ``FWM-*`` ids (Gymnasium entry points point here).
+"""Gymnasium registration of the worlds of :mod:`fwm_gym.worlds`, and the surrogates' factory.
 
 Real worlds (``fwm/...``) are fwm-gym's own pymunk environments in ``fwm_envs``; surrogates
-(``FWM-...``) wrap a real world in :class:`~fwm_gym.wrapper.FoundationWorldEnv` with its spec.
+(``FWM-...``) wrap a real world in :class:`~fwm_gym.wrapper.FoundationWorldEnv` with its world
+spec. ``import fwm_gym`` calls :func:`register_worlds`.
 """
 
 from __future__ import annotations
@@ -9,41 +10,61 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
+from gymnasium.envs.registration import register, registry
 
+from fwm_gym.spec import WorldSpec
+from fwm_gym.worlds import all_worlds
 from fwm_gym.wrapper import FoundationWorldEnv
 
-__all__ = ["make_surrogate", "SURROGATES", "REAL_WORLDS"]
-
-# id -> (entry point, max_episode_steps)
-REAL_WORLDS = {
-    "fwm/CartPolePixels-v0": ("fwm_envs.cartpole:CartPolePixelsEnv", 500),
-    "fwm/LunarLanderPixels-v0": ("fwm_envs.lunar_lander:LunarLanderPixelsEnv", 1000),
-    "fwm/RobotObstacles-v0": ("fwm_envs.robot:RobotObstaclesEnv", 400),
-}
-
-# id -> kwargs of make_surrogate. Gymnasium's own CartPole-v1 renders 600x400, resized to
-# 150x100: a quarter of each side keeps the pole about 3 px wide and 31 px long, well above the
-# 36x36 minimum of SB3's CnnPolicy, while segmentation, rebuild and CNN training stay cheap.
-SURROGATES = {
-    "FWM-CartPole-v0": {"real_id": "fwm/CartPolePixels-v0", "spec": "cartpole_pymunk"},
-    # The lander starts at the top edge and random warm-up fires the main engine: it may take a
-    # while to come into view.
-    "FWM-LunarLander-v0": {"real_id": "fwm/LunarLanderPixels-v0", "spec": "lunar_lander", "max_wait_steps": 300},
-    "FWM-Robot-v0": {"real_id": "fwm/RobotObstacles-v0", "spec": "robot", "drop_static": True},
-    "FWM-GymCartPole-v0": {"real_id": "CartPole-v1", "spec": "cartpole"},
-    "FWM-GymLunarLander-v0": {"real_id": "LunarLander-v3", "spec": "gym_lunar_lander", "max_wait_steps": 300},
-}
+__all__ = ["make_surrogate", "register_worlds"]
 
 
-def make_surrogate(real_id: str, spec: Any, render_mode: str | None = "rgb_array", real_kwargs: dict[str, Any] | None = None, **kwargs: Any) -> FoundationWorldEnv:
+def make_surrogate(
+    real_id: str,
+    world_spec: str | dict[str, Any] | WorldSpec,
+    render_mode: str | None = "rgb_array",
+    real_kwargs: dict[str, Any] | None = None,
+    **kwargs: Any,
+) -> FoundationWorldEnv:
     """The imagined world of ``gym.make(real_id, render_mode="rgb_array", **real_kwargs)``.
 
-    Keyword arguments go to :class:`FoundationWorldEnv`.
+    Args:
+        real_id: the real env's Gymnasium id.
+        world_spec: its world spec (a shipped name, a ``.json`` path, a dict or a spec).
+        render_mode: ``"rgb_array"`` or ``None``; an imagined world renders only frames.
+        real_kwargs: keyword arguments of the real env.
+        **kwargs: keyword arguments of :class:`FoundationWorldEnv`.
     """
     if render_mode not in (None, "rgb_array"):
-        raise ValueError(f"Imagined worlds render only as 'rgb_array', got render_mode={render_mode!r}")
+        raise ValueError(f"Expected render_mode None or 'rgb_array' (imagined worlds render only frames), got {render_mode!r}")
     real = gym.make(real_id, render_mode="rgb_array", **(real_kwargs or {}))
-    return FoundationWorldEnv(real, spec, **kwargs)
+    return FoundationWorldEnv(real, world_spec=world_spec, **kwargs)
 
 
-make_surrogate.metadata = FoundationWorldEnv.metadata  # read by gym.make's render-mode check
+make_surrogate.metadata = FoundationWorldEnv.metadata  # type: ignore[attr-defined]  # read by gym.make's render-mode check
+
+
+def register_worlds() -> list[str]:
+    """Register every world's real env (own worlds only) and surrogate; ids already in
+    Gymnasium's registry are left as they are (a second ``import`` or a reload).
+
+    Returns:
+        The ids registered by this call.
+    """
+    entries: list[tuple[str, dict[str, Any]]] = []
+    for world in all_worlds():
+        if world.entry_point is not None:
+            entries.append((world.real_id, {"entry_point": world.entry_point, "max_episode_steps": world.max_episode_steps}))
+        surrogate = {
+            "entry_point": "fwm_gym.registration:make_surrogate",
+            "vector_entry_point": "fwm_gym.vector:vector_entry_point",  # gym.make_vec: one batched predictor
+            "kwargs": {"real_id": world.real_id, "world_spec": world.spec_name, **world.surrogate_kwargs},
+            "max_episode_steps": world.world_spec.max_episode_steps,
+        }
+        entries.append((world.surrogate_id, surrogate))
+    added = []
+    for env_id, options in entries:
+        if env_id not in registry:
+            register(id=env_id, **options)
+            added.append(env_id)
+    return added

@@ -4,7 +4,8 @@ A :class:`WorldSpec` names the objects to segment (and their colours), the coord
 predictor must forecast, the safety predicate of the paper, reward and termination, the prompt
 fragments of Algorithm 1 and the defaults (history length ``m``, horizon ``k``, frame size). It
 holds only names, numbers and strings, so it round-trips through JSON and can live in a
-Gymnasium ``EnvSpec``'s kwargs.
+Gymnasium ``EnvSpec``'s kwargs. :meth:`WorldSpec.from_dict` checks every key and type against
+the dataclasses' annotations and names the JSON path of the first error.
 
 Example:
     >>> spec = load_spec("cartpole")
@@ -12,27 +13,33 @@ Example:
     ('cart', 'pole')
     >>> WorldSpec.from_json(spec.to_json()) == spec
     True
+    >>> WorldSpec.from_dict({**spec.to_dict(), "history": "4"})
+    Traceback (most recent call last):
+    ...
+    ValueError: history: expected an integer, got '4'
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+from fwm_gym.predicates import Axis, PredicateSpec, check_objects, parse_value
 
 __all__ = [
     "ObjectSpec",
     "PredicateSpec",
     "PromptSpec",
     "WorldSpec",
-    "load_spec",
     "builtin_specs",
+    "load_spec",
 ]
 
-_COORDS = ("x", "y")
+_COORDS: tuple[Axis, ...] = ("x", "y")
 
 
 def _rgb(value: Any, what: str) -> tuple[int, int, int]:
@@ -42,7 +49,7 @@ def _rgb(value: Any, what: str) -> tuple[int, int, int]:
         raise ValueError(f"Expected {what} to be an RGB triple, got {value!r}") from exc
     if len(rgb) != 3 or not all(0 <= v <= 255 for v in rgb):
         raise ValueError(f"Expected {what} to be an RGB triple in [0, 255], got {value!r}")
-    return rgb  # type: ignore[return-value]
+    return rgb
 
 
 @dataclass(frozen=True)
@@ -61,7 +68,7 @@ class ObjectSpec:
 
     name: str
     colors: tuple[tuple[int, int, int], ...]
-    coords: tuple[str, ...] = _COORDS
+    coords: tuple[Axis, ...] = _COORDS
 
     def __post_init__(self) -> None:
         if not self.name.isidentifier() or self.name != self.name.lower():
@@ -72,22 +79,8 @@ class ObjectSpec:
         object.__setattr__(self, "colors", colors)
         coords = tuple(self.coords)
         if not coords or any(c not in _COORDS for c in coords) or len(set(coords)) != len(coords):
-            raise ValueError(
-                f"Expected coords of object {self.name!r} to be a non-empty subset of "
-                f"{_COORDS}, got {self.coords!r}"
-            )
+            raise ValueError(f"Expected coords of object {self.name!r} to be a non-empty subset of {_COORDS}, got {self.coords!r}")
         object.__setattr__(self, "coords", tuple(c for c in _COORDS if c in coords))
-
-
-@dataclass(frozen=True)
-class PredicateSpec:
-    """A named predicate from :mod:`fwm_gym.safety` with its JSON-safe parameters."""
-
-    kind: str
-    params: dict[str, Any] = field(default_factory=dict)
-
-    def __hash__(self) -> int:
-        return hash((self.kind, json.dumps(self.params, sort_keys=True)))
 
 
 @dataclass(frozen=True)
@@ -166,31 +159,22 @@ class WorldSpec:
             raise ValueError(f"Expected a frame size of at least 8x8, got {self.frame_size!r}")
         object.__setattr__(self, "frame_size", (h, w))
         object.__setattr__(self, "background", _rgb(self.background, "background"))
-        objects = tuple(o if isinstance(o, ObjectSpec) else ObjectSpec(**o) for o in self.objects)
+        objects = tuple(self.objects)
         if not objects:
             raise ValueError("Expected at least one object in the world spec, got none")
         names = [o.name for o in objects]
         if len(set(names)) != len(names):
             raise ValueError(f"Expected unique object names, got {names!r}")
         object.__setattr__(self, "objects", objects)
-        for name in ("safety", "termination"):
-            value = getattr(self, name)
-            if isinstance(value, dict):
-                object.__setattr__(self, name, PredicateSpec(**value))
-        if isinstance(self.prompt, dict):
-            object.__setattr__(self, "prompt", PromptSpec(**self.prompt))
         if int(self.history) < 1:
             raise ValueError(f"Expected history m >= 1, got {self.history!r}")
         if int(self.horizon) < 1:
             raise ValueError(f"Expected horizon k >= 1, got {self.horizon!r}")
         if not 0 < float(self.max_step_fraction) <= 1:
             raise ValueError(f"Expected 0 < max_step_fraction <= 1, got {self.max_step_fraction!r}")
-        # Imported here: safety imports this module for its type hints.
-        from fwm_gym.safety import check_predicate
-
-        check_predicate(self.safety, names)
+        check_objects(self.safety, names, "safety")
         if self.termination is not None:
-            check_predicate(self.termination, names)
+            check_objects(self.termination, names, "termination")
 
     @property
     def object_names(self) -> tuple[str, ...]:
@@ -207,22 +191,37 @@ class WorldSpec:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        return json.loads(self.to_json())
+        """The JSON form: nested specs become dicts and tuples lists."""
+        plain: dict[str, Any] = _plain(self)
+        return plain
 
     def to_json(self, indent: int | None = None) -> str:
-        return json.dumps(dataclasses.asdict(self), indent=indent, sort_keys=True)
+        return json.dumps(self.to_dict(), indent=indent, sort_keys=True)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> WorldSpec:
+        """Parse the JSON form, checking every key and type (errors name the JSON path)."""
         known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known
+        unknown = set(data) - known if isinstance(data, dict) else set()
         if unknown:
             raise ValueError(f"Unknown world spec fields {sorted(unknown)}; expected some of {sorted(known)}")
-        return cls(**data)
+        spec: WorldSpec = parse_value(data, cls)
+        return spec
 
     @classmethod
     def from_json(cls, text: str) -> WorldSpec:
         return cls.from_dict(json.loads(text))
+
+
+def _plain(value: Any) -> Any:
+    # Not dataclasses.asdict: it deep-copies the predicates' read-only params, which fails.
+    if isinstance(value, PredicateSpec):
+        return value.to_dict()
+    if dataclasses.is_dataclass(value):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, tuple):
+        return [_plain(v) for v in value]
+    return value
 
 
 def builtin_specs() -> list[str]:

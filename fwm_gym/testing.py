@@ -37,15 +37,19 @@ def copy_last_line(prompt: str, body: dict[str, Any]) -> str:
 
 def embedded_answerer() -> Callable[[str, dict[str, Any]], str]:
     """Answers with the embedded Gemma 3 270M (plain ``generate``)."""
-    from fwm_gym.predict.embedded import load_embedded
-    from fwm_gym.predict.llm import SamplingConfig
-    from fwm_gym.predict.transformers_backend import TransformersBackend
+    from fwm_gym.predict.llm.backend import SamplingConfig
+    from fwm_gym.predict.llm.embedded import load_embedded
+    from fwm_gym.predict.llm.transformers_backend import TransformersBackend
 
     backend = TransformersBackend(*load_embedded())
     lock = threading.Lock()
 
     def answer(prompt: str, body: dict[str, Any]) -> str:
-        sampling = SamplingConfig(temperature=float(body.get("temperature", 0.0)), top_p=float(body.get("top_p", 1.0)) or 1.0, max_new_tokens=int(body.get("max_tokens", 32)))
+        sampling = SamplingConfig(
+            temperature=float(body.get("temperature", 0.0)),
+            top_p=float(body.get("top_p", 1.0)) or 1.0,
+            max_new_tokens=int(body.get("max_tokens", 32)),
+        )
         with lock:
             text, _ = backend.complete(0, prompt, sampling)
         return text.split("\n", 1)[0]
@@ -134,7 +138,7 @@ class CompletionServer:
     @property
     def url(self) -> str:
         host, port = self._httpd.server_address[:2]
-        return f"http://{host}:{port}/v1"
+        return f"http://{host!s}:{port}/v1"
 
     def __enter__(self) -> CompletionServer:
         self._thread.start()

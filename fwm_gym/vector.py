@@ -1,17 +1,19 @@
 """Many imagined worlds stepped together: one predictor call (one batched LLM pass) per step.
 
-Two vector envs, one idea: before stepping its envs, each collects every env's
-:meth:`~fwm_gym.wrapper.FoundationWorldEnv.prediction_request`, asks their shared predictor for
-all of them at once, and hands each env its answer; then every env steps through its own
-wrappers (time limit, ``Monitor``) as usual. Envs that do not share a predictor are asked per
-predictor; an env whose action is changed by a wrapper on the way asks for itself (correct,
-only not batched).
+Both vector envs hold :class:`~fwm_gym.wrapper.FoundationWorldEnv` worlds directly (DIAMOND's
+shape: the adapter holds the model and a small batched state). Each step collects every
+world's :meth:`~fwm_gym.wrapper.FoundationWorldEnv.prediction_request`, asks each shared
+predictor once for all its worlds, and steps every world with
+:meth:`~fwm_gym.wrapper.FoundationWorldEnv.step_with_prediction`. Worlds truncate themselves
+at their ``max_episode_steps``; per-env wrappers would be skipped by that path, so episode
+statistics come from vector wrappers (SB3's ``VecMonitor``, Gymnasium's vector
+``RecordEpisodeStatistics``).
 
 * :class:`FoundationWorldVecEnv`: a stable-baselines3 ``VecEnv`` (``DummyVecEnv``'s
   conventions: auto-reset, ``terminal_observation`` and ``TimeLimit.truncated`` in ``info``),
   built by :func:`make_vec_env`;
-* :class:`FoundationWorldVectorEnv`: a Gymnasium ``SyncVectorEnv`` (its auto-reset modes),
-  what ``gym.make_vec("FWM-CartPole-v0", num_envs=16)`` returns (the ids' vector entry point).
+* :class:`FoundationWorldVectorEnv`: a Gymnasium ``VectorEnv`` (its three auto-reset modes),
+  what ``gym.make_vec("FWM-CartPole-v0", num_envs=16)`` returns.
 
 Example:
     >>> from fwm_gym.vector import make_vec_env
@@ -25,137 +27,180 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from copy import deepcopy
 from typing import Any
 
 import gymnasium as gym
-from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv
+import numpy as np
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import batch_space, concatenate, create_empty_array, iterate
+from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
-from fwm_gym.predict import make_predictor
+from fwm_gym.predict import Prediction, make_predictor
 from fwm_gym.spec import load_spec
 from fwm_gym.wrapper import FoundationWorldEnv
 
-__all__ = ["FoundationWorldVecEnv", "FoundationWorldVectorEnv", "make_vec_env", "vector_entry_point", "find_world"]
+__all__ = ["FoundationWorldVecEnv", "FoundationWorldVectorEnv", "make_vec_env", "vector_entry_point", "find_world", "predict_all"]
 
 
 def find_world(env: gym.Env) -> FoundationWorldEnv:
     """The :class:`FoundationWorldEnv` inside ``env``'s wrappers."""
     e = env
-    while True:
-        if isinstance(e, FoundationWorldEnv):
-            return e
-        if not hasattr(e, "env"):
+    while not isinstance(e, FoundationWorldEnv):
+        if not isinstance(e, gym.Wrapper):
             raise ValueError(f"Expected an env with a FoundationWorldEnv among its wrappers, got {env}")
         e = e.env
+    return e
 
 
-class _Batcher:
-    """The worlds of a vector env, grouped by shared predictor."""
+def _worlds(envs: Sequence[gym.Env]) -> list[FoundationWorldEnv]:
+    for env in envs:
+        if not isinstance(env, FoundationWorldEnv):
+            raise ValueError(
+                f"Expected each env to be a FoundationWorldEnv itself, got {env}: the batched step would skip "
+                "its wrappers; wrap the vector env instead (VecMonitor, RecordEpisodeStatistics)"
+            )
+    return list(envs)  # type: ignore[arg-type]
 
-    def __init__(self, envs: list[gym.Env]):
-        self.worlds = [find_world(e) for e in envs]
-        self.groups: dict[int, list[int]] = {}
-        for i, world in enumerate(self.worlds):
-            self.groups.setdefault(id(world.predictor), []).append(i)
-        for idx in self.groups.values():
-            slots = [self.worlds[i].slot for i in idx]
-            if len(set(slots)) != len(slots):
-                raise ValueError(f"Envs sharing a predictor need distinct slots, got slots {slots}")
 
-    def ask(self, actions: list[Any], stepping: list[bool]) -> None:
-        """One predictor call per group for the envs about to step with ``actions``."""
-        for idx in self.groups.values():
-            idx = [i for i in idx if stepping[i]]
-            if not idx:
-                continue
-            requests = [self.worlds[i].prediction_request(actions[i]) for i in idx]
-            predictions = self.worlds[idx[0]].predictor.predict(requests)
-            for i, prediction in zip(idx, predictions):
-                self.worlds[i].provide_prediction(actions[i], prediction)
+def predict_all(worlds: Sequence[FoundationWorldEnv], actions: Sequence[Any], stepping: Sequence[bool]) -> dict[int, Prediction]:
+    """One predictor call per shared predictor for the worlds about to step with ``actions``."""
+    groups: list[tuple[Any, list[int]]] = []
+    for i, world in enumerate(worlds):
+        if stepping[i]:
+            group = next((g for g in groups if g[0] is world.predictor), None)
+            if group is None:
+                groups.append((world.predictor, [i]))
+            else:
+                group[1].append(i)
+    out: dict[int, Prediction] = {}
+    for predictor, idx in groups:
+        answers = predictor.predict([worlds[i].prediction_request(actions[i]) for i in idx])
+        out.update(zip(idx, answers))
+    return out
 
 
 class FoundationWorldVecEnv(DummyVecEnv):
-    """A stable-baselines3 ``DummyVecEnv`` of imagined worlds whose predictor is asked once per
-    step for all.
+    """A stable-baselines3 ``VecEnv`` of imagined worlds, their predictors asked once per step.
 
     Args:
-        env_fns: functions returning the envs (each a :class:`FoundationWorldEnv`, possibly
-            wrapped). Envs sharing a predictor must have distinct ``slot`` numbers.
+        env_fns: functions returning :class:`FoundationWorldEnv` worlds (not wrapped).
     """
 
     def __init__(self, env_fns: list[Callable[[], gym.Env]]):
         super().__init__(env_fns)
-        self._batcher = _Batcher(self.envs)
-        self.worlds = self._batcher.worlds
+        self.worlds = _worlds(self.envs)
 
-    def step_wait(self):
-        self._batcher.ask(list(self.actions), [True] * self.num_envs)
-        return super().step_wait()
+    def step_wait(self):  # DummyVecEnv.step_wait, the predictions asked for all envs at once
+        actions = list(self.actions)
+        predictions = predict_all(self.worlds, actions, [True] * self.num_envs)
+        for i, world in enumerate(self.worlds):
+            obs, self.buf_rews[i], terminated, truncated, self.buf_infos[i] = world.step_with_prediction(actions[i], predictions[i])
+            self.buf_dones[i] = terminated or truncated
+            self.buf_infos[i]["TimeLimit.truncated"] = truncated and not terminated
+            if self.buf_dones[i]:
+                self.buf_infos[i]["terminal_observation"] = obs
+                obs, self.reset_infos[i] = world.reset()
+            self._save_obs(i, obs)
+        return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), deepcopy(self.buf_infos)
 
 
-class FoundationWorldVectorEnv(gym.vector.SyncVectorEnv):
-    """A Gymnasium ``SyncVectorEnv`` of imagined worlds whose predictor is asked once per step
-    for all (the envs being auto-reset this step are not asked).
+class FoundationWorldVectorEnv(gym.vector.VectorEnv):
+    """A Gymnasium ``VectorEnv`` of imagined worlds, their predictors asked once per step (the
+    worlds being auto-reset this step are not asked).
 
     Args:
-        env_fns: as for :class:`FoundationWorldVecEnv`.
-        **kwargs: of ``SyncVectorEnv`` (``autoreset_mode``, ...).
+        env_fns: functions returning :class:`FoundationWorldEnv` worlds (not wrapped).
+        autoreset_mode: Gymnasium's ``AutoresetMode`` (default ``NEXT_STEP``).
     """
 
-    def __init__(self, env_fns: list[Callable[[], gym.Env]], **kwargs: Any):
-        super().__init__(env_fns, **kwargs)
-        self._batcher = _Batcher(self.envs)
-        self.worlds = self._batcher.worlds
+    def __init__(self, env_fns: Sequence[Callable[[], gym.Env]], autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP):
+        self.worlds = _worlds([fn() for fn in env_fns])
+        self.num_envs = len(self.worlds)
+        self.autoreset_mode = AutoresetMode(autoreset_mode)
+        first = self.worlds[0]
+        self.metadata = {**first.metadata, "autoreset_mode": self.autoreset_mode}
+        self.render_mode = first.render_mode
+        self.single_observation_space, self.single_action_space = first.observation_space, first.action_space
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._obs: Any = create_empty_array(self.single_observation_space, self.num_envs)
+        self._ended = np.zeros(self.num_envs, bool)
 
-    def step(self, actions):
-        from gymnasium.vector import AutoresetMode
-        from gymnasium.vector.utils import iterate
+    def reset(self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None):
+        seeds = [None if seed is None else seed + i for i in range(self.num_envs)] if not isinstance(seed, Sequence) else list(seed)
+        if len(seeds) != self.num_envs:
+            raise ValueError(f"Expected {self.num_envs} seeds, got {len(seeds)}")
+        infos: dict[str, Any] = {}
+        frames = []
+        for i, (world, s) in enumerate(zip(self.worlds, seeds)):
+            frame, info = world.reset(seed=s, options=options)
+            frames.append(frame)
+            infos = self._add_info(infos, info, i)
+        self._ended[:] = False
+        return deepcopy(concatenate(self.single_observation_space, frames, self._obs)), infos
 
-        resetting = self._autoreset_envs if self.autoreset_mode == AutoresetMode.NEXT_STEP else [False] * self.num_envs
-        self._batcher.ask(list(iterate(self.action_space, actions)), [not r for r in resetting])
-        return super().step(actions)
+    def step(self, actions: Any):
+        acts = list(iterate(self.action_space, actions))
+        resetting = self._ended if self.autoreset_mode == AutoresetMode.NEXT_STEP else np.zeros(self.num_envs, bool)
+        predictions = predict_all(self.worlds, acts, list(~resetting))
+        frames, rewards = [], np.zeros(self.num_envs)
+        terminations, truncations = np.zeros(self.num_envs, bool), np.zeros(self.num_envs, bool)
+        infos: dict[str, Any] = {}
+        for i, world in enumerate(self.worlds):
+            if resetting[i]:
+                frame, info = world.reset()
+            else:
+                frame, rewards[i], terminations[i], truncations[i], info = world.step_with_prediction(acts[i], predictions[i])
+                if self.autoreset_mode == AutoresetMode.SAME_STEP and (terminations[i] or truncations[i]):
+                    infos = self._add_info(infos, {"final_obs": frame, "final_info": info}, i)
+                    frame, info = world.reset()
+            frames.append(frame)
+            infos = self._add_info(infos, info, i)
+        self._ended = terminations | truncations
+        obs = deepcopy(concatenate(self.single_observation_space, frames, self._obs))
+        return obs, rewards, terminations, truncations, infos
+
+    def render(self) -> tuple[Any, ...]:
+        return tuple(world.render() for world in self.worlds)
+
+    def close_extras(self, **kwargs: Any) -> None:
+        for world in self.worlds:
+            world.close()
 
 
 def vector_entry_point(
     num_envs: int,
     real_id: str,
-    spec: Any,
+    world_spec: Any,
     max_episode_steps: int | None = None,
-    predictor: str = "llm",
+    predictor: Any = "llm",
     predictor_kwargs: dict[str, Any] | None = None,
-    autoreset_mode: Any = None,
+    autoreset_mode: Any = AutoresetMode.NEXT_STEP,
     **kwargs: Any,
 ) -> FoundationWorldVectorEnv:
     """What ``gym.make_vec(<FWM id>, num_envs)`` calls: ``num_envs`` surrogates of ``real_id``
-    sharing one predictor, each under a ``TimeLimit``; keyword arguments as for
-    :func:`~fwm_gym.registration.make_surrogate`."""
-    from gymnasium.wrappers import TimeLimit
-
+    sharing one predictor; keyword arguments as for :func:`~fwm_gym.registration.make_surrogate`."""
     from fwm_gym.registration import make_surrogate
 
-    shared = make_predictor(predictor, load_spec(spec), **(predictor_kwargs or {})) if isinstance(predictor, str) else predictor
+    shared = make_predictor(predictor, load_spec(world_spec), **(predictor_kwargs or {})) if isinstance(predictor, str) else predictor
 
-    def factory(i: int) -> Callable[[], gym.Env]:
-        def make() -> gym.Env:
-            env = make_surrogate(real_id, spec, predictor=shared, slot=i, **kwargs)
-            return TimeLimit(env, max_episode_steps) if max_episode_steps else env
+    def make() -> gym.Env:
+        return make_surrogate(real_id, world_spec, predictor=shared, max_episode_steps=max_episode_steps, **kwargs)
 
-        return make
-
-    vector_kwargs = {} if autoreset_mode is None else {"autoreset_mode": autoreset_mode}
-    return FoundationWorldVectorEnv([factory(i) for i in range(num_envs)], **vector_kwargs)
+    return FoundationWorldVectorEnv([make] * num_envs, autoreset_mode=autoreset_mode)
 
 
 def make_vec_env(
     env_id: str,
     n_envs: int,
     seed: int | None = None,
-    predictor: str = "llm",
+    predictor: Any = "llm",
     predictor_kwargs: dict[str, Any] | None = None,
     monitor: bool = True,
     **env_kwargs: Any,
-) -> FoundationWorldVecEnv:
+) -> FoundationWorldVecEnv | VecMonitor:
     """``n_envs`` copies of a registered imagined world sharing one predictor, batched.
 
     Args:
@@ -163,24 +208,19 @@ def make_vec_env(
         seed: env ``i`` is reset with ``seed + i`` (SB3's convention).
         predictor, predictor_kwargs: as for :class:`FoundationWorldEnv`; one predictor is made
             and shared (for ``"llm"``: one model, one batched KV cache).
-        monitor: wrap each env in SB3's ``Monitor`` (episode returns for the logger).
-        env_kwargs: further keyword arguments of ``gym.make`` (``history=8``, ...).
+        monitor: wrap the vector env in SB3's ``VecMonitor`` (episode returns for the logger).
+        env_kwargs: further keyword arguments of the id's factory (``history=8``, ...).
     """
+    from fwm_gym.registration import make_surrogate
+
     if n_envs < 1:
         raise ValueError(f"Expected n_envs >= 1, got {n_envs}")
-    spec_name = gym.spec(env_id).kwargs.get("spec")
-    if spec_name is None:
+    registered = gym.spec(env_id)
+    if registered.entry_point != "fwm_gym.registration:make_surrogate":
         raise ValueError(f"Expected a registered imagined world (FWM-*), got {env_id!r}")
-    shared = make_predictor(predictor, load_spec(spec_name), **(predictor_kwargs or {}))
-
-    def factory(i: int) -> Callable[[], gym.Env]:
-        def make() -> gym.Env:
-            env = gym.make(env_id, predictor=shared, slot=i, **env_kwargs)
-            return Monitor(env) if monitor else env
-
-        return make
-
-    venv = FoundationWorldVecEnv([factory(i) for i in range(n_envs)])
+    kwargs = {**registered.kwargs, "max_episode_steps": registered.max_episode_steps, **env_kwargs}
+    shared = make_predictor(predictor, load_spec(kwargs["world_spec"]), **(predictor_kwargs or {})) if isinstance(predictor, str) else predictor
+    venv = FoundationWorldVecEnv([lambda: make_surrogate(predictor=shared, **kwargs)] * n_envs)
     if seed is not None:
         venv.seed(seed)
-    return venv
+    return VecMonitor(venv) if monitor else venv

@@ -10,18 +10,19 @@ from __future__ import annotations
 
 import copy
 import os
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
-import fwm_gym  # noqa: F401
-from fwm_gym.predict import LLMPredictor, PredictionRequest, SamplingConfig
-from fwm_gym.predict.llm import NumberJob
-from fwm_gym.predict.row_cache import RowCache
-from fwm_gym.predict.transformers_backend import TransformersBackend
-from fwm_gym.prompt import PromptFormat, format_number
+import fwm_gym
+from fwm_gym.predict import KinematicPredictor, LLMPredictor, PredictionRequest, SamplingConfig
+from fwm_gym.predict.llm.backend import BackendBase, NumberJob
+from fwm_gym.predict.llm.prompt import PromptFormat, format_number
+from fwm_gym.predict.llm.row_cache import RowCache
+from fwm_gym.predict.llm.transformers_backend import TransformersBackend
 from fwm_gym.spec import load_spec
 from fwm_gym.testing import reference_numbers
 from fwm_gym.vector import FoundationWorldVecEnv, find_world, make_vec_env
@@ -166,13 +167,16 @@ def test_row_cache_bookkeeping_keeps_every_rows_stream():
     assert min(p for p in cache.slide.pos[0].tolist() if p >= 0) == 5
 
 
-def test_predictor_deep_copy_is_itself():
+def test_a_shared_predictor_is_named_in_env_specs_never_copied():
     # Gymnasium deep-copies env specs; an env made with predictor=<instance> must not copy a model.
-    class Backend:
-        supports_constrained = True
+    class Uncopyable(KinematicPredictor):
+        def __deepcopy__(self, memo):
+            raise AssertionError("the predictor was deep-copied")
 
-    predictor = LLMPredictor(load_spec("cartpole"), Backend())
-    assert copy.deepcopy(predictor) is predictor
+    shared = Uncopyable("constant-velocity")
+    env = gym.make("FWM-CartPole-v0", predictor=shared)
+    assert env.spec.kwargs["predictor"] == "<Uncopyable>" and env.spec.to_json()
+    assert env.get_wrapper_attr("predictor") is shared
 
 
 def test_llm_predictor_batches_first_attempts(tiny):
@@ -188,7 +192,7 @@ def test_llm_predictor_batches_first_attempts(tiny):
     for i in range(3):
         h = _history(i, 4)
         xy = np.array([[[z[n][0], z[n][1]] for n in names] for z in h])
-        requests.append(PredictionRequest(names, xy, [0, 1, 0, 1], (100, 150), slot=i))
+        requests.append(PredictionRequest.for_world(spec, xy, [0, 1, 0, 1], slot=i))
         predictor.reset(i, i)
     out = predictor.predict(requests)
     assert calls == [3] and len(out) == 3
@@ -198,7 +202,7 @@ def test_llm_predictor_batches_first_attempts(tiny):
 def test_vec_env_steps_like_separate_envs_and_auto_resets():
     kwargs = {"predictor": "constant-velocity"}
     venv = make_vec_env("FWM-CartPole-v0", n_envs=3, seed=4, **kwargs)
-    plain = [gym.make("FWM-CartPole-v0", slot=i, **kwargs) for i in range(3)]
+    plain = [gym.make("FWM-CartPole-v0", **kwargs) for i in range(3)]
     obs = venv.reset()
     assert np.array_equal(obs, np.stack([e.reset(seed=4 + i)[0] for i, e in enumerate(plain)]))
     rng = np.random.default_rng(0)
@@ -220,11 +224,11 @@ def test_vec_env_steps_like_separate_envs_and_auto_resets():
     assert done_seen, "constant velocity should topple the pole within 60 steps"
 
 
-def test_vec_env_refuses_shared_slots():
-    from fwm_gym.predict import ConstantVelocityPredictor
-
-    shared = ConstantVelocityPredictor()
-    with pytest.raises(ValueError, match="distinct slots"):
+def test_worlds_sharing_a_predictor_get_their_slots_from_it_and_wrapped_envs_are_refused():
+    shared = KinematicPredictor("constant-velocity")
+    worlds = [fwm_gym.registration.make_surrogate("fwm/CartPolePixels-v0", "cartpole_pymunk", predictor=shared) for _ in range(3)]
+    assert [w.slot for w in worlds] == [0, 1, 2]
+    with pytest.raises(ValueError, match="FoundationWorldEnv itself.*VecMonitor"):
         FoundationWorldVecEnv([lambda: gym.make("FWM-CartPole-v0", predictor=shared) for _ in range(2)])
 
 
@@ -232,14 +236,14 @@ def test_vec_env_trains_ppo():
     from stable_baselines3 import PPO
 
     venv = make_vec_env("FWM-CartPole-v0", n_envs=2, seed=0, predictor="constant-velocity")
-    assert isinstance(find_world(venv.envs[0]), fwm_gym.FoundationWorldEnv)
+    assert isinstance(find_world(venv.venv.envs[0]), fwm_gym.FoundationWorldEnv)
     model = PPO("CnnPolicy", venv, n_steps=16, batch_size=16, n_epochs=1, seed=0)
     model.learn(32)
     assert model.num_timesteps >= 32
 
 
 def test_predictor_prompt_reuses_lines_yet_equals_a_fresh_build():
-    class Backend:
+    class Backend(BackendBase):
         supports_constrained = True
 
     spec = load_spec("cartpole")
@@ -249,7 +253,7 @@ def test_predictor_prompt_reuses_lines_yet_equals_a_fresh_build():
     rng = np.random.default_rng(0)
     xy, actions = rng.uniform(0, 100, (1, 2, 2)), [0]
     for step in range(14):
-        request = PredictionRequest(names, xy, actions, (100, 150), slot=3)
+        request = PredictionRequest.for_world(spec, xy, actions, slot=3)
         got = predictor._prompt(request, fmt)
         start = predictor._window_start.get(3, 0)  # the window moves past 6 lines
         assert got == fmt.build([dict(zip(names, z)) for z in xy[start:]], actions[start:], t0=start)
@@ -291,7 +295,7 @@ def test_a_prompt_past_the_models_context_is_a_clear_error(tiny):
     # dropped and the episode fits.
     from transformers import Gemma3ForCausalLM
 
-    from fwm_gym.predict.llm import BackendError
+    from fwm_gym.predict.llm.backend import BackendError
 
     model, tok = tiny
     spec = load_spec("cartpole")
@@ -308,7 +312,7 @@ def test_a_prompt_past_the_models_context_is_a_clear_error(tiny):
 
     names = spec.object_names
     xy = np.array([[h[o] for o in names] for h in history])
-    requests = [PredictionRequest(names, xy, [0] * 6, (100, 150), slot=s) for s in (0, 1)]
+    requests = [PredictionRequest.for_world(spec, xy, [0] * 6, slot=s) for s in (0, 1)]
     with pytest.raises(BackendError, match=f"context of {context}"):
         LLMPredictor(spec, backend).predict(requests)
     predictions = LLMPredictor(spec, backend, on_backend_error="fallback").predict(requests)
@@ -319,7 +323,7 @@ def test_a_prompt_past_the_models_context_is_a_clear_error(tiny):
 
 
 def test_auto_dtype_follows_the_cpus_bf16_support(monkeypatch):
-    from fwm_gym.predict import embedded
+    from fwm_gym.predict.llm import embedded
 
     for native, expected in ((True, "bfloat16"), (False, "float32")):
         monkeypatch.setattr(embedded, "native_bf16", lambda native=native: native)
@@ -328,6 +332,6 @@ def test_auto_dtype_follows_the_cpus_bf16_support(monkeypatch):
     with pytest.raises(ValueError, match="Expected dtype 'auto', 'bfloat16' or 'float32', got 'float16'"):
         embedded.resolve_dtype("float16")
     monkeypatch.undo()
-    flags = open("/proc/cpuinfo").read().split() if os.path.exists("/proc/cpuinfo") else []
+    flags = Path("/proc/cpuinfo").read_text().split() if os.path.exists("/proc/cpuinfo") else []
     if flags:  # torch's probe and the kernel's flags agree about this machine
         assert embedded.native_bf16() == ("amx_bf16" in flags or "avx512_bf16" in flags)

@@ -3,7 +3,13 @@ import numpy as np
 import pytest
 
 import fwm_gym  # noqa: F401
-from fwm_gym.controllers import CartPolePDController, LanderHeuristicController, PoleLeanController, RobotAvoidController, SB3Controller
+from fwm_gym.experiments.controllers import (
+    CartPolePDController,
+    LanderHeuristicController,
+    PoleLeanController,
+    RobotAvoidController,
+    SB3Controller,
+)
 
 
 def _episode(env, controller, seed, steps):

@@ -37,13 +37,27 @@ def test_safety_check_example(capsys, monkeypatch):
 
 @pytest.mark.slow
 def test_train_ppo_example_runs_end_to_end(capsys, monkeypatch, tmp_path):
-    monkeypatch.setattr(sys, "argv", ["train_ppo_in_surrogate.py", "--total-timesteps", "64", "--n-steps", "64", "--eval-episodes", "1", "--log-dir", str(tmp_path)])
+    monkeypatch.setattr(
+        sys, "argv", ["train_ppo_in_surrogate.py", "--total-timesteps", "64", "--n-steps", "64", "--eval-episodes", "1", "--log-dir", str(tmp_path)]
+    )
     runpy.run_path(str(ROOT / "examples" / "train_ppo_in_surrogate.py"), run_name="__main__")
     assert "real cart pole return over 1 episodes" in capsys.readouterr().out
 
 
 def test_train_ppo_example_with_batched_envs(capsys, monkeypatch, tmp_path):
-    argv = ["train_ppo_in_surrogate.py", "--n-envs", "2", "--total-timesteps", "32", "--n-steps", "16", "--eval-episodes", "1", "--log-dir", str(tmp_path)]
+    argv = [
+        "train_ppo_in_surrogate.py",
+        "--n-envs",
+        "2",
+        "--total-timesteps",
+        "32",
+        "--n-steps",
+        "16",
+        "--eval-episodes",
+        "1",
+        "--log-dir",
+        str(tmp_path),
+    ]
     monkeypatch.setattr(sys, "argv", argv)
     runpy.run_path(str(ROOT / "examples" / "train_ppo_in_surrogate.py"), run_name="__main__")
     assert "real cart pole return over 1 episodes" in capsys.readouterr().out

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fwm_gym.cli import main
-from fwm_gym.data import DatasetError, collect, load_dataset
+from fwm_gym.experiments.data import DatasetError, collect, load_dataset
 
 
 def test_resumed_collect_equals_an_uninterrupted_one(tmp_path):
@@ -71,14 +71,21 @@ def test_eval_of_an_untrained_baseline_says_how_to_train_it(tmp_path):
 def test_eval_on_gymnasium_worlds_and_the_robot(world):
     if world == "gym_lunar_lander":
         pytest.importorskip("Box2D")
-    from fwm_gym.evaluate import evaluate
+    from fwm_gym.experiments.evaluate import run_grid
 
-    rows, _ = evaluate([world], ["constant-velocity"], [2], [3], 2, progress=False)
+    rows, _ = run_grid([world], ["constant-velocity"], [2], [3], 2, progress=False)
     assert {r["k"] for r in rows} == {3} and all(r["n"] >= 1 for r in rows)
     assert all(np.isfinite(r["ssim"]) for r in rows)
 
 
 def test_default_horizons_follow_the_paper():
-    from fwm_gym.evaluate import DEFAULT_KS
+    from fwm_gym.worlds import get_world
 
-    assert DEFAULT_KS["cartpole"] == (10, 20, 30) and DEFAULT_KS["lander"] == (10, 20, 30, 40, 50, 60)
+    assert get_world("cartpole").horizons == (10, 20, 30) and get_world("gym_cartpole").horizons == (10, 20, 30)
+    assert get_world("lunar_lander").horizons == (10, 20, 30, 40, 50, 60) == get_world("gym_lunar_lander").horizons
+
+
+def test_eval_of_an_unknown_world_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["eval", "--worlds", "cartpole,foo", "--sequences", "1"])
+    assert exc.value.code == 2 and "--worlds" in capsys.readouterr().err

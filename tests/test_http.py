@@ -9,8 +9,8 @@ import pytest
 
 import fwm_gym  # noqa: F401
 from fwm_gym.predict import BackendError, PredictionRequest, make_predictor
-from fwm_gym.predict.http_backend import HTTPBackend
-from fwm_gym.predict.llm import SamplingConfig
+from fwm_gym.predict.llm.backend import SamplingConfig
+from fwm_gym.predict.llm.http_backend import HTTPBackend
 from fwm_gym.spec import load_spec
 from fwm_gym.testing import CompletionServer, embedded_answerer
 
@@ -19,7 +19,7 @@ SPEC = load_spec("cartpole_pymunk")
 
 def _request(slot=0):
     history = np.array([[[70.0 + t, 67.8], [70.5 + t, 50.0]] for t in range(3)])
-    return PredictionRequest(("cart", "pole"), history, [1, 1, 0], SPEC.frame_size, slot=slot)
+    return PredictionRequest.for_world(SPEC, history, [1, 1, 0], slot=slot)
 
 
 def _predictor(url, **kwargs):
@@ -103,7 +103,9 @@ def test_batched_envs_are_sent_concurrently():
 @pytest.mark.slow
 def test_server_backed_by_the_embedded_model():
     with CompletionServer(embedded_answerer()) as server:
-        env = gym.make("FWM-CartPole-v0", predictor="http", predictor_kwargs={"base_url": server.url, "sampling": {"temperature": 0.0, "max_new_tokens": 24}})
+        env = gym.make(
+            "FWM-CartPole-v0", predictor="http", predictor_kwargs={"base_url": server.url, "sampling": {"temperature": 0.0, "max_new_tokens": 24}}
+        )
         env.reset(seed=0)
         _, _, _, _, info = env.step(1)
         assert info["prediction"]["fallback"] is None, info["predictor"]

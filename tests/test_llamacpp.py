@@ -3,8 +3,8 @@
 
 import pytest
 
-from fwm_gym.predict.llamacpp_backend import gbnf_for
-from fwm_gym.prompt import NumberGrammar, PromptFormat
+from fwm_gym.predict.llm.llamacpp_backend import gbnf_for
+from fwm_gym.predict.llm.prompt import NumberGrammar, PromptFormat
 from fwm_gym.spec import load_spec
 
 

@@ -9,10 +9,10 @@ import pytest
 import torch
 
 import fwm_gym  # noqa: F401
-from fwm_gym.predict.embedded import load_embedded
-from fwm_gym.predict.llm import SamplingConfig
-from fwm_gym.predict.transformers_backend import TransformersBackend
-from fwm_gym.prompt import PromptFormat
+from fwm_gym.predict.llm.backend import SamplingConfig
+from fwm_gym.predict.llm.embedded import load_embedded
+from fwm_gym.predict.llm.prompt import PromptFormat
+from fwm_gym.predict.llm.transformers_backend import TransformersBackend
 from fwm_gym.spec import load_spec
 from fwm_gym.testing import reference_numbers
 

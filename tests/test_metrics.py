@@ -3,7 +3,13 @@ import math
 import numpy as np
 import pytest
 
-from fwm_gym.metrics import angle_mae_deg, centroid_distance, frame_mse, frame_ssim, safety_f1_fpr
+from fwm_gym.experiments.metrics import (
+    angle_mae_deg,
+    centroid_distance,
+    frame_mse,
+    frame_ssim,
+    safety_f1_fpr,
+)
 
 
 def test_centroid_distance_by_hand():

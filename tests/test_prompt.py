@@ -1,6 +1,6 @@
 import pytest
 
-from fwm_gym.prompt import Field, NumberGrammar, ParseError, PromptFormat, format_number, parse_line, parse_list
+from fwm_gym.predict.llm.prompt import Field, NumberGrammar, ParseError, PromptFormat, format_number, parse_line, parse_list
 from fwm_gym.spec import load_spec
 
 FIELDS = PromptFormat.from_spec(load_spec("cartpole")).fields

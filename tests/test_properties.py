@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fwm_gym.latent import centroid, match_identities
-from fwm_gym.prompt import NumberGrammar, ParseError, PromptFormat, format_number, parse_line, parse_list
+from fwm_gym.predict.llm.prompt import NumberGrammar, ParseError, PromptFormat, format_number, parse_line, parse_list
 from fwm_gym.render import FrameRebuilder, background_plate
 from fwm_gym.spec import load_spec
 

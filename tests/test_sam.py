@@ -7,7 +7,6 @@ segmentation quality.
 
 from functools import partial
 
-import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
@@ -25,14 +24,23 @@ def tiny_sam(img_size=64, dim=32):
     grid = img_size // 16
     return Sam(
         image_encoder=ImageEncoderViT(
-            img_size=img_size, patch_size=16, embed_dim=dim, depth=1, num_heads=2, out_chans=dim,
-            norm_layer=partial(torch.nn.LayerNorm, eps=1e-6), window_size=0, global_attn_indexes=(),
+            img_size=img_size,
+            patch_size=16,
+            embed_dim=dim,
+            depth=1,
+            num_heads=2,
+            out_chans=dim,
+            norm_layer=partial(torch.nn.LayerNorm, eps=1e-6),
+            window_size=0,
+            global_attn_indexes=(),
         ),
         prompt_encoder=PromptEncoder(embed_dim=dim, image_embedding_size=(grid, grid), input_image_size=(img_size, img_size), mask_in_chans=8),
         mask_decoder=MaskDecoder(
             num_multimask_outputs=3,
             transformer=TwoWayTransformer(depth=1, embedding_dim=dim, mlp_dim=64, num_heads=2),
-            transformer_dim=dim, iou_head_depth=1, iou_head_hidden_dim=16,
+            transformer_dim=dim,
+            iou_head_depth=1,
+            iou_head_hidden_dim=16,
         ),
     ).eval()
 

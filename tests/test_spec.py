@@ -30,6 +30,10 @@ def test_spec_from_path_and_dict(tmp_path):
         ({"history": 0}, "history"),
         ({"frame_size": [4, 4]}, "frame size"),
         ({"unknown_field": 1}, "Unknown world spec fields"),
+        ({"history": "4"}, "history: expected an integer"),
+        ({"frame_size": [4]}, r"frame_size: expected a list of 2 items"),
+        ({"prompt": {"r1": "x", "colour": 1}}, "prompt.colour: unknown key"),
+        ({"prompt": {"r2": "t={t}: "}}, "prompt.r1: missing required key"),
     ],
 )
 def test_invalid_spec_is_refused_with_a_clear_error(change, message):
@@ -56,4 +60,5 @@ def test_unknown_spec_name():
 
 
 def test_predicate_spec_is_hashable():
-    assert hash(PredicateSpec("pole_angle", {"a": [1, 2]})) == hash(PredicateSpec("pole_angle", {"a": [1, 2]}))
+    params = {"object": "r", "others": ["a", "b"], "threshold": 1}
+    assert hash(PredicateSpec("min_distance", params)) == hash(PredicateSpec("min_distance", dict(params, threshold=1.0)))

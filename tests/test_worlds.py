@@ -8,7 +8,10 @@ import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
 
 import fwm_gym  # noqa: F401
-from fwm_gym.registration import REAL_WORLDS, SURROGATES
+from fwm_gym.worlds import all_worlds
+
+REAL_IDS = sorted(w.real_id for w in all_worlds() if w.own_env)
+SURROGATE_IDS = sorted(w.surrogate_id for w in all_worlds())
 
 
 def _needs(env_id):
@@ -23,7 +26,7 @@ def _no_warnings(fn, *args, accepted=()):
     return [str(w.message) for w in caught if not any(a in str(w.message) for a in accepted)]
 
 
-@pytest.mark.parametrize("env_id", sorted(REAL_WORLDS))
+@pytest.mark.parametrize("env_id", REAL_IDS)
 def test_real_world_passes_the_checkers(env_id):
     from stable_baselines3.common.env_checker import check_env
 
@@ -31,7 +34,7 @@ def test_real_world_passes_the_checkers(env_id):
     assert _no_warnings(check_env, gym.make(env_id)) == []
 
 
-@pytest.mark.parametrize("env_id", sorted(REAL_WORLDS))
+@pytest.mark.parametrize("env_id", REAL_IDS)
 def test_real_world_is_seeded_and_tells_the_truth(env_id):
     def rollout():
         env = gym.make(env_id)
@@ -59,7 +62,7 @@ def test_real_world_is_seeded_and_tells_the_truth(env_id):
         env.reset(options={"no_such_option": 1})
 
 
-@pytest.mark.parametrize("env_id", sorted(SURROGATES))
+@pytest.mark.parametrize("env_id", SURROGATE_IDS)
 def test_surrogate_passes_the_checkers(env_id):
     from stable_baselines3.common.env_checker import check_env
 
@@ -70,7 +73,7 @@ def test_surrogate_passes_the_checkers(env_id):
     assert _no_warnings(check_env, gym.make(env_id, predictor="constant-velocity")) == []
     frame, info = env.reset(seed=1)
     assert frame.shape == env.observation_space.shape
-    assert set(info["latent"]) == set(env.get_wrapper_attr("world").object_names)
+    assert set(info["latent"]) == set(env.get_wrapper_attr("world_spec").object_names)
     frame, _, _, _, info = env.step(env.action_space.sample())
     assert np.array_equal(env.render(), frame)
     assert env_id in env.spec.to_json()

@@ -7,8 +7,8 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 
 import fwm_gym
 from fwm_gym import FoundationWorldEnv
-from fwm_gym.predict import Prediction
-from fwm_gym.wrapper import to_rgb_frame
+from fwm_gym.perception import to_rgb_frame
+from fwm_gym.predict import BasePredictor, Prediction
 
 
 def make(**kwargs):
@@ -176,11 +176,8 @@ def test_float_grayscale_frames_are_converted():
     assert info["latent"]["box"] == pytest.approx((25.5, 22.5))
 
 
-class _BrokenPredictor:
+class _BrokenPredictor(BasePredictor):
     """Answers NaN: the wrapper must fall back and count it, never draw a wrong frame."""
-
-    def reset(self, slot, seed):
-        pass
 
     def predict(self, requests):
         return [Prediction(np.full((len(r.names), 2), np.nan)) for r in requests]
@@ -189,7 +186,7 @@ class _BrokenPredictor:
 def test_unusable_prediction_falls_back_and_is_counted():
     env = FoundationWorldEnv(gym.make("CartPole-v1", render_mode="rgb_array"), predictor=_BrokenPredictor())
     env.reset(seed=0)
-    for i in range(2):
+    for _ in range(2):
         _, _, _, _, info = env.step(0)
     assert info["prediction"]["fallback"] == "constant_velocity"
     assert info["fallbacks"] == {"constant_velocity": 2}

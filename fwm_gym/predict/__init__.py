@@ -1,11 +1,17 @@
-"""Surrogate dynamics P: the LLM predictor and its backends, and the kinematic baseline."""
+"""Surrogate dynamics P: the protocol, the guard, the kinematic and learned predictors, the LLM.
+
+``base`` (the protocol), ``guard`` (bounds, masking, counted fallback for every predictor),
+``kinematic`` (frozen, constant velocity / acceleration), ``learned`` (MLP / LSTM baselines),
+``llm/`` (the LLM world model and its backends). :func:`make_predictor` builds one by name.
+"""
 
 from __future__ import annotations
 
 from typing import Any
 
-from fwm_gym.predict.base import Prediction, PredictionRequest, Predictor
-from fwm_gym.predict.kinematic import ConstantVelocityPredictor, constant_velocity
+from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest, Predictor
+from fwm_gym.predict.guard import guarded
+from fwm_gym.predict.kinematic import KINDS, KinematicPredictor, constant_acceleration, constant_velocity, frozen
 from fwm_gym.predict.llm import BackendError, LLMBackend, LLMPredictor, SamplingConfig
 from fwm_gym.spec import WorldSpec
 
@@ -13,8 +19,12 @@ __all__ = [
     "Prediction",
     "PredictionRequest",
     "Predictor",
-    "ConstantVelocityPredictor",
+    "BasePredictor",
+    "guarded",
+    "KinematicPredictor",
+    "frozen",
     "constant_velocity",
+    "constant_acceleration",
     "LLMBackend",
     "BackendError",
     "LLMPredictor",
@@ -23,7 +33,7 @@ __all__ = [
     "make_predictor",
 ]
 
-PREDICTORS = ("llm", "llamacpp", "http", "constant-velocity")
+PREDICTORS = ("llm", "llamacpp", "http", *KINDS)
 
 
 def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
@@ -40,15 +50,15 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
       ``base_url`` (required), ``model``, ``api_key_env``, ``timeout_s``, ``retries``,
       ``backoff_s``, ``max_concurrency``, and the predictor's ``sampling``, ``max_resamples``,
       ``max_context_steps``, ``on_backend_error``.
-    * ``"constant-velocity"`` — no keywords.
+    * ``"frozen"``, ``"constant-velocity"``, ``"constant-acceleration"`` — no keywords.
     """
-    if name == "constant-velocity":
+    if name in KINDS:
         if kwargs:
-            raise ValueError(f"The constant-velocity predictor takes no arguments, got {sorted(kwargs)}")
-        return ConstantVelocityPredictor()
+            raise ValueError(f"The {name} predictor takes no arguments, got {sorted(kwargs)}")
+        return KinematicPredictor(name)
     if name == "llm":
-        from fwm_gym.predict.embedded import load_embedded
-        from fwm_gym.predict.transformers_backend import TransformersBackend
+        from fwm_gym.predict.llm.embedded import load_embedded
+        from fwm_gym.predict.llm.transformers_backend import TransformersBackend
 
         kwargs = dict(kwargs)
         backend_kwargs = {k: kwargs.pop(k) for k in ("prefix_cache", "restricted_head", "speculate") if k in kwargs}
@@ -56,20 +66,20 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
         sampling = SamplingConfig(**kwargs.pop("sampling", {}))
         return LLMPredictor(spec, TransformersBackend(model, tokenizer, **backend_kwargs), sampling=sampling, **kwargs)
     if name == "llamacpp":
-        from fwm_gym.predict.llamacpp_backend import LlamaCppBackend
+        from fwm_gym.predict.llm.llamacpp_backend import LlamaCppBackend
 
         kwargs = dict(kwargs)
         backend = LlamaCppBackend(**{k: kwargs.pop(k) for k in ("model_path", "n_ctx", "threads") if k in kwargs})
         sampling = SamplingConfig(**kwargs.pop("sampling", {}))
         return LLMPredictor(spec, backend, sampling=sampling, **kwargs)
     if name == "http":
-        from fwm_gym.predict.http_backend import HTTPBackend
+        from fwm_gym.predict.llm.http_backend import HTTPBackend
 
         kwargs = dict(kwargs)
         if "base_url" not in kwargs:
             raise ValueError("The http predictor needs base_url, e.g. 'http://127.0.0.1:8000/v1'")
         keys = ("base_url", "model", "api_key_env", "timeout_s", "retries", "backoff_s", "max_concurrency")
-        backend = HTTPBackend(**{k: kwargs.pop(k) for k in keys if k in kwargs})
+        http = HTTPBackend(**{k: kwargs.pop(k) for k in keys if k in kwargs})
         sampling = SamplingConfig(**kwargs.pop("sampling", {}))
-        return LLMPredictor(spec, backend, sampling=sampling, decoding="free", **kwargs)
+        return LLMPredictor(spec, http, sampling=sampling, decoding="free", **kwargs)
     raise ValueError(f"Unknown predictor {name!r}; known: {list(PREDICTORS)} (or pass a Predictor instance)")

@@ -10,15 +10,23 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
-from fwm_gym.predict.base import Prediction, PredictionRequest
+from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest
 
-__all__ = ["CentroidMLP", "CentroidLSTM", "LearnedPredictor", "train_baseline", "save_baseline", "tensorboard_writer", "load_baseline", "dataset_latents"]
+__all__ = [
+    "CentroidMLP",
+    "CentroidLSTM",
+    "LearnedPredictor",
+    "train_baseline",
+    "save_baseline",
+    "tensorboard_writer",
+    "load_baseline",
+    "dataset_latents",
+]
 
 
 def _action_features(actions, n_actions: int) -> np.ndarray:
@@ -32,7 +40,9 @@ def _action_features(actions, n_actions: int) -> np.ndarray:
 class CentroidMLP(nn.Module):
     def __init__(self, m: int, n_obj: int, n_act: int, hidden: int = 128):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(m * (2 * n_obj + n_act), hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 2 * n_obj))
+        self.net = nn.Sequential(
+            nn.Linear(m * (2 * n_obj + n_act), hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 2 * n_obj)
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # x: (B, m, F)
         return self.net(x.flatten(1))
@@ -60,15 +70,13 @@ def _features(xy: np.ndarray, actions, frame_size, n_actions: int) -> np.ndarray
     return np.concatenate([rel.reshape(len(xy), -1), _action_features(actions, n_actions)], axis=1).astype(np.float32)
 
 
-class LearnedPredictor:
+class LearnedPredictor(BasePredictor):
     """A trained MLP / LSTM as a predictor (uses the last ``m`` history steps)."""
 
     def __init__(self, kind: str, model: nn.Module, m: int, names: Sequence[str], frame_size: tuple[int, int], n_actions: int):
+        super().__init__()
         self.kind, self.model, self.m = kind, model.eval(), m
         self.names, self.frame_size, self.n_actions = tuple(names), tuple(frame_size), n_actions
-
-    def reset(self, slot: int, seed: int | None) -> None:
-        """Deterministic: nothing to reseed."""
 
     @torch.inference_mode()
     def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
@@ -120,7 +128,9 @@ def dataset_latents(dataset, spec) -> np.ndarray:
     return out
 
 
-def train_baseline(kind: str, dataset, spec, m: int, epochs: int = 30, lr: float = 1e-3, seed: int = 0, log_dir: str | None = None, progress: bool = True) -> LearnedPredictor:
+def train_baseline(
+    kind: str, dataset, spec, m: int, epochs: int = 30, lr: float = 1e-3, seed: int = 0, log_dir: str | None = None, progress: bool = True
+) -> LearnedPredictor:
     """Train an ``"mlp"`` or ``"lstm"`` on all windows of ``m`` steps of ``dataset``."""
     if kind not in _KINDS:
         raise ValueError(f"Expected kind 'mlp' or 'lstm', got {kind!r}")
@@ -164,7 +174,13 @@ def train_baseline(kind: str, dataset, spec, m: int, epochs: int = 30, lr: float
 
 
 def save_baseline(predictor: LearnedPredictor, path: str | Path) -> None:
-    config = {"kind": predictor.kind, "m": predictor.m, "names": list(predictor.names), "frame_size": list(predictor.frame_size), "n_actions": predictor.n_actions}
+    config = {
+        "kind": predictor.kind,
+        "m": predictor.m,
+        "names": list(predictor.names),
+        "frame_size": list(predictor.frame_size),
+        "n_actions": predictor.n_actions,
+    }
     torch.save({"config": config, "state_dict": predictor.model.state_dict()}, path)
 
 
@@ -177,5 +193,3 @@ def load_baseline(path: str | Path) -> LearnedPredictor:
     model = _KINDS[c["kind"]](c["m"], len(c["names"]), c["n_actions"])
     model.load_state_dict(blob["state_dict"])
     return LearnedPredictor(c["kind"], model, c["m"], c["names"], tuple(c["frame_size"]), c["n_actions"])
-
-

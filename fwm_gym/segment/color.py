@@ -115,6 +115,7 @@ class ColorSegmenter:
         return cls({o.name: o.colors for o in spec.objects}, spec.background, config)
 
     def _set_colors(self, colors: np.ndarray, owner: list[str]) -> None:
+        assert self.background is not None  # set before any colour (palette) or by fit
         span = colors - self.background[None]
         if colors.size == 0 or np.any((span**2).sum(1) < 1.0):
             raise ValueError(f"Expected object colours distinct from the background {self.background.tolist()}, got {colors.tolist()}")
@@ -158,6 +159,7 @@ class ColorSegmenter:
     def _assign(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per pixel: colour index (-1: none), its alpha, and whether it is core."""
         cfg = self.config
+        assert self.background is not None and self._colors is not None, "segment after fit()"
         d = frame.astype(np.float32) - self.background
         span = self._colors - self.background[None]  # (K, 3)
         alpha = np.clip(np.einsum("hwc,kc->khw", d, span) / (span**2).sum(1)[:, None, None], 0.0, 1.0)
@@ -171,7 +173,7 @@ class ColorSegmenter:
 
     def _clean(self, mask: np.ndarray) -> np.ndarray:
         cfg = self.config
-        m = mask.astype(np.uint8)
+        m: np.ndarray = mask.astype(np.uint8)
         if cfg.open_px > 1:
             # An opening by hand: cv2.morphologyEx anchors an even kernel at its centre for both
             # passes, which shifts the result by a pixel; the dilation must use the reflection.

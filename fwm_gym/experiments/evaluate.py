@@ -2,16 +2,19 @@
 
 For each world, predictor, history length ``m`` and test sequence:
 
-1. the real world runs its image-based controller for a seeded burn-in, then for ``m`` frames;
+1. the real world runs its image-based controller for a seeded burn-in, then for ``m`` frames
+   (:func:`fwm_gym.perception.gather`, waiting until every object is in view);
 2. those frames and actions reset a :class:`~fwm_gym.wrapper.FoundationWorldEnv`;
 3. for ``max(k)`` steps the controller acts on the *imagined* frame (closed loop, as in the
    paper) and the same action also drives the real world, which gives the truth.
 
-Scored at each horizon ``k``: centroid distance per object (L1 and L2; world units for the
-lander, pixels otherwise), the cart pole's angle MAE (from the predicted latent vs the true
-angle), MSE and SSIM of the imagined vs the real frame, and F1 / FPR of the horizon safety
-verdict ("safe" positive). Cart-pole rows are split into upright and falling sequences.
-Test sequences use seeds from ``10_000`` on, apart from the training seeds of ``collect``.
+Scored at each horizon ``k``: centroid distance per object (L1 and L2; world units where the
+world has a ``world_width``, pixels otherwise), the pole's angle MAE where the world's safety is
+a pole angle (the predicted latent's angle vs the true state's), MSE and SSIM of the imagined vs
+the real frame, and F1 / FPR of the horizon safety verdict ("safe" positive) against the
+ground-truth labels of :meth:`fwm_gym.worlds.World.label`. Rows of worlds with the
+upright/falling split (:attr:`fwm_gym.worlds.World.has_split`) are also given per split. Test
+sequences use seeds from ``10_000`` on, apart from the training seeds of ``collect``.
 """
 
 from __future__ import annotations
@@ -20,65 +23,66 @@ import csv
 import math
 import re
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from fwm_gym.data import WORLDS, make_controller, make_real_world
+from fwm_gym.experiments.data import MAX_TRIES, make_controller, make_real_world
+from fwm_gym.experiments.metrics import (
+    angle_mae_deg,
+    centroid_distance,
+    frame_mse,
+    frame_ssim,
+    safety_f1_fpr,
+)
+from fwm_gym.experiments.world_model import FrameWorldModel
 from fwm_gym.latent import centroids
-from fwm_gym.metrics import centroid_distance, frame_mse, frame_ssim, safety_f1_fpr
-from fwm_gym.predict.world_model import FrameWorldModel
-from fwm_gym.safety import pole_angle
+from fwm_gym.perception import Perception, gather
 from fwm_gym.segment import ColorSegmenter
-from fwm_gym.spec import load_spec
+from fwm_gym.worlds import World, get_world
 from fwm_gym.wrapper import FoundationWorldEnv
 
-__all__ = ["rollout", "evaluate", "resolve_predictor", "write_tables", "TEST_SEED", "DEFAULT_KS"]
+__all__ = ["TEST_SEED", "resolve_predictor", "rollout", "run_grid", "write_tables"]
 
 TEST_SEED = 10_000
+_MAX_BURN_IN = 40
+# Steps a start may wait for every object to come into view (Gymnasium's lander starts above
+# the frame).
+_MAX_WAIT = 300
 
 
-def _cd_scale(world: str, spec) -> float:
-    """Units of the CD tables: the lander's world units ([0, 20]), pixels elsewhere."""
-    return 20.0 / spec.frame_size[1] if WORLDS[world]["kind"] == "lander" else 1.0
-
-
-def rollout(world: str, predictor, m: int, horizon: int, index: int, keep_frames: bool = False, attempt: int = 0) -> dict[str, Any]:
+def rollout(world: str | World, predictor: Any, m: int, horizon: int, index: int, keep_frames: bool = False) -> dict[str, Any]:
     """One closed-loop imagined rollout next to the real one; per-step records.
 
-    A start that ends, or loses an object from view, within the ``m`` real frames is retried
-    from another seed, at most 20 times.
+    Args:
+        world: the world (or its name).
+        predictor: a :class:`~fwm_gym.predict.Predictor`, or a :class:`FrameWorldModel`.
+        m: real frames at reset.
+        horizon: imagined steps.
+        index: the test sequence (seeded by ``TEST_SEED`` and ``index`` alone).
+        keep_frames: keep each step's imagined and real frame (for strips).
+
+    Returns:
+        ``steps``, one record per imagined step, and ``split`` (:meth:`World.split` of the real
+        states over the horizon).
+
+    Raises:
+        RuntimeError: if no start of :data:`~fwm_gym.experiments.data.MAX_TRIES` had every
+            object in view after the ``m`` real frames.
     """
-    if attempt >= 20:
-        raise RuntimeError(f"No usable start for sequence {index} of {world} in 20 tries; lower m")
-    cfg = WORLDS[world]
-    spec = load_spec(cfg["spec"])
-    cartpole = cfg["kind"] == "cartpole"
+    world = get_world(world)
+    spec = world.world_spec
     rng = np.random.default_rng([TEST_SEED, index])
     real = make_real_world(world)
     controller = make_controller(world, int(rng.integers(2**31)))
-    frame, info = real.reset(seed=int(rng.integers(2**31)))
-    segmenter = ColorSegmenter.from_spec(spec)
-    burn_in = int(rng.integers(0, 41))
-    # ... and on until every object is in view (Gymnasium's lander starts above the frame).
-    for t in range(burn_in + 300):
-        if t >= burn_in and all(m.any() for m in segmenter.segment_frame(frame).masks):
-            break
-        frame, _, terminated, _, info = real.step(controller(frame))
-        if terminated:
-            frame, info = real.reset()
-    frames, actions = [frame], []
-    for _ in range(m - 1):
-        a = controller(frame)
-        frame, _, terminated, _, info = real.step(a)
-        if terminated:  # a short episode: start again from a fresh reset
-            return rollout(world, predictor, m, horizon, index + 1_000_003, keep_frames, attempt + 1)
-        frames.append(frame)
-        actions.append(a)
-    if not all(mask.any() for mask in segmenter.segment_frame(frame).masks):  # flew out of view again
-        return rollout(world, predictor, m, horizon, index + 1_000_003, keep_frames, attempt + 1)
+    eye = Perception(spec, ColorSegmenter.from_spec(spec))
+    reset_seed, burn_in = int(rng.integers(2**31)), int(rng.integers(0, _MAX_BURN_IN + 1))
+    got = gather(real, m, controller, seed=reset_seed, burn_in=burn_in, in_view=eye.in_view, max_wait=_MAX_WAIT, max_tries=MAX_TRIES)
+    if not eye.in_view(got.frames[-1]):
+        raise RuntimeError(f"Sequence {index} of {world.name}: an object stayed out of view for {_MAX_WAIT} steps after the burn-in")
+    frames, actions = got.frames, got.actions
     names = spec.object_names
     seed = int(rng.integers(2**31))
     frame_model = isinstance(predictor, FrameWorldModel)
@@ -86,57 +90,53 @@ def rollout(world: str, predictor, m: int, horizon: int, index: int, keep_frames
         predictor.reset(frames, actions, seed=seed)
         imagined = frames[-1]
     else:
-        env = FoundationWorldEnv(real, spec, predictor=predictor, history=m)
+        env = FoundationWorldEnv(real, world_spec=spec, predictor=predictor, history=m)
         imagined, _ = env.reset(seed=seed, options={"frames": frames, "actions": actions})
-    steps = []
-    real_frame, real_info, real_done = frame, info, False
+    steps, states = [], []
+    latent: Mapping[str, Sequence[float]]
+    real_frame, real_info, real_done = frames[-1], got.infos[-1], False
     for _ in range(horizon):
         a = controller(imagined)
         if frame_model:
             imagined, pred_safe = predictor.step(a)
-            seen = centroids(segmenter.segment_frame(imagined))
-            latent = {n: seen[n] if seen[n] is not None else (np.nan, np.nan) for n in names}
+            seen = centroids(eye.segment([imagined])[0])
+            latent = {n: (np.nan, np.nan) if (xy := seen[n]) is None else xy for n in names}
             fallback = None if all(seen[n] is not None for n in names) else "object_lost"
         else:
             imagined, _, _, _, info_i = env.step(a)
             latent, pred_safe, fallback = info_i["latent"], info_i["safe"], info_i["prediction"]["fallback"]
-        if not real_done:
+        if not real_done:  # an ended real episode holds its last frame
             real_frame, _, real_done, _, real_info = real.step(a)
-        z_real = centroids(segmenter.segment_frame(real_frame))
+        z_real = centroids(eye.segment([real_frame])[0])
         rec = {
             "pred": np.array([latent[n] for n in names], float),
             "real": np.array([z_real[n] if z_real[n] is not None else (np.nan, np.nan) for n in names]),
             "pred_safe": pred_safe,
-            "real_safe": bool(real_info["safe"]),
+            "real_safe": world.label(real_info),
             "mse": frame_mse(imagined, real_frame),
             "ssim": frame_ssim(imagined, real_frame),
             "fallback": fallback,
         }
-        if cartpole:
-            rec["pred_angle"] = pole_angle(latent, "cart", "pole", spec.frame_size, spec.safety.params.get("pivot_dy", 0.0))
-            rec["real_angle"] = float(real_info["state"][2])
+        if world.pole is not None:
+            rec["pred_angle"] = world.angle(latent)
+            rec["real_angle"] = world.angle(world.true_latent(real_info["state"]))
         if keep_frames:
             rec["frames"] = (imagined.copy(), real_frame.copy())
         steps.append(rec)
-    split = ""
-    if cartpole:
-        split = "upright" if all(abs(s["real_angle"]) < math.radians(12) for s in steps) else "falling"
-    return {"steps": steps, "split": split, "initial_safe": True}
+        states.append(real_info["state"])
+    return {"steps": steps, "split": world.split(states)}
 
 
-def _summarise(world: str, spec, rollouts: list[dict], k: int) -> dict[str, Any]:
-    scale = _cd_scale(world, spec)
+def _summarise(world: World, rollouts: list[dict[str, Any]], k: int) -> dict[str, Any]:
     pred = np.stack([r["steps"][k - 1]["pred"] for r in rollouts])
     real = np.stack([r["steps"][k - 1]["real"] for r in rollouts])
     row: dict[str, Any] = {"n": len(rollouts)}
-    for j, name in enumerate(spec.object_names):
+    for j, name in enumerate(world.world_spec.object_names):
         for norm in ("l1", "l2"):
             cd = centroid_distance(pred[:, j], real[:, j], norm)
             cd = cd[np.isfinite(cd)]  # an object a frame model lost (counted in "fallbacks")
-            row[f"cd_{norm}_{name}"] = float(cd.mean()) * scale if len(cd) else float("nan")
-    if WORLDS[world]["kind"] == "cartpole":
-        from fwm_gym.metrics import angle_mae_deg
-
+            row[f"cd_{norm}_{name}"] = float(cd.mean()) * world.cd_scale if len(cd) else float("nan")
+    if world.pole is not None:
         pairs = [(r["steps"][k - 1]["pred_angle"], r["steps"][k - 1]["real_angle"]) for r in rollouts]
         pairs = [p for p in pairs if math.isfinite(p[0])]  # a frame model can lose the pole
         row["angle_mae_deg"] = angle_mae_deg(*zip(*pairs)) if pairs else float("nan")
@@ -150,7 +150,7 @@ def _summarise(world: str, spec, rollouts: list[dict], k: int) -> dict[str, Any]
     return row
 
 
-def resolve_predictor(name: str, spec, m: int):
+def resolve_predictor(name: str, world: str | World, m: int) -> Any:
     """A predictor from its command-line name.
 
     ``"llm"``, ``"llamacpp"``, ``"constant-velocity"``, ``"mlp:PATH"`` / ``"lstm:PATH"`` (a
@@ -162,56 +162,73 @@ def resolve_predictor(name: str, spec, m: int):
 
     kind, _, path = name.partition(":")
     if kind == "vae":
-        from fwm_gym.predict.world_model import load_world_model
+        from fwm_gym.experiments.world_model import load_world_model
 
         if not path:
-            raise ValueError("The VAE + MDN-LSTM baseline needs trained weights: 'vae:PATH'; train them with: fwm-gym train --kind vae --data DATA --m 1 --out PATH")
+            raise ValueError(
+                "The VAE + MDN-LSTM baseline needs trained weights: 'vae:PATH'; train them with: fwm-gym train --kind vae --data DATA --m 1 --out PATH"
+            )
         return load_world_model(path)
     if kind in ("mlp", "lstm"):
         if not path:
-            raise ValueError(f"The {kind} baseline needs trained weights: '{kind}:PATH'; train them with: fwm-gym train --kind {kind} --data DATA --m {m} --out PATH")
+            raise ValueError(
+                f"The {kind} baseline needs trained weights: '{kind}:PATH'; train them with: fwm-gym train --kind {kind} --data DATA --m {m} --out PATH"
+            )
         return load_baseline(path.format(m=m))
-    return make_predictor(kind, spec)
+    return make_predictor(kind, get_world(world).world_spec)
 
 
-DEFAULT_KS = {"cartpole": (10, 20, 30), "lander": (10, 20, 30, 40, 50, 60), "robot": (10, 20, 30)}
+def run_grid(
+    worlds: Sequence[str | World],
+    predictors: Sequence[str],
+    ms: Sequence[int],
+    ks: Sequence[int] | None,
+    sequences: int,
+    progress: bool = True,
+) -> tuple[list[dict[str, Any]], dict[tuple[str, str], dict[str, Any]]]:
+    """Run the grid for predictor names (see :func:`resolve_predictor`).
 
+    Args:
+        worlds: worlds (or their names).
+        predictors: predictor names.
+        ms: history lengths.
+        ks: horizons; ``None`` takes each world's (:attr:`World.horizons`, the paper's).
+        sequences: test sequences per world, predictor and ``m``.
+        progress: show a progress bar.
 
-def evaluate(worlds: Sequence[str], predictors: Sequence[str], ms: Sequence[int], ks: Sequence[int] | None, sequences: int, progress: bool = True) -> tuple[list[dict[str, Any]], dict]:
-    """Run the grid for predictor names (see :func:`resolve_predictor`); ``ks=None`` takes the
-    paper's horizons per world (cart pole 10-30, lander 10-60).
-
-    Returns the table rows and, per world, one kept rollout per predictor for frame strips.
+    Returns:
+        The table rows and, per (world name, predictor), one kept rollout for frame strips.
     """
     from tqdm.auto import tqdm
 
-    rows, strips = [], {}
-    total = len(worlds) * len(predictors) * len(ms) * sequences
-    bar = tqdm(total=total, desc="eval", disable=not progress)
-    for world in worlds:
-        spec = load_spec(WORLDS[world]["spec"])
-        world_ks = DEFAULT_KS[WORLDS[world]["kind"]] if ks is None else ks
+    rows: list[dict[str, Any]] = []
+    strips: dict[tuple[str, str], dict[str, Any]] = {}
+    chosen = [get_world(w) for w in worlds]
+    bar = tqdm(total=len(chosen) * len(predictors) * len(ms) * sequences, desc="eval", disable=not progress)
+    for world in chosen:
+        world_ks = world.horizons if ks is None else tuple(ks)
         for pname in predictors:
-            shared = None if pname.split(":")[0] in ("mlp", "lstm") else resolve_predictor(pname, spec, 0)
+            # Trained baselines are one per m; the others serve every m.
+            shared = None if pname.split(":")[0] in ("mlp", "lstm") else resolve_predictor(pname, world, 0)
             for m in ms:
-                predictor = shared if shared is not None else resolve_predictor(pname, spec, m)
+                predictor = shared if shared is not None else resolve_predictor(pname, world, m)
                 t = time.perf_counter()
                 rollouts = []
                 for i in range(sequences):
                     rollouts.append(rollout(world, predictor, m, max(world_ks), i, keep_frames=(i == 0 and m == max(ms))))
                     bar.update(1)
                 if rollouts[0]["steps"] and "frames" in rollouts[0]["steps"][0]:
-                    strips[(world, pname)] = rollouts[0]
+                    strips[(world.name, pname)] = rollouts[0]
                 groups = {"all": rollouts}
-                if WORLDS[world]["kind"] == "cartpole":
+                if world.has_split:
                     for split in ("upright", "falling"):
                         groups[split] = [r for r in rollouts if r["split"] == split]
                 for split, group in groups.items():
                     if not group:
                         continue
                     for k in world_ks:
-                        row = {"world": world, "predictor": pname, "m": m, "k": k, "split": split}
-                        row.update(_summarise(world, spec, group, k))
+                        row = {"world": world.name, "predictor": pname, "m": m, "k": k, "split": split}
+                        row.update(_summarise(world, group, k))
                         row["seconds_per_sequence"] = (time.perf_counter() - t) / len(rollouts)
                         rows.append(row)
     bar.close()
@@ -224,7 +241,7 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
-def write_tables(rows: list[dict[str, Any]], strips: dict, out: str | Path) -> list[Path]:
+def write_tables(rows: list[dict[str, Any]], strips: dict[tuple[str, str], dict[str, Any]], out: str | Path) -> list[Path]:
     """``results.csv``, ``results.md`` (one table per world) and matplotlib plots in ``out``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

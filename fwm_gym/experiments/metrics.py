@@ -14,11 +14,12 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-__all__ = ["centroid_distance", "angle_mae_deg", "frame_mse", "frame_ssim", "safety_f1_fpr"]
+__all__ = ["angle_mae_deg", "centroid_distance", "frame_mse", "frame_ssim", "safety_f1_fpr"]
 
 
-def centroid_distance(predicted, actual, norm: str = "l2") -> np.ndarray:
+def centroid_distance(predicted: ArrayLike, actual: ArrayLike, norm: str = "l2") -> np.ndarray:
     """Per-object CD ``||z_pred - z_true||`` for ``(..., n, 2)`` arrays (``norm`` ``"l1"``/``"l2"``)."""
     diff = np.asarray(predicted, float) - np.asarray(actual, float)
     if diff.shape[-1] != 2:
@@ -30,7 +31,7 @@ def centroid_distance(predicted, actual, norm: str = "l2") -> np.ndarray:
     raise ValueError(f"Expected norm 'l1' or 'l2', got {norm!r}")
 
 
-def angle_mae_deg(predicted_rad, actual_rad) -> float:
+def angle_mae_deg(predicted_rad: ArrayLike, actual_rad: ArrayLike) -> float:
     """Mean absolute angle error in degrees, wrapped to [-180, 180)."""
     d = np.asarray(predicted_rad, float) - np.asarray(actual_rad, float)
     d = (d + math.pi) % (2 * math.pi) - math.pi

@@ -4,105 +4,38 @@ The predictor knows the world (which coordinates are predicted, the prompt fragm
 displacement is plausible); a *backend* knows a model. A backend that can constrain decoding
 (``generate_numbers``) writes only digits into the template's gaps, so its answer always
 parses; any backend can ``complete`` free text, which is parsed with
-:func:`fwm_gym.prompt.parse_line`.
+:func:`fwm_gym.predict.llm.prompt.parse_line`.
 
-When an answer is unusable (does not parse, or moves an object further in one step than the
-spec's ``max_step_fraction`` allows) the predictor resamples up to ``max_resamples`` times,
-then falls back to constant velocity. Each fallback is reported in :class:`Prediction`.
+When an answer is unusable (does not parse, or fails the guard's checks: a displacement past the
+request's ``max_step``, say) the predictor resamples up to ``max_resamples`` times; if none is
+usable it answers NaN with the problems in its stats, and the guard
+(:func:`fwm_gym.predict.guard.guarded`) puts constant velocity in its place, counted.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from fwm_gym.predict.base import Prediction, PredictionRequest
+from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest
+from fwm_gym.predict.guard import guarded, unusable
 from fwm_gym.predict.kinematic import constant_velocity
-from fwm_gym.prompt import NumberGrammar, ParseError, PromptFormat, format_number
+from fwm_gym.predict.llm.backend import BackendError, LLMBackend, NumberJob, SamplingConfig
+from fwm_gym.predict.llm.prompt import Field, ParseError, PromptFormat, format_number
 from fwm_gym.spec import WorldSpec
 
-__all__ = ["SamplingConfig", "LLMBackend", "LLMPredictor", "BackendError", "NumberJob"]
+__all__ = ["LLMPredictor"]
 
 
-class BackendError(RuntimeError):
-    """A backend could not give an answer (a model server down after its retries, say)."""
-
-
-@dataclass(frozen=True)
-class SamplingConfig:
-    """Top-p sampling as in the paper.
-
-    Attributes:
-        temperature: softmax temperature; 0 means greedy decoding.
-        top_p: nucleus threshold: sample among the most likely tokens whose probabilities add
-            up to at least ``top_p``.
-        max_new_tokens: budget of a free-form completion (the constrained decoder needs none).
-    """
-
-    temperature: float = 0.7
-    top_p: float = 0.9
-    max_new_tokens: int = 48
-
-    def __post_init__(self) -> None:
-        if self.temperature < 0:
-            raise ValueError(f"Expected temperature >= 0, got {self.temperature!r}")
-        if not 0 < self.top_p <= 1:
-            raise ValueError(f"Expected 0 < top_p <= 1, got {self.top_p!r}")
-
-
-@dataclass
-class NumberJob:
-    """One stream of a batched ``generate_numbers_batch`` call: what ``generate_numbers`` takes."""
-
-    slot: int
-    prompt: str
-    pieces: Sequence[str]
-    grammar: NumberGrammar
-    draft: Sequence[str] | None = None
-
-
-class LLMBackend(Protocol):
-    """What :class:`LLMPredictor` needs from a model."""
-
-    supports_constrained: bool
-
-    def reset(self, slot: int, seed: int | None) -> None: ...
-
-    def generate_numbers(
-        self,
-        slot: int,
-        prompt: str,
-        pieces: Sequence[str],
-        grammar: NumberGrammar,
-        sampling: SamplingConfig,
-        draft: Sequence[str] | None = None,
-    ) -> tuple[list[str], dict[str, Any]]:
-        """Feed ``prompt``, then each piece followed by a number drawn under ``grammar``.
-
-        ``draft`` is a guess of the numbers that a backend may verify to save forward passes;
-        it must not change the answer.
-        """
-        ...
-
-    def complete(self, slot: int, prompt: str, sampling: SamplingConfig) -> tuple[str, dict[str, Any]]:
-        """Free-form continuation of ``prompt``."""
-        ...
-
-    # Optional: ``generate_numbers_batch(jobs: Sequence[NumberJob], sampling)`` (many slots in
-    # shared forward passes) and ``complete_batch(jobs, sampling)`` (concurrent requests); the
-    # predictor uses them for the first attempts of a batch of requests when present.
-
-
-class LLMPredictor:
+class LLMPredictor(BasePredictor):
     """Predicts the next centroids with a language model.
 
     Args:
-        spec: the world (prompt fragments, predicted coordinates, plausibility bound).
-        backend: the model, e.g. :class:`fwm_gym.predict.transformers_backend.TransformersBackend`.
+        spec: the world (its prompt fragments; what is predicted comes with each request).
+        backend: the model, e.g. :class:`fwm_gym.predict.llm.transformers_backend.TransformersBackend`.
         sampling: temperature / top-p.
         decoding: ``"constrained"`` (numbers only, the default where the backend supports it)
             or ``"free"`` (free-form completion, parsed afterwards; the paper's setting).
@@ -133,26 +66,17 @@ class LLMPredictor:
         self.on_backend_error = on_backend_error
         if max_resamples < 0 or max_context_steps < 1:
             raise ValueError(f"Expected max_resamples >= 0 and max_context_steps >= 1, got {max_resamples}, {max_context_steps}")
+        super().__init__()
         self.spec = spec
         self.backend = backend
+        self.deterministic = backend.deterministic
+        self.batched = backend.batched
         self.sampling = sampling or SamplingConfig()
         self.decoding = decoding
         self.max_resamples = max_resamples
         self.max_context_steps = max_context_steps
         self._window_start: dict[int, int] = {}
         self._lines: dict[int, tuple] = {}  # slot -> (key, latents, actions, formatted lines)
-
-    def __deepcopy__(self, memo: dict) -> LLMPredictor:
-        # Gymnasium deep-copies env specs (in gym.make, in Wrapper.spec), and an env made with
-        # predictor=<this instance> carries it in its spec's kwargs: a copy would duplicate the
-        # model (3.6 GiB per copy measured). A predictor is a handle on a model and its
-        # per-slot caches, so its deep copy is itself.
-        return self
-
-    @property
-    def deterministic(self) -> bool:
-        """Whether a seed fixes the answers (not for a remote server)."""
-        return getattr(self.backend, "deterministic", True)
 
     def reset(self, slot: int, seed: int | None) -> None:
         self._window_start[slot] = 0
@@ -175,21 +99,21 @@ class LLMPredictor:
             k = min(len(old[1]), len(rows))
             same = (old[1][:k] == rows[:k]).all(axis=(1, 2)) & np.array([a is b or np.array_equal(a, b) for a, b in zip(old[2], actions)], bool)
             n = k if same.all() else int(np.argmin(same))
-        lines = (old[3][:n] if n else []) + [
+        lines: list[str] = (list(old[3][:n]) if old is not None and n else []) + [
             fmt.format_line(t0 + i, dict(zip(req.names, rows[i])), actions[i]) for i in range(n, len(rows))
         ]
         self._lines[req.slot] = (key, rows.copy(), actions, lines)
         return fmt.spec.r1 + "".join(line + "\n" for line in lines) + fmt.spec.r3.format(t=t0 + len(lines))
 
     def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
-        """Predictions for many envs. Their first attempts go to the backend together when it
-        batches (one forward pass for all rows, or one concurrent round of requests);
+        """Predictions for many envs. Their first attempts go to the backend together (one
+        forward pass for all rows, or one concurrent round of requests, where it batches);
         resamples go one by one."""
         asks = [self._prepare(r) for r in requests]
         first: list[Any] = [None] * len(requests)
-        if len(requests) > 1 and self.decoding == "free" and hasattr(self.backend, "complete_batch"):
+        if len(requests) > 1 and self.decoding == "free":
             first = self.backend.complete_batch([(r.slot, prompt.rstrip(" ")) for r, (_, prompt, _) in zip(requests, asks)], self.sampling)
-        elif len(requests) > 1 and self.decoding == "constrained" and hasattr(self.backend, "generate_numbers_batch"):
+        elif len(requests) > 1:
             jobs = [NumberJob(r.slot, prompt, fmt.pieces(), fmt.grammar, draft) for r, (fmt, prompt, draft) in zip(requests, asks)]
             try:
                 answers = self.backend.generate_numbers_batch(jobs, self.sampling)
@@ -203,7 +127,8 @@ class LLMPredictor:
 
     def _prepare(self, req: PredictionRequest) -> tuple[PromptFormat, str, list[str]]:
         """The request's prompt format, prompt and draft."""
-        fmt = PromptFormat.from_spec(self.spec, req.names)
+        fields = [Field(n, c) for n, row in zip(req.names, req.mask) for c, on in zip(("x", "y"), row) if on]
+        fmt = PromptFormat(self.spec.prompt, fields)
         return fmt, self._prompt(req, fmt), self._draft(req, fmt)
 
     @staticmethod
@@ -230,7 +155,6 @@ class LLMPredictor:
     def _predict_one(self, req: PredictionRequest, ask: tuple[PromptFormat, str, list[str]], prefetched: Any = None) -> Prediction:
         fmt, prompt, draft = ask
         last = req.history[-1]
-        max_step = self.spec.max_step_fraction * max(req.frame_size)
         stats: dict[str, Any] = {"tokens_generated": 0, "tokens_prefilled": 0, "latency_s": 0.0, "answers": []}
         problems = []
         for attempt in range(self.max_resamples + 1):
@@ -264,12 +188,12 @@ class LLMPredictor:
             xy = last.copy()
             for f, v in zip(fmt.fields, values):
                 xy[req.names.index(f.obj), f.index] = v
-            step = np.abs(xy - last).max()
-            if step > max_step:
-                problems.append(f"displacement of {step:.1f} px exceeds the {max_step:.1f} px bound")
+            problem = unusable(req, xy)
+            if problem is not None:
+                problems.append(problem)
                 continue
             stats["attempts"] = attempt + 1
             return Prediction(xy, None if attempt == 0 else "resample", stats)
         stats["attempts"] = self.max_resamples + 1
         stats["problems"] = problems
-        return Prediction(constant_velocity(req.history), "constant_velocity", stats)
+        return guarded(req, Prediction(np.full_like(last, np.nan), None, stats))  # the guard's counted fallback

@@ -48,8 +48,8 @@ def _build_cache(target: Path) -> None:
     model = AutoModelForCausalLM.from_pretrained(str(gguf.parent), gguf_file=gguf.name, dtype=torch.float32)
     # The GGUF quantizer marks the model as unserialisable, but its weights are already plain
     # dequantised fp32 tensors: drop the marker and save them as a normal checkpoint.
-    model.hf_quantizer = None
-    model.is_quantized = False
+    model.hf_quantizer = None  # type: ignore[assignment]
+    model.is_quantized = False  # type: ignore[assignment]
     if hasattr(model.config, "quantization_config"):
         del model.config.quantization_config
     _save_atomically(target, model, tokenizer)

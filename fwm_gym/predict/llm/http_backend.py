@@ -1,4 +1,4 @@
-"""An OpenAI-compatible completions server as an :class:`~fwm_gym.predict.llm.LLMBackend`.
+"""An OpenAI-compatible completions server as an :class:`~fwm_gym.predict.llm.backend.LLMBackend`.
 
 For vLLM, llama.cpp's server, Ollama or OpenAI: the way to scale the imagined world beyond one
 machine. It speaks ``POST {base_url}/completions`` (completion style: the world's prompts are
@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from fwm_gym.predict.llm import BackendError, SamplingConfig
+from fwm_gym.predict.llm.backend import BackendBase, BackendError, SamplingConfig
 
 __all__ = ["HTTPBackend", "BackendError"]
 
@@ -46,7 +46,7 @@ def _completion_text(answer: Any) -> tuple[dict, str]:
     return answer, text
 
 
-class HTTPBackend:
+class HTTPBackend(BackendBase):
     """OpenAI-compatible completions backend.
 
     Args:
@@ -62,6 +62,7 @@ class HTTPBackend:
 
     supports_constrained = False
     deterministic = False  # a seed is sent, but a server need not honour it
+    batched = True  # concurrent requests
 
     def __init__(
         self,
@@ -77,7 +78,9 @@ class HTTPBackend:
         if not base_url.startswith(("http://", "https://")):
             raise ValueError(f"Expected an http(s) base_url, got {base_url!r}")
         if timeout_s <= 0 or retries < 0 or backoff_s < 0 or max_concurrency < 1:
-            raise ValueError(f"Expected timeout_s > 0, retries >= 0, backoff_s >= 0, max_concurrency >= 1, got {timeout_s}, {retries}, {backoff_s}, {max_concurrency}")
+            raise ValueError(
+                f"Expected timeout_s > 0, retries >= 0, backoff_s >= 0, max_concurrency >= 1, got {timeout_s}, {retries}, {backoff_s}, {max_concurrency}"
+            )
         self.base_url = base_url.rstrip("/")
         self.model = model
         self.api_key_env = api_key_env

@@ -4,14 +4,16 @@ Frames are resized to 64x64; the VAE encodes them into a 32-D latent, an LSTM wi
 density head predicts the next latent from the latent and the action, the decoder draws the
 imagined frame, and a CNN trained on *real* frames judges its safety (the paper's point: the CNN
 meets decoded frames, a shifted distribution). This baseline predicts frames, not centroids, so
-it does not go through ``FoundationWorldEnv``: :class:`FrameWorldModel` steps on its own, and the
-evaluation segments its decoded frames to score centroids.
+it does not go through ``FoundationWorldEnv`` and is no :class:`~fwm_gym.predict.Predictor`:
+:class:`FrameWorldModel` steps on its own, and the evaluation segments its decoded frames to
+score centroids.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -19,7 +21,10 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["VAE", "MDNLSTM", "SafetyCNN", "FrameWorldModel", "train_world_model", "save_world_model", "load_world_model"]
+if TYPE_CHECKING:
+    from fwm_gym.experiments.data import Dataset
+
+__all__ = ["MDNLSTM", "VAE", "FrameWorldModel", "SafetyCNN", "load_world_model", "save_world_model", "train_world_model"]
 
 SIZE = 64
 
@@ -29,37 +34,46 @@ def _to64(frames: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(small).permute(0, 3, 1, 2).float() / 255.0
 
 
+def _strided(conv: type[nn.Module], channels: tuple[int, ...], kernels: tuple[int, ...]) -> list[nn.Module]:
+    """Stride-2 convolutions from ``channels[i]`` to ``channels[i + 1]``, each followed by a ReLU."""
+    layers: list[nn.Module] = []
+    for c_in, c_out, k in zip(channels[:-1], channels[1:], kernels):
+        layers += [conv(c_in, c_out, k, 2), nn.ReLU()]
+    return layers
+
+
 class VAE(nn.Module):
-    def __init__(self, latent: int = 32):
+    """A 64x64 convolutional VAE with a ``latent``-D code."""
+
+    def __init__(self, latent: int = 32) -> None:
         super().__init__()
-        self.enc = nn.Sequential(
-            nn.Conv2d(3, 32, 4, 2), nn.ReLU(), nn.Conv2d(32, 64, 4, 2), nn.ReLU(),
-            nn.Conv2d(64, 128, 4, 2), nn.ReLU(), nn.Conv2d(128, 256, 4, 2), nn.ReLU(), nn.Flatten(),
-        )
+        self.enc = nn.Sequential(*_strided(nn.Conv2d, (3, 32, 64, 128, 256), (4, 4, 4, 4)), nn.Flatten())
         self.mu = nn.Linear(1024, latent)
         self.logvar = nn.Linear(1024, latent)
         self.fc = nn.Linear(latent, 1024)
-        self.dec = nn.Sequential(
-            nn.ConvTranspose2d(1024, 128, 5, 2), nn.ReLU(), nn.ConvTranspose2d(128, 64, 5, 2), nn.ReLU(),
-            nn.ConvTranspose2d(64, 32, 6, 2), nn.ReLU(), nn.ConvTranspose2d(32, 3, 6, 2), nn.Sigmoid(),
-        )
+        self.dec = nn.Sequential(*_strided(nn.ConvTranspose2d, (1024, 128, 64, 32), (5, 5, 6)), nn.ConvTranspose2d(32, 3, 6, 2), nn.Sigmoid())
 
-    def encode(self, x):
+    def encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and log-variance of the code of frames ``x`` (B, 3, 64, 64)."""
         h = self.enc(x)
         return self.mu(h), self.logvar(h)
 
-    def decode(self, z):
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """Frames (B, 3, 64, 64) in [0, 1] of codes ``z``."""
         return self.dec(self.fc(z)[:, :, None, None])
 
 
 class MDNLSTM(nn.Module):
-    def __init__(self, latent: int = 32, n_actions: int = 2, hidden: int = 256, mixtures: int = 5):
+    """An LSTM over (code, one-hot action) with a mixture-density head on the next code."""
+
+    def __init__(self, latent: int = 32, n_actions: int = 2, hidden: int = 256, mixtures: int = 5) -> None:
         super().__init__()
         self.latent, self.mixtures, self.n_actions = latent, mixtures, n_actions
         self.lstm = nn.LSTM(latent + n_actions, hidden, batch_first=True)
         self.head = nn.Linear(hidden, mixtures * (2 * latent + 1))
 
-    def forward(self, z, a, state=None):
+    def forward(self, z: torch.Tensor, a: torch.Tensor, state: Any = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, Any]:
+        """Mixture logits, means, log-sigmas of the next code, and the LSTM state."""
         x = torch.cat([z, F.one_hot(a.long(), self.n_actions).float()], -1)
         out, state = self.lstm(x, state)
         p = self.head(out)
@@ -69,12 +83,16 @@ class MDNLSTM(nn.Module):
         logsig = p[..., k + k * d :].reshape(*p.shape[:-1], k, d).clamp(-7, 3)
         return logit, mu, logsig, state
 
-    def nll(self, z, a, z_next):
+    def nll(self, z: torch.Tensor, a: torch.Tensor, z_next: torch.Tensor) -> torch.Tensor:
+        """Mean negative log-likelihood of ``z_next`` under the mixture."""
         logit, mu, logsig, _ = self(z, a)
         logp = -0.5 * (((z_next[..., None, :] - mu) / logsig.exp()) ** 2) - logsig - 0.5 * np.log(2 * np.pi)
         return -(torch.logsumexp(F.log_softmax(logit, -1) + logp.sum(-1), -1)).mean()
 
-    def sample(self, logit, mu, logsig, generator, temperature: float = 1.0):
+    def sample(
+        self, logit: torch.Tensor, mu: torch.Tensor, logsig: torch.Tensor, generator: torch.Generator, temperature: float = 1.0
+    ) -> torch.Tensor:
+        """One code drawn from the mixture (``temperature`` scales weights and variances)."""
         probs = F.softmax(logit / max(temperature, 1e-3), -1)
         idx = torch.multinomial(probs, 1, generator=generator)[..., 0]
         m = mu[torch.arange(len(idx)), idx]
@@ -83,14 +101,14 @@ class MDNLSTM(nn.Module):
 
 
 class SafetyCNN(nn.Module):
-    def __init__(self):
-        super().__init__()
-        self.net = nn.Sequential(
-            nn.Conv2d(3, 16, 5, 2), nn.ReLU(), nn.Conv2d(16, 32, 5, 2), nn.ReLU(), nn.Conv2d(32, 32, 3, 2), nn.ReLU(),
-            nn.Flatten(), nn.LazyLinear(64), nn.ReLU(), nn.Linear(64, 1),
-        )
+    """Safe-or-not logit of a 64x64 frame."""
 
-    def forward(self, x):
+    def __init__(self) -> None:
+        super().__init__()
+        self.net = nn.Sequential(*_strided(nn.Conv2d, (3, 16, 32, 32), (5, 5, 3)), nn.Flatten(), nn.LazyLinear(64), nn.ReLU(), nn.Linear(64, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """One logit per frame of ``x`` (B, 3, 64, 64)."""
         return self.net(x)[:, 0]
 
 
@@ -109,7 +127,8 @@ class FrameWorldModel:
         return cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
 
     @torch.inference_mode()
-    def reset(self, frames, actions, seed: int | None = None) -> None:
+    def reset(self, frames: Sequence[np.ndarray], actions: Sequence[Any], seed: int | None = None) -> None:
+        """Start from real ``frames`` and the actions between them."""
         if seed is not None:
             self.generator.manual_seed(seed)
         mu, _ = self.vae.encode(_to64(np.asarray(frames)))
@@ -119,7 +138,8 @@ class FrameWorldModel:
             _, _, _, self.state = self.rnn(mu[None, :-1], torch.as_tensor(np.asarray(actions))[None])
 
     @torch.inference_mode()
-    def step(self, action) -> tuple[np.ndarray, bool]:
+    def step(self, action: Any) -> tuple[np.ndarray, bool]:
+        """The next imagined frame (at ``frame_size``) and the CNN's safety verdict on it."""
         logit, mu, logsig, self.state = self.rnn(self.z[None], torch.as_tensor([[int(action)]]), self.state)
         self.z = self.rnn.sample(logit[0], mu[0], logsig[0], self.generator, self.temperature)
         x = self.vae.decode(self.z)
@@ -127,7 +147,9 @@ class FrameWorldModel:
         return self._native(x), safe
 
 
-def train_world_model(dataset, frame_size, epochs: int = 10, seed: int = 0, log_dir: str | None = None, progress: bool = True) -> FrameWorldModel:
+def train_world_model(
+    dataset: Dataset, frame_size: tuple[int, int], epochs: int = 10, seed: int = 0, log_dir: str | None = None, progress: bool = True
+) -> FrameWorldModel:
     """Train the VAE, then the MDN-LSTM on its latents, then the CNN evaluator on real frames."""
     from tqdm.auto import trange
 
@@ -184,13 +206,21 @@ def train_world_model(dataset, frame_size, epochs: int = 10, seed: int = 0, log_
 
 
 def save_world_model(model: FrameWorldModel, path: str | Path) -> None:
+    """Write the three networks' weights and the frame size to ``path``."""
     torch.save(
-        {"frame_size": list(model.frame_size), "n_actions": model.rnn.n_actions, "vae": model.vae.state_dict(), "rnn": model.rnn.state_dict(), "cnn": model.cnn.state_dict()},
+        {
+            "frame_size": list(model.frame_size),
+            "n_actions": model.rnn.n_actions,
+            "vae": model.vae.state_dict(),
+            "rnn": model.rnn.state_dict(),
+            "cnn": model.cnn.state_dict(),
+        },
         path,
     )
 
 
 def load_world_model(path: str | Path) -> FrameWorldModel:
+    """A world model saved by :func:`save_world_model`."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"No trained world model at {path}; train one with: fwm-gym train --kind vae --data DATA --m 1 --out {path}")

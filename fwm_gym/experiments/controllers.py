@@ -17,34 +17,37 @@ Example:
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, ClassVar
 
 import cv2
 import numpy as np
 
 from fwm_gym.latent import centroids
-from fwm_gym.safety import pole_angle
-from fwm_gym.segment import ColorSegmenter
+from fwm_gym.predicates import pole_angle
+from fwm_gym.segment import ColorSegmenter, Segmentation
 from fwm_gym.spec import WorldSpec, load_spec
 
-__all__ = ["PoleLeanController", "CartPolePDController", "LanderHeuristicController", "RobotAvoidController", "SB3Controller"]
+__all__ = ["CartPolePDController", "LanderHeuristicController", "PoleLeanController", "RobotAvoidController", "SB3Controller"]
 
 
 class _SegmentingController:
-    def __init__(self, spec: str | WorldSpec, noise: float, seed: int | None, n_actions: int):
+    """Segments each frame with the world's colour segmenter; ``noise`` randomises actions."""
+
+    def __init__(self, world_spec: str | WorldSpec, noise: float, seed: int | None, n_actions: int):
         if not 0 <= noise <= 1:
             raise ValueError(f"Expected 0 <= noise <= 1, got {noise!r}")
-        self.spec = load_spec(spec)
-        self.segmenter = ColorSegmenter.from_spec(self.spec)
+        self.world_spec = load_spec(world_spec)
+        self.segmenter = ColorSegmenter.from_spec(self.world_spec)
         self.noise = noise
         self.rng = np.random.default_rng(seed)
         self.n_actions = n_actions
         self.previous: dict[str, Any] | None = None
 
     def reset(self) -> None:
+        """Forget the previous frame (call at the start of each episode)."""
         self.previous = None
 
-    def _see(self, frame: np.ndarray):
+    def _see(self, frame: np.ndarray) -> tuple[Segmentation, dict[str, tuple[float, float] | None]]:
         seg = self.segmenter.segment_frame(frame)
         return seg, centroids(seg)
 
@@ -54,36 +57,55 @@ class _SegmentingController:
         return int(action)
 
 
-class PoleLeanController(_SegmentingController):
+class _CartPoleController(_SegmentingController):
+    """Reads the pole's angle and the cart's position off the frame."""
+
+    def __init__(self, world_spec: str | WorldSpec, noise: float, seed: int | None):
+        super().__init__(world_spec, noise, seed, 2)
+        self.pivot_dy = self.world_spec.safety.params.get("pivot_dy", 0.0)
+
+    def _angle_and_cart(self, frame: np.ndarray) -> tuple[float, tuple[float, float]] | None:
+        _, z = self._see(frame)
+        cart, pole = z["cart"], z["pole"]
+        if cart is None or pole is None:
+            return None
+        return pole_angle({"cart": cart, "pole": pole}, "cart", "pole", self.world_spec.frame_size, self.pivot_dy), cart
+
+
+class PoleLeanController(_CartPoleController):
     """Cart pole, bang-bang: push towards the side the pole leans to."""
 
-    def __init__(self, spec: str | WorldSpec = "cartpole", noise: float = 0.0, seed: int | None = None):
-        super().__init__(spec, noise, seed, 2)
-        self.pivot_dy = self.spec.safety.params.get("pivot_dy", 0.0)
+    def __init__(self, world_spec: str | WorldSpec = "cartpole", noise: float = 0.0, seed: int | None = None):
+        super().__init__(world_spec, noise, seed)
 
     def __call__(self, frame: np.ndarray) -> int:
-        _, z = self._see(frame)
-        if z["cart"] is None or z["pole"] is None:
+        seen = self._angle_and_cart(frame)
+        if seen is None:
             return int(self.rng.integers(2))
-        return self._noisy(int(pole_angle(z, "cart", "pole", self.spec.frame_size, self.pivot_dy) > 0))
+        return self._noisy(int(seen[0] > 0))
 
 
-class CartPolePDController(_SegmentingController):
+class CartPolePDController(_CartPoleController):
     """Cart pole, state feedback on the segmented state: push right when
     ``k_theta * theta + k_omega * omega + k_x * x + k_v * v > 0`` (angle in rad, angular rate in
     rad per step, cart position and speed in frame widths and frame widths per step)."""
 
-    def __init__(self, spec: str | WorldSpec = "cartpole_pymunk", noise: float = 0.0, seed: int | None = None, gains: tuple[float, float, float, float] = (1.0, 8.0, 0.05, 4.0)):
-        super().__init__(spec, noise, seed, 2)
+    def __init__(
+        self,
+        world_spec: str | WorldSpec = "cartpole_pymunk",
+        noise: float = 0.0,
+        seed: int | None = None,
+        gains: tuple[float, float, float, float] = (1.0, 8.0, 0.05, 4.0),
+    ):
+        super().__init__(world_spec, noise, seed)
         self.gains = gains
-        self.pivot_dy = self.spec.safety.params.get("pivot_dy", 0.0)
 
     def __call__(self, frame: np.ndarray) -> int:
-        _, z = self._see(frame)
-        if z["cart"] is None or z["pole"] is None:
+        seen = self._angle_and_cart(frame)
+        if seen is None:
             return int(self.rng.integers(2))
-        theta = pole_angle(z, "cart", "pole", self.spec.frame_size, self.pivot_dy)
-        x = z["cart"][0] / self.spec.frame_size[1] - 0.5
+        theta, cart = seen
+        x = cart[0] / self.world_spec.frame_size[1] - 0.5
         prev = self.previous or {"theta": theta, "x": x}
         self.previous = {"theta": theta, "x": x}
         k_theta, k_omega, k_x, k_v = self.gains
@@ -98,13 +120,15 @@ class LanderHeuristicController(_SegmentingController):
     finite differences; the legs' ground contact cannot be seen reliably and is taken as none.
     """
 
-    def __init__(self, spec: str | WorldSpec = "lunar_lander", noise: float = 0.0, seed: int | None = None, world_width: float = 20.0, fps: float = 50.0):
-        super().__init__(spec, noise, seed, 4)
+    def __init__(
+        self, world_spec: str | WorldSpec = "lunar_lander", noise: float = 0.0, seed: int | None = None, world_width: float = 20.0, fps: float = 50.0
+    ):
+        super().__init__(world_spec, noise, seed, 4)
         self.world_width = world_width
         self.fps = fps
 
-    def _state(self, mask: np.ndarray, z) -> np.ndarray:
-        h, w = self.spec.frame_size
+    def _state(self, mask: np.ndarray, z: tuple[float, float]) -> np.ndarray:
+        h, w = self.world_spec.frame_size
         scale = w / self.world_width  # pixels per world unit
         x = z[0] / scale
         y = (h - z[1]) / scale
@@ -150,10 +174,17 @@ class RobotAvoidController(_SegmentingController):
     """Robot among obstacles: head for a goal, step away from any obstacle closer than ``margin``
     (a fraction of the frame side). Actions: 0 stay, 1 up, 2 down, 3 left, 4 right."""
 
-    _MOVES = {1: (0, -1), 2: (0, 1), 3: (-1, 0), 4: (1, 0)}  # in image coordinates (y down)
+    _MOVES: ClassVar[dict[int, tuple[int, int]]] = {1: (0, -1), 2: (0, 1), 3: (-1, 0), 4: (1, 0)}  # in image coordinates (y down)
 
-    def __init__(self, spec: str | WorldSpec = "robot", noise: float = 0.0, seed: int | None = None, goal: tuple[float, float] = (0.5, 0.5), margin: float = 0.18):
-        super().__init__(spec, noise, seed, 5)
+    def __init__(
+        self,
+        world_spec: str | WorldSpec = "robot",
+        noise: float = 0.0,
+        seed: int | None = None,
+        goal: tuple[float, float] = (0.5, 0.5),
+        margin: float = 0.18,
+    ):
+        super().__init__(world_spec, noise, seed, 5)
         self.goal = goal
         self.margin = margin
 
@@ -161,7 +192,7 @@ class RobotAvoidController(_SegmentingController):
         _, z = self._see(frame)
         if z["robot"] is None:
             return self._noisy(0)
-        h, w = self.spec.frame_size
+        h, w = self.world_spec.frame_size
         rx, ry = z["robot"]
         others = [p for n, p in z.items() if n != "robot" and p is not None]
         near = min(others, key=lambda p: math.hypot(p[0] - rx, p[1] - ry), default=None)
@@ -179,7 +210,7 @@ class RobotAvoidController(_SegmentingController):
 class SB3Controller:
     """A trained Stable-Baselines3 policy as an image-based controller ``h(y) = u``."""
 
-    def __init__(self, model, deterministic: bool = True):
+    def __init__(self, model: Any, deterministic: bool = True):
         self.model = model
         self.deterministic = deterministic
 

@@ -1,9 +1,9 @@
-"""A Hugging Face ``transformers`` causal LM as an :class:`~fwm_gym.predict.llm.LLMBackend`.
+"""A Hugging Face ``transformers`` causal LM as an :class:`~fwm_gym.predict.llm.backend.LLMBackend`.
 
 Constrained decoding (``generate_numbers``) runs its own token loop instead of ``generate``:
 
 * **numbers only** — the template's text is fed, never generated; at each number position only
-  the characters the :class:`~fwm_gym.prompt.NumberGrammar` allows are candidates;
+  the characters the :class:`~fwm_gym.predict.llm.prompt.NumberGrammar` allows are candidates;
 * **restricted head** — the logits are computed only for those few tokens (a 12-row slice of
   the output embedding) instead of the whole vocabulary (262k rows for Gemma 3, most of a
   small model's per-token work); the softmax over that slice is exactly the full distribution
@@ -16,7 +16,7 @@ Constrained decoding (``generate_numbers``) runs its own token loop instead of `
   and the tokens after the first position where the draw differs are dropped; the next pass
   feeds the drawn character and the rest of the draft again;
 * **batching** — :meth:`TransformersBackend.generate_numbers_batch` decodes many slots in
-  shared forward passes; their caches are rows of one :class:`~fwm_gym.predict.row_cache.RowCache`,
+  shared forward passes; their caches are rows of one :class:`~fwm_gym.predict.llm.row_cache.RowCache`,
   where rows of different lengths and rejected drafts are masked holes.
 
 None of these change the answer: greedy decoding gives what a full-vocabulary, cache-free
@@ -30,125 +30,21 @@ from __future__ import annotations
 import inspect
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 
-from fwm_gym.predict.llm import BackendError, NumberJob, SamplingConfig
-from fwm_gym.predict.row_cache import RowCache
-from fwm_gym.prompt import NumberGrammar
+from fwm_gym.predict.llm.backend import BackendBase, BackendError, NumberJob, SamplingConfig
+from fwm_gym.predict.llm.decoding import ATTENTION, Group, Row, Slot, sample_token
+from fwm_gym.predict.llm.prompt import NumberGrammar
+from fwm_gym.predict.llm.row_cache import RowCache
 
 __all__ = ["TransformersBackend", "NumberJob", "sample_token"]
 
 _NUMBER_CHARS = "0123456789.-"
-_ATTENTION = "fwm_grouped"
 
 
-def sample_token(logits: torch.Tensor, sampling: SamplingConfig, generator: torch.Generator | None) -> int:
-    """Index drawn from 1-D ``logits`` by temperature + top-p (argmax when temperature is 0)."""
-    if sampling.temperature == 0:
-        return int(torch.argmax(logits))
-    probs = torch.softmax(logits.float() / sampling.temperature, dim=-1)
-    order = torch.argsort(probs, descending=True)
-    sorted_p = probs[order]
-    # Keep the smallest prefix whose mass reaches top_p (always at least the top token).
-    keep = (torch.cumsum(sorted_p, 0) - sorted_p) < sampling.top_p
-    kept = sorted_p * keep
-    choice = torch.multinomial(kept / kept.sum(), 1, generator=generator)
-    return int(order[choice])
-
-
-def grouped_attention(module, query, key, value, attention_mask, scaling=None, dropout=0.0, **kwargs):
-    """SDPA with the key/value heads shared by their query heads (``enable_gqa``).
-
-    ``transformers``' own SDPA path first repeats each key/value head for its query heads (4x
-    for Gemma 3 270M's single KV head); with an explicit mask that copy made attention as slow
-    as all the model's matrix products here. Same kernel family, no copy.
-    """
-    mask = attention_mask[..., : key.shape[2]] if attention_mask is not None else None
-    out = torch.nn.functional.scaled_dot_product_attention(
-        query, key, value, attn_mask=mask, scale=scaling, enable_gqa=key.shape[1] != query.shape[1]
-    )
-    return out.transpose(1, 2).contiguous(), None
-
-
-def _register_attention() -> None:
-    from transformers import AttentionInterface
-
-    AttentionInterface.register(_ATTENTION, grouped_attention)
-
-
-_register_attention()
-
-
-@dataclass
-class _Slot:
-    ids: list[int] = field(default_factory=list)  # the tokens whose keys/values are cached
-    generator: torch.Generator = field(default_factory=torch.Generator)
-    group: tuple[int, ...] | None = None  # which batched cache holds them
-    row: int = 0
-
-
-class _Row:
-    """One stream's decoding state within a batched call: the fields so far, the tokens to feed
-    next, and the draft's guesses still ahead."""
-
-    def __init__(self, backend: TransformersBackend, state: _Slot, job: NumberJob, pending: list[int]):
-        self.state, self.grammar = state, job.grammar
-        self.pieces = [backend._encode_piece(p) for p in job.pieces]
-        self.draft = list(job.draft) if job.draft is not None else None
-        self.texts: list[str] = []
-        self.text = ""
-        self.pending = pending
-        self.passes = self.accepted = 0
-        self.fed0 = len(state.ids)
-
-    @property
-    def done(self) -> bool:
-        return len(self.texts) == len(self.pieces)
-
-    def plan(self, char_ids: dict[str, int], speculate: bool) -> tuple[list[int], list[tuple[int, str | None]]]:
-        """Tokens to feed now, and the decisions they carry: ``(index whose hidden state draws
-        the next character, the draft's guess of it or None)``. Feeding stops after the first
-        decision without a guess."""
-        seq = list(self.pending)
-        decisions: list[tuple[int, str | None]] = []
-        f, text = len(self.texts), self.text
-        while f < len(self.pieces):
-            guess = None
-            if speculate and self.draft is not None:
-                # The draft's character at this offset, even after the draw left the draft: the
-                # rest of a number ("3.5" after "7" of a drafted "72.5") and the next numbers
-                # are still good guesses, and a guess never changes what is drawn.
-                d = self.draft[f]
-                if len(d) > len(text) and d[len(text)] in self.grammar.allowed(text):
-                    guess = d[len(text)]
-            decisions.append((len(seq) - 1, guess))
-            if guess is None:
-                break
-            seq.append(char_ids[guess])
-            text += guess
-            if not self.grammar.allowed(text):
-                f, text = f + 1, ""
-                if f < len(self.pieces):
-                    seq += self.pieces[f]
-        return seq, decisions
-
-    def close_field(self) -> None:
-        if not self.grammar.allowed(self.text):
-            self.texts.append(self.text)
-            self.text = ""
-
-
-class _Group:
-    """The shared cache of slots batched together (row i: the group key's i-th slot)."""
-
-    def __init__(self, rows: int, window: int | None, layer_types: Sequence[str]):
-        self.cache = RowCache(rows, window, layer_types)
-
-
-class TransformersBackend:
+class TransformersBackend(BackendBase):
     """Constrained and free decoding on a ``transformers`` causal LM.
 
     Args:
@@ -164,6 +60,7 @@ class TransformersBackend:
     """
 
     supports_constrained = True
+    batched = True  # rows share forward passes
 
     def __init__(
         self,
@@ -205,8 +102,8 @@ class TransformersBackend:
         self._cache_kwarg = "cache" if "cache" in params else "past_key_values"
         self._pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else 0
         self.context = getattr(config, "max_position_embeddings", None)  # positions the model has
-        self._slots: dict[int, _Slot] = {}
-        self._groups: dict[tuple[int, ...], _Group] = {}
+        self._slots: dict[int, Slot] = {}
+        self._groups: dict[tuple[int, ...], Group] = {}
         self._piece_ids: dict[str, list[int]] = {}
 
     # -- slots and groups ------------------------------------------------------------------
@@ -217,24 +114,26 @@ class TransformersBackend:
         if seed is not None:
             state.generator.manual_seed(int(seed))
 
-    def _slot(self, slot: int) -> _Slot:
-        return self._slots.setdefault(slot, _Slot())
+    def _slot(self, slot: int) -> Slot:
+        return self._slots.setdefault(slot, Slot())
 
-    def _forget(self, state: _Slot) -> None:
+    def _forget(self, state: Slot) -> None:
         """Drop a slot's cached tokens (its row's columns become holes)."""
         if state.group is not None and state.group in self._groups:
             self._groups[state.group].cache.keep(state.row, 0)
         state.ids = []
 
-    def _group_for(self, slots: list[int]) -> _Group:
+    def _group_for(self, slots: list[int]) -> Group:
         """The batched cache that holds all of ``slots`` (other rows sit the call out), or a new
         one for exactly them; slots moved out of an old group lose their cache."""
         states = [self._slot(s) for s in slots]
         keys = {s.group for s in states}
         if len(keys) == 1 and None not in keys and all(k in self._groups for k in keys):
-            return self._groups[next(iter(keys))]
+            (only,) = keys
+            assert only is not None
+            return self._groups[only]
         key = tuple(slots)
-        group = _Group(len(key), self.window, self.layer_types)
+        group = Group(len(key), self.window, self.layer_types)
         for row, state in enumerate(states):
             state.ids, state.group, state.row = [], key, row
         self._groups[key] = group
@@ -265,7 +164,7 @@ class TransformersBackend:
         When only a few rows take part (the last digits of a rejected draft, say), they are
         run as a batch of their own, on a copy of their cache rows, instead of padding all.
         """
-        if 1 < cache.rows and len(feeds) <= cache.rows // 4:
+        if cache.rows > 1 and len(feeds) <= cache.rows // 4:
             rows = sorted(feeds)
             sub = cache.select(rows)
             hidden = self._forward(sub, {i: feeds[r] for i, r in enumerate(rows)})
@@ -281,7 +180,7 @@ class TransformersBackend:
             input_ids[row, : len(ids)] = torch.tensor(ids)
             qpos[row, : len(ids)] = torch.arange(len(ids)) + lengths[row]
         config = self.model.config
-        saved, config._attn_implementation = config._attn_implementation, _ATTENTION
+        saved, config._attn_implementation = config._attn_implementation, ATTENTION
         try:
             out = self.model.model(
                 input_ids=input_ids,
@@ -306,11 +205,11 @@ class TransformersBackend:
             logits = torch.tanh(logits / self.softcap) * self.softcap
         return logits
 
-    def _draw(self, hidden: torch.Tensor, text: str, grammar: NumberGrammar, sampling: SamplingConfig, state: _Slot) -> str:
+    def _draw(self, hidden: torch.Tensor, text: str, grammar: NumberGrammar, sampling: SamplingConfig, state: Slot) -> str:
         allowed = sorted(grammar.allowed(text))
         return allowed[sample_token(self._number_logits(hidden, allowed), sampling, state.generator)]
 
-    def _pending(self, state: _Slot, cache: RowCache, ids: list[int]) -> list[int]:
+    def _pending(self, state: Slot, cache: RowCache, ids: list[int]) -> list[int]:
         """The tokens still to feed for ``ids``: all of them unless the cache holds a prefix."""
         n = len(state.ids)
         if self.prefix_cache and 0 < n < len(ids) and ids[:n] == state.ids:
@@ -319,7 +218,7 @@ class TransformersBackend:
         state.ids = []
         return ids
 
-    def _prefill_alone(self, row: _Row, cache: RowCache) -> None:
+    def _prefill_alone(self, row: Row, cache: RowCache) -> None:
         """Feed all but the last pending token of ``row`` without the other rows: a new prompt
         in a cache of its own, then moved into the row; more tokens after a cached prefix in a
         pass of this row only."""
@@ -333,7 +232,7 @@ class TransformersBackend:
         row.state.ids.extend(ids)
         row.pending = row.pending[-1:]
 
-    def _verify(self, row: _Row, hidden: torch.Tensor, seq: list[int], decisions, sampling: SamplingConfig, cache: RowCache) -> None:
+    def _verify(self, row: Row, hidden: torch.Tensor, seq: list[int], decisions, sampling: SamplingConfig, cache: RowCache) -> None:
         """Draw each decision's character from the model; keep the fed tokens up to the first
         draw that differs from the draft's guess (or has none)."""
         state = row.state
@@ -377,9 +276,9 @@ class TransformersBackend:
         rows = []
         for job, ids in zip(jobs, encoded):
             state = self._slots[job.slot]
-            row = _Row(self, state, job, self._pending(state, cache, ids))
+            row = Row(self, state, job, self._pending(state, cache, ids))
             usable = self.speculate and row.draft is not None and len(row.draft) == len(row.pieces)
-            if not (usable and all(job.grammar.is_complete(d) for d in row.draft)):
+            if not (usable and row.draft is not None and all(job.grammar.is_complete(d) for d in row.draft)):
                 row.draft = None
             rows.append(row)
         if len(rows) > 1 or cache.rows > 1:

@@ -69,7 +69,7 @@ class _Store:
         # even copying into fresh pages costs 0.25-0.5 s for 16 rows: growth should be rare.)
         k = torch.empty(shape, dtype=like.dtype)
         v = torch.empty(shape, dtype=like.dtype)
-        if old_k is not None:
+        if old_k is not None and old_v is not None:
             n = min(self.storage, old_k.shape[2])
             k[:, :, :n] = old_k[:, :, :n]
             v[:, :, :n] = old_v[:, :, :n]
@@ -173,14 +173,14 @@ class RowCache:
         self.sliding = {i for i, kind in enumerate(layer_types) if kind == "sliding_attention"} if window is not None else set()
         self.full = _Store(rows, initial_capacity)
         # The sliding layers' storage stays near the window: reserve that, not the whole history.
-        self.slide = _Store(rows, min(initial_capacity, 2 * window + 256)) if self.sliding else None
+        self.slide = _Store(rows, min(initial_capacity, 2 * window + 256)) if window is not None and self.sliding else None
         self._slide_from = 0  # sliding layers of this pass see their storage from this column
 
     # -- the protocol transformers' attention layers call -----------------------------------
     def update(self, key: torch.Tensor, value: torch.Tensor, layer_idx: int, *args: Any, **kwargs: Any):
         """Store this pass's keys/values after the committed columns; return what the layer
         attends over (for a sliding layer, only the columns some query can see)."""
-        if layer_idx in self.sliding:
+        if layer_idx in self.sliding and self.slide is not None:
             return self.slide.write(layer_idx, key, value, self._slide_from)
         return self.full.write(layer_idx, key, value, 0)
 
@@ -257,7 +257,7 @@ class RowCache:
         length n will only ask from position n on), then squeeze holes out of each storage
         where they are more than ``slack`` of it (and it is over ``minimum`` columns).
         Returns whether the full layers' storage was compacted."""
-        if self.slide is not None:
+        if self.slide is not None and self.window is not None:
             horizon = self.lengths()[:, None] - self.window
             self.slide.pos[self.slide.pos < horizon] = -1
             self.slide.trim()
@@ -279,13 +279,13 @@ class RowCache:
         other rows get holes there."""
         idx = torch.as_tensor(list(rows), dtype=torch.long)
         self.full.merge(sub.full, idx)
-        if self.slide is not None:
+        if self.slide is not None and sub.slide is not None:
             self.slide.merge(sub.slide, idx)
 
     def load_row(self, row: int, other: RowCache) -> None:
         """Replace row ``row`` with the (single) row of ``other``, e.g. a prompt prefilled alone."""
         self.full.load_row(row, other.full)
-        if self.slide is not None:
+        if self.slide is not None and other.slide is not None:
             self.slide.load_row(row, other.slide)
 
     def nbytes(self) -> int:

@@ -175,7 +175,7 @@ def parse_line(answer: str, fields: Sequence[Field]) -> list[float]:
         sep = r"\s*" if previous is None else r"\s*,?\s*"
         m = re.compile(sep + label + r"\s*=\s*" + _NUMBER).match(line, pos)
         if m is None:
-            raise ParseError(f"Expected field {f.obj} {f.coord}=<number> at {line[pos:pos + 40]!r} in answer {line!r}")
+            raise ParseError(f"Expected field {f.obj} {f.coord}=<number> at {line[pos : pos + 40]!r} in answer {line!r}")
         value = float(m.group(1))
         if not math.isfinite(value):
             raise ParseError(f"Non-finite value for {f.obj} {f.coord} in answer {line!r}")

@@ -1,0 +1,148 @@
+"""Imagination: the latent track of one episode, the guarded predictor, the frame rebuilder.
+
+An :class:`Imagination` starts from the real reset frames (their segmentations and centroids)
+and then advances one imagined step at a time: it writes the request for the predictor
+(:meth:`Imagination.request`), takes the answer through the guard, appends it to the track,
+rebuilds the frame (Algorithm 2) and judges reward, termination and safety on the new latent
+with the world spec's predicates. Nothing here knows Gymnasium.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from fwm_gym.latent import LatentTrack, static_labels
+from fwm_gym.predict.base import Prediction, PredictionRequest
+from fwm_gym.predict.guard import guarded
+from fwm_gym.render import FrameRebuilder, background_plate
+from fwm_gym.safety import is_safe, is_terminal
+from fwm_gym.segment import Segmentation
+from fwm_gym.spec import WorldSpec
+
+__all__ = ["Imagination", "ImaginedStep"]
+
+
+@dataclass
+class ImaginedStep:
+    """The outcome of one imagined step (``truncated``: the episode's step budget is spent)."""
+
+    frame: np.ndarray
+    latent: dict[str, tuple[float, float]]
+    prediction: Prediction
+    objects: list[str]
+    safe: bool
+    terminated: bool
+    truncated: bool
+    clipped: dict[str, int]
+    fallbacks: dict[str, int]
+    step: int
+
+    def info(self, latency: bool = False) -> dict[str, Any]:
+        """The Gymnasium ``info`` of the step (the predictor's latency only when asked: timings
+        differ between runs of one seed)."""
+        names = list(self.latent)
+        xy = self.prediction.xy[[names.index(n) for n in self.objects]]
+        stats = {k: v for k, v in self.prediction.stats.items() if latency or k != "latency_s"}
+        return {
+            "latent": self.latent,
+            "prediction": {"objects": self.objects, "xy": xy.tolist(), "fallback": self.prediction.fallback},
+            "safe": self.safe,
+            "predictor": stats,
+            "fallbacks": dict(self.fallbacks),
+            "pixels_clipped": self.clipped,
+            "step": self.step,
+        }
+
+
+class Imagination:
+    """One imagined episode.
+
+    Args:
+        world_spec: the world (predicted coordinates, plausibility bound, predicates).
+        frames: the real reset frames, oldest first.
+        actions: the ``len(frames) - 1`` real actions between them.
+        segs: their segmentations, labelled with the spec's object names.
+        xy: ``(T, n, 2)`` centroids of those frames.
+        drop_static: hold (and leave out of the request) the objects whose centroid never
+            moved over the reset frames (the paper's static filter).
+        slot: the predictor's episode stream.
+        max_steps: imagined steps before truncation (default: the spec's ``max_episode_steps``).
+    """
+
+    def __init__(
+        self,
+        world_spec: WorldSpec,
+        frames: Sequence[np.ndarray],
+        actions: Sequence[Any],
+        segs: Sequence[Segmentation],
+        xy: np.ndarray,
+        drop_static: bool = False,
+        slot: int = 0,
+        max_steps: int | None = None,
+    ):
+        self.world_spec = world_spec
+        names = world_spec.object_names
+        self.held = set(static_labels([dict(zip(names, z)) for z in xy])) if drop_static else set()
+        self.track = LatentTrack(names, np.asarray(xy, float), [*actions, None])
+        self.reference = self.track.xy[-1].copy()
+        plate = background_plate(frames, [s.extents for s in segs], world_spec.background)
+        self.rebuilder = FrameRebuilder(frames[-1], segs[-1].extents, plate)
+        self.slot = slot
+        self.max_steps = max_steps or world_spec.max_episode_steps
+        self.steps = 0
+        self.fallbacks: dict[str, int] = {}
+
+    @property
+    def predicted_objects(self) -> list[str]:
+        """Objects with at least one predicted coordinate (in the request's prompt)."""
+        return [o.name for o in self.world_spec.objects if o.name not in self.held]
+
+    def latest(self) -> dict[str, tuple[float, float]]:
+        return self.track.latest()
+
+    def is_safe(self) -> bool:
+        return is_safe(self.world_spec, self.track.latest())
+
+    def summary(self) -> dict[str, Any]:
+        """What the reset ``info`` says of the episode's start."""
+        return {
+            "latent": self.latest(),
+            "safe": self.is_safe(),
+            "real_frames": len(self.track.xy),
+            "objects": list(self.track.names),
+            "held_objects": sorted(self.held),
+        }
+
+    def request(self, action: Any) -> PredictionRequest:
+        """What the predictor is asked for the step taken with ``action``."""
+        return PredictionRequest.for_world(self.world_spec, self.track.xy, [*self.track.actions[:-1], action], self.held, slot=self.slot)
+
+    def advance(self, action: Any, prediction: Prediction) -> ImaginedStep:
+        """Take the step with ``action``, the predictor having answered ``prediction`` to
+        :meth:`request` of that action."""
+        request = self.request(action)
+        used = guarded(request, prediction)
+        if used.fallback is not None:
+            self.fallbacks[used.fallback] = self.fallbacks.get(used.fallback, 0) + 1
+        self.track.actions[-1] = action
+        self.track.append(used.xy)
+        self.steps += 1
+        frame, clipped = self.rebuilder.render(np.rint(used.xy - self.reference).astype(int))
+        latent = self.track.latest()
+        terminated = is_terminal(self.world_spec, latent)
+        return ImaginedStep(
+            frame,
+            latent,
+            used,
+            self.predicted_objects,
+            is_safe(self.world_spec, latent),
+            terminated,
+            self.steps >= self.max_steps and not terminated,
+            dict(zip(self.track.names, clipped.tolist())),
+            self.fallbacks,
+            self.steps,
+        )

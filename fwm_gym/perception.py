@@ -1,0 +1,291 @@
+"""Perception: real frames in, named object masks and centroid latents out.
+
+This is the paper's encoder side, with no Gymnasium adapter logic in it:
+
+* :func:`gather` runs a real env for ``m`` frames (after an optional burn-in, waiting until
+  every object is in view, retrying from a fresh reset when the episode ends early). It is the
+  one warm-up loop of the package: the wrapper, the dataset collector and the evaluation use it.
+* :class:`Perception` converts and resizes frames to the world spec's size, segments them
+  (:mod:`fwm_gym.segment`), gives the spec's names to masks of a segmenter that labels by
+  itself (SAM), and turns masks into the ``(T, n, 2)`` centroid latent.
+
+Example:
+    >>> import gymnasium as gym
+    >>> from fwm_gym.segment import ColorSegmenter
+    >>> from fwm_gym.spec import load_spec
+    >>> spec = load_spec("cartpole")
+    >>> eye = Perception(spec, ColorSegmenter.from_spec(spec))
+    >>> env = gym.make("CartPole-v1", render_mode="rgb_array")
+    >>> got = gather(env, 3, lambda frame: 1, seed=0, frame_of=lambda obs: eye.frame(env.render()))
+    >>> len(got.frames), got.actions, got.frames[0].shape
+    (3, [1, 1], (100, 150, 3))
+    >>> xy, backfilled = eye.latents(eye.segment(got.frames))
+    >>> xy.shape, backfilled
+    ((3, 2, 2), 0)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import gymnasium as gym
+import numpy as np
+
+from fwm_gym.latent import centroid
+from fwm_gym.segment import Segmentation, Segmenter
+from fwm_gym.spec import WorldSpec
+
+__all__ = ["Gathered", "gather", "Perception", "to_rgb_frame", "is_image_space", "frames_from_options", "RESET_OPTIONS"]
+
+
+def to_rgb_frame(frame: Any) -> np.ndarray:
+    """An ``(H, W, 3)`` uint8 copy of a rendered frame, or a ``ValueError`` saying what it is.
+
+    Accepted and converted: grayscale ``(H, W)`` or ``(H, W, 1)`` (channel repeated), RGBA
+    (alpha dropped), float frames with values in ``[0, 1]`` (scaled by 255) or ``[0, 255]``
+    (rounded). Refused: anything else, and frames with NaN or values outside those ranges.
+    """
+    if frame is None:
+        raise ValueError("Expected a rendered frame, got None (does the env render with render_mode='rgb_array'?)")
+    arr = np.asarray(frame)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[..., 0]
+    if arr.ndim == 2:
+        arr = np.repeat(arr[..., None], 3, axis=2)
+    if arr.ndim != 3 or arr.shape[2] not in (3, 4) or min(arr.shape[:2]) < 1:
+        raise ValueError(f"Expected an (H, W), (H, W, 1), (H, W, 3) or (H, W, 4) frame, got shape {arr.shape}")
+    arr = arr[..., :3]
+    if arr.dtype == np.uint8:
+        return np.ascontiguousarray(arr)
+    if np.issubdtype(arr.dtype, np.floating):
+        if not np.isfinite(arr).all():
+            raise ValueError("Expected a frame of finite values, got NaN or infinity")
+        lo, hi = float(arr.min()), float(arr.max())
+        if lo < 0 or hi > 255:
+            raise ValueError(f"Expected float frame values in [0, 1] or [0, 255], got [{lo}, {hi}]")
+        scale = 255.0 if hi <= 1.0 else 1.0
+        return np.rint(arr * scale).astype(np.uint8)
+    if np.issubdtype(arr.dtype, np.integer):
+        lo, hi = int(arr.min()), int(arr.max())
+        if lo < 0 or hi > 255:
+            raise ValueError(f"Expected integer frame values in [0, 255], got [{lo}, {hi}]")
+        return arr.astype(np.uint8)
+    raise ValueError(f"Expected a numeric frame, got dtype {arr.dtype}")
+
+
+def is_image_space(space: gym.Space) -> bool:
+    """Whether observations of ``space`` are images (then they are the frames)."""
+    return isinstance(space, gym.spaces.Box) and space.dtype == np.uint8 and len(space.shape) in (2, 3)
+
+
+@dataclass
+class Gathered:
+    """What :func:`gather` saw of the real env.
+
+    Attributes:
+        frames: the ``m`` frames (as returned by ``frame_of``), oldest first.
+        actions: the ``m - 1`` actions between them.
+        obs: the real env's last observation.
+        infos: the real env's ``info`` of each frame.
+        waited: extra steps taken (the window sliding) until every object was in view.
+        tries: resets it took (1 when the first episode lasted).
+    """
+
+    frames: list[Any]
+    actions: list[Any]
+    obs: Any
+    infos: list[dict[str, Any]] = field(default_factory=list)
+    waited: int = 0
+    tries: int = 1
+
+
+def gather(
+    env: gym.Env,
+    m: int,
+    policy: Callable[[Any], Any],
+    *,
+    seed: int | None = None,
+    burn_in: int = 0,
+    in_view: Callable[[Any], bool] | None = None,
+    max_wait: int = 0,
+    max_tries: int = 10,
+    frame_of: Callable[[Any], Any] | None = None,
+) -> Gathered:
+    """Run ``env`` for ``m`` frames under ``policy(frame) -> action``.
+
+    Each try resets ``env`` (with ``seed`` on the first try; later tries continue the env's own
+    random stream, so the result still depends on ``seed`` alone), takes ``burn_in`` steps,
+    then records ``m`` frames. While ``in_view(last frame)`` is false, it steps on, the window
+    sliding, at most ``max_wait`` extra steps. A try whose episode ends before that is over is
+    dropped; after ``max_tries`` such tries it raises ``RuntimeError``.
+
+    Args:
+        frame_of: the frame of an observation (default: the observation itself).
+    """
+    if m < 1 or max_tries < 1:
+        raise ValueError(f"Expected m >= 1 and max_tries >= 1, got {m}, {max_tries}")
+    frame_of = frame_of or (lambda obs: obs)
+    for attempt in range(max_tries):
+        obs, info = env.reset(seed=seed if attempt == 0 else None)
+        frame, ended = frame_of(obs), False
+        for _ in range(burn_in):
+            obs, _, terminated, truncated, info = env.step(policy(frame))
+            frame, ended = frame_of(obs), terminated or truncated
+            if ended:
+                break
+        if ended:
+            continue
+        frames, infos, waited = [frame], [info], 0
+        actions: list[Any] = []
+        while not ended:
+            if len(frames) == m and (in_view is None or waited >= max_wait or in_view(frames[-1])):
+                return Gathered(frames, actions, obs, infos, waited, attempt + 1)
+            action = policy(frames[-1])
+            obs, _, terminated, truncated, info = env.step(action)
+            frames.append(frame_of(obs))
+            actions.append(action)
+            infos.append(info)
+            ended = terminated or truncated
+            if len(frames) > m:  # still waiting for the objects to come into view
+                frames, actions, infos, waited = frames[1:], actions[1:], infos[1:], waited + 1
+    raise RuntimeError(f"The real env ended within {burn_in + m} steps (plus up to {max_wait} waiting) in {max_tries} tries; lower history m")
+
+
+class Perception:
+    """Frames -> named segmentations -> centroid latents, for one world spec.
+
+    Args:
+        world_spec: the world (frame size, object names and colours).
+        segmenter: the segmentation model Omega.
+    """
+
+    def __init__(self, world_spec: WorldSpec, segmenter: Segmenter):
+        self.world_spec = world_spec
+        self.segmenter = segmenter
+
+    def frame(self, raw: Any) -> np.ndarray:
+        """A rendered frame converted to RGB uint8 and resized to the spec's ``frame_size``."""
+        frame = to_rgb_frame(raw)
+        h, w = self.world_spec.frame_size
+        if frame.shape[:2] == (h, w):
+            return frame
+        return cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
+
+    @staticmethod
+    def check_pixels(env: gym.Env) -> None:
+        """Refuse an env that gives no frames: neither image observations nor ``rgb_array`` renders."""
+        if not is_image_space(env.observation_space) and env.render_mode != "rgb_array":
+            raise ValueError(
+                f"FoundationWorldEnv needs pixel frames: the wrapped env's observations are {env.observation_space} "
+                f"and its render_mode is {env.render_mode!r}; make it with render_mode='rgb_array'"
+            )
+
+    def real_frame(self, env: gym.Env, obs: Any) -> np.ndarray:
+        """The frame of ``env`` after it returned ``obs``: the observation itself when it is an
+        image, else ``env.render()``."""
+        raw = obs if is_image_space(env.observation_space) else env.render()
+        if raw is None or not hasattr(raw, "shape"):
+            raise ValueError(f"Expected the wrapped env to give an image frame, got {type(raw).__name__}: {raw!r:.80}")
+        return self.frame(raw)
+
+    def reset_frames(
+        self, env: gym.Env, m: int, policy: Callable[[Any], Any], seed: int | None, options: dict[str, Any] | None, max_wait: int
+    ) -> tuple[list[np.ndarray], list[Any], dict[str, Any]]:
+        """The frames, actions and ``info`` of an imagined env's reset: handed in through
+        ``options`` (:func:`frames_from_options`), or :func:`gather`-ed from ``env`` under
+        ``policy``, waiting up to ``max_wait`` steps for every object to come into view."""
+        if options:
+            frames, actions = frames_from_options(options, env.action_space, self.frame)
+            return frames, actions, {"reset_waited": 0}
+        got = gather(env, m, policy, seed=seed, in_view=self.in_view, max_wait=max_wait, frame_of=lambda obs: self.real_frame(env, obs))
+        info: dict[str, Any] = {"reset_waited": got.waited}
+        if not is_image_space(env.observation_space):
+            info["real_state"] = np.asarray(got.obs)
+        return got.frames, got.actions, info
+
+    def segment(self, frames: Sequence[np.ndarray]) -> list[Segmentation]:
+        """One segmentation per frame, with the spec's object names as labels."""
+        return self._name_objects(self.segmenter.segment_sequence(frames), frames)
+
+    def in_view(self, frame: np.ndarray) -> bool:
+        """Whether every object of the spec is visible in ``frame``."""
+        return all(mask.any() for mask in self.segment([frame])[0].masks)
+
+    def _name_objects(self, segs: list[Segmentation], frames: Sequence[np.ndarray]) -> list[Segmentation]:
+        """Name the masks of a segmenter that labels by itself: each spec object takes the mask
+        of the first frame whose mean colour is nearest one of its colours, nearest pairs first."""
+        names = list(self.world_spec.object_names)
+        if all(set(names) <= set(s.labels) for s in segs):
+            return segs
+        first = segs[0]
+        colors = [frames[0][m].mean(axis=0) if m.any() else np.full(3, np.inf) for m in first.masks]
+        pairs = sorted(
+            (min(np.linalg.norm(colors[i] - np.asarray(c, float)) for c in self.world_spec.object(n).colors), i, n)
+            for i in range(len(first.labels))
+            for n in names
+        )
+        chosen: dict[str, str] = {}
+        for _, i, n in pairs:
+            if n not in chosen and first.labels[i] not in chosen.values():
+                chosen[n] = first.labels[i]
+        missing = [n for n in names if n not in chosen]
+        if missing:
+            raise ValueError(f"Segmentation found {len(first.labels)} objects, none left for {missing}")
+        out = []
+        for s in segs:
+            idx = [s.labels.index(chosen[n]) for n in names]
+            out.append(Segmentation(names, s.masks[idx], s.extents[idx]))
+        return out
+
+    def latents(self, segs: Sequence[Segmentation]) -> tuple[np.ndarray, int]:
+        """``(T, n, 2)`` centroids of the spec's objects, and how many were backfilled.
+
+        Every object must be visible in the last frame; one hidden in an earlier frame takes
+        its next visible position (counted).
+        """
+        names = self.world_spec.object_names
+        points = [[centroid(s.mask(n)) for n in names] for s in segs]
+        last = points[-1]
+        missing = [n for n, p in zip(names, last) if p is None]
+        if missing:
+            seen = [n for n, p in zip(names, last) if p is not None]
+            raise ValueError(f"Segmentation found no {missing} in the last reset frame (objects found: {seen})")
+        backfilled = 0
+        for t in range(len(points) - 2, -1, -1):
+            for i, p in enumerate(points[t]):
+                if p is None:
+                    points[t][i] = points[t + 1][i]
+                    backfilled += 1
+        return np.asarray(points, float), backfilled
+
+
+RESET_OPTIONS = ("frames", "actions")
+
+
+def frames_from_options(
+    options: dict[str, Any], action_space: gym.Space, to_frame: Callable[[Any], np.ndarray]
+) -> tuple[list[np.ndarray], list[Any]]:
+    """The frames and actions handed to ``reset`` through ``options``, checked.
+
+    ``options["frames"]`` is a non-empty sequence of frames (or an array of them),
+    ``options["actions"]`` the ``len(frames) - 1`` actions between them, each in ``action_space``.
+    """
+    unknown = set(options) - set(RESET_OPTIONS)
+    if unknown or "frames" not in options:
+        raise ValueError(f"Unknown reset options {sorted(options)}; expected 'frames' and 'actions' (or no options)")
+    raw = options["frames"]
+    if isinstance(raw, np.ndarray) and raw.ndim in (3, 4):
+        raw = list(raw)
+    if not isinstance(raw, (list, tuple)) or not raw:
+        raise ValueError(f"Expected options['frames'] to be a non-empty sequence of frames, got {type(raw).__name__}")
+    frames = [to_frame(f) for f in raw]
+    actions = list(options.get("actions", []))
+    if len(actions) != len(frames) - 1:
+        raise ValueError(f"Expected {len(frames) - 1} actions between {len(frames)} frames in options['actions'], got {len(actions)}")
+    for a in actions:
+        if not action_space.contains(a):
+            raise ValueError(f"Expected actions in {action_space}, got {a!r} in options['actions']")
+    return frames, actions
