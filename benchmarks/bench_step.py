@@ -2,7 +2,8 @@
 
 Both run in this process on the same model, the same reset frames and the same action sequence;
 the ratio is the headline. Usage: ``python benchmarks/bench_step.py [--steps 12] [--envs 16] [--dtype auto]``;
-``--compare-dtypes`` times only the fast path in bf16 against fp32.
+``--compare-dtypes`` times only the fast path in bf16 against fp32; ``--modes`` the fast path in
+each prompt mode (with how far objects move per step) and 8 samples a step.
 
 * baseline: ``decoding="free"`` — ``model.generate`` on the whole prompt every step, greedy,
   then the answer is parsed (the paper's way of asking an LLM);
@@ -61,15 +62,22 @@ def run(m: int, steps: int, predictor: str = "llm", **predictor_kwargs) -> dict:
     env = gym.make("FWM-CartPole-v0", history=m, info_latency=True, predictor=predictor, predictor_kwargs=kwargs)
     env.reset(seed=0)
     env.step(0)  # warm-up step (first-call overheads)
-    tokens, latency, passes = [], [], []
+    tokens, latency, passes, moved = [], [], [], []
+    last = None
     t = time.perf_counter()
     for i in range(steps):
         _, _, _, _, info = env.step(i % 2)
         tokens.append(info["predictor"]["tokens_generated"])
         latency.append(info["predictor"]["latency_s"])
         passes.append(info["predictor"].get("forward_passes", float("nan")))  # generate: not counted
+        z = np.array(list(info["latent"].values()))
+        if last is not None:
+            moved.append(float(np.abs(z - last).max()))
+        last = z
     wall = time.perf_counter() - t
     return {
+        "moved_px": float(np.mean(moved)) if moved else 0.0,
+        "step_s_p50": float(np.median(latency)),
         "steps_per_s": steps / wall,
         "tokens_per_step": float(np.mean(tokens)),
         "passes_per_step": float(np.mean(passes)),
@@ -77,13 +85,18 @@ def run(m: int, steps: int, predictor: str = "llm", **predictor_kwargs) -> dict:
     }
 
 
-def run_vec(m: int, steps: int, n: int, batched: bool) -> dict:
+def run_vec(m: int, steps: int, n: int, batched: bool, **predictor_kwargs) -> dict:
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     from fwm_gym.vector import make_vec_env
 
     venv = make_vec_env(
-        "FWM-CartPole-v0", n_envs=n, seed=0, history=m, monitor=False, predictor_kwargs={"sampling": {"temperature": 0.0}, "dtype": DTYPE}
+        "FWM-CartPole-v0",
+        n_envs=n,
+        seed=0,
+        history=m,
+        monitor=False,
+        predictor_kwargs={"sampling": {"temperature": 0.0}, "dtype": DTYPE, **predictor_kwargs},
     )
     if not batched:  # the same envs and shared predictor, each env asking for itself
         venv = DummyVecEnv([lambda e=e: e for e in venv.envs])
@@ -118,6 +131,24 @@ def compare_dtypes(steps: int, n: int, rounds: int = 2) -> None:
         print(f"{label}: bf16 {bf:.2f}, fp32 {fp:.2f} (medians); bf16 / fp32 = {bf / fp:.2f}x")
 
 
+def compare_modes(steps: int, n: int) -> None:
+    """The fast path in each prompt mode (m=4, greedy): 1 env and ``n`` batched envs, and how far
+    the imagined objects move per step (a copying model in ``absolute`` freezes them, and a
+    draft that always matches makes that fast); then the default mode with 8 samples a step."""
+    from fwm_gym.predict.llm.modes import DEFAULT_MODE, MODES
+
+    print(f"CPU: {cpu_name()}; native bf16 (AMX / AVX512-BF16): {native_bf16()}; dtype {resolve_dtype(DTYPE)}")
+    print(f"{'mode':<16} {'1 env steps/s':>13} {'p50 s/step':>10} {'passes/step':>11} {'moved px/step':>13} {n:>3} batched env-steps/s")
+    for mode in MODES:
+        one = run(4, steps, decoding="constrained", mode=mode)
+        many = run_vec(4, steps, n, batched=True, mode=mode)
+        print(
+            f"{mode:<16} {one['steps_per_s']:13.2f} {one['step_s_p50']:10.3f} {one['passes_per_step']:11.1f} {one['moved_px']:13.3f} {many['steps_per_s']:23.1f}"
+        )
+    sampled = run_vec(4, steps, n, batched=True, mode=DEFAULT_MODE, samples=8, sampling={"temperature": 0.7, "top_p": 0.9})
+    print(f"{DEFAULT_MODE}, 8 samples a step (temperature 0.7): {n} batched {sampled['steps_per_s']:.1f} env-steps/s")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=12)
@@ -126,11 +157,15 @@ def main() -> None:
     parser.add_argument("--only-batched", type=int, metavar="M", help="(internal) only run the batched envs at history M, print peak RSS")
     parser.add_argument("--dtype", default="auto", choices=["auto", "bfloat16", "float32"], help="the embedded model's dtype")
     parser.add_argument("--compare-dtypes", action="store_true", help="only time the fast path in bf16 and fp32, alternating, m=4")
+    parser.add_argument("--modes", action="store_true", help="only time the fast path in each prompt mode, and 8 samples a step")
     args = parser.parse_args()
     global DTYPE
     DTYPE = args.dtype
     if args.compare_dtypes:
         compare_dtypes(args.steps, args.envs)
+        return
+    if args.modes:
+        compare_modes(args.steps, args.envs)
         return
     if args.only_batched:
         r = run_vec(args.only_batched, args.steps, args.envs, batched=True)

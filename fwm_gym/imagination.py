@@ -89,6 +89,7 @@ class Imagination:
         self.held = set(static_labels([dict(zip(names, z)) for z in xy])) if drop_static else set()
         self.track = LatentTrack(names, np.asarray(xy, float), [*actions, None])
         self.reference = self.track.xy[-1].copy()
+        self.observed = len(self.track.xy)
         plate = background_plate(frames, [s.extents for s in segs], world_spec.background)
         self.rebuilder = FrameRebuilder(frames[-1], segs[-1].extents, plate)
         self.slot = slot
@@ -119,7 +120,9 @@ class Imagination:
 
     def request(self, action: Any) -> PredictionRequest:
         """What the predictor is asked for the step taken with ``action``."""
-        return PredictionRequest.for_world(self.world_spec, self.track.xy, [*self.track.actions[:-1], action], self.held, slot=self.slot)
+        return PredictionRequest.for_world(
+            self.world_spec, self.track.xy, [*self.track.actions[:-1], action], self.held, slot=self.slot, observed=self.observed
+        )
 
     def advance(self, action: Any, prediction: Prediction) -> ImaginedStep:
         """Take the step with ``action``, the predictor having answered ``prediction`` to

@@ -2,7 +2,8 @@
 
 The centroid is the mean pixel coordinate of the mask, ``x`` = column and ``y`` = row (the
 paper's formula divides by the image size ``LW``; the centre of mass divides by the mask's
-area, which is what the paper means).
+area, which is what the paper means). :func:`weighted_centroid` counts anti-aliased edge
+pixels by their coverage instead, and :func:`fit_line` estimates velocities over several frames.
 
 Example:
     >>> import numpy as np
@@ -20,7 +21,7 @@ import numpy as np
 
 from fwm_gym.segment.base import Segmentation
 
-__all__ = ["centroid", "centroids", "match_identities", "static_labels", "LatentTrack"]
+__all__ = ["centroid", "weighted_centroid", "centroids", "fit_line", "fit_velocity", "match_identities", "static_labels", "LatentTrack"]
 
 
 def centroid(mask: np.ndarray) -> tuple[float, float] | None:
@@ -29,6 +30,49 @@ def centroid(mask: np.ndarray) -> tuple[float, float] | None:
     if len(xs) == 0:
         return None
     return float(xs.mean()), float(ys.mean())
+
+
+def weighted_centroid(weights: np.ndarray) -> tuple[float, float] | None:
+    """``(x, y)`` centre of mass of a per-pixel coverage map; ``None`` when it is all zero.
+
+    Anti-aliased edge pixels count by the fraction of them the object covers, so the centroid
+    moves smoothly with the object instead of in jumps of whole pixels entering a mask.
+    """
+    weights = np.asarray(weights, float)
+    total = weights.sum()
+    if not total > 0:
+        return None
+    ys, xs = np.indices(weights.shape)
+    return float((xs * weights).sum() / total), float((ys * weights).sum() / total)
+
+
+def fit_line(history: np.ndarray, window: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares straight line through the last ``window`` frames of a ``(T, ...)`` history.
+
+    Returns:
+        The line's value at the last frame and its slope (per frame), each of the shape of one
+        frame. With a single frame the slope is zero.
+    """
+    history = np.asarray(history, float)
+    if window is not None and window < 1:
+        raise ValueError(f"Expected window >= 1, got {window}")
+    h = history[-window:] if window else history
+    if len(h) < 2:
+        return np.array(h[-1]), np.zeros(h.shape[1:])
+    t = np.arange(len(h), dtype=float) - (len(h) - 1) / 2
+    mean = h.mean(axis=0)
+    slope = np.tensordot(t, h - mean, axes=1) / (t**2).sum()
+    return mean + slope * t[-1], slope
+
+
+def fit_velocity(history: np.ndarray, window: int | None = None) -> np.ndarray:
+    """Per-frame velocity: the slope of :func:`fit_line` over the last ``window`` frames.
+
+    Over ``m`` frames the noise of each position is averaged down (the slope's variance is the
+    positions' divided by ``sum((t - mean t)^2)``, 5 for ``m = 4``, against 2 for a difference of
+    two frames).
+    """
+    return fit_line(history, window)[1]
 
 
 def centroids(seg: Segmentation) -> dict[str, tuple[float, float] | None]:

@@ -7,7 +7,9 @@ This is the paper's encoder side, with no Gymnasium adapter logic in it:
   one warm-up loop of the package: the wrapper, the dataset collector and the evaluation use it.
 * :class:`Perception` converts and resizes frames to the world spec's size, segments them
   (:mod:`fwm_gym.segment`), gives the spec's names to masks of a segmenter that labels by
-  itself (SAM), and turns masks into the ``(T, n, 2)`` centroid latent.
+  itself (SAM), and turns masks into the ``(T, n, 2)`` centroid latent: weighted by each
+  pixel's coverage where the segmenter gives it (the colour segmenter does), which makes the
+  centroids sub-pixel precise, else the mean pixel of each mask.
 
 Example:
     >>> import gymnasium as gym
@@ -34,7 +36,7 @@ import cv2
 import gymnasium as gym
 import numpy as np
 
-from fwm_gym.latent import centroid
+from fwm_gym.latent import centroid, weighted_centroid
 from fwm_gym.segment import Segmentation, Segmenter
 from fwm_gym.spec import WorldSpec
 
@@ -237,7 +239,16 @@ class Perception:
         out = []
         for s in segs:
             idx = [s.labels.index(chosen[n]) for n in names]
-            out.append(Segmentation(names, s.masks[idx], s.extents[idx]))
+            out.append(s.select(names, idx))
+        return out
+
+    def points(self, seg: Segmentation) -> list[tuple[float, float] | None]:
+        """The centroid of each spec object in one segmentation (``None``: not visible): from
+        its coverage weights where the segmenter gives them, else from its mask."""
+        out = []
+        for n in self.world_spec.object_names:
+            i = seg.labels.index(n)
+            out.append(centroid(seg.masks[i]) if seg.weights is None else weighted_centroid(seg.weights[i]))
         return out
 
     def latents(self, segs: Sequence[Segmentation]) -> tuple[np.ndarray, int]:
@@ -246,8 +257,8 @@ class Perception:
         Every object must be visible in the last frame; one hidden in an earlier frame takes
         its next visible position (counted).
         """
+        points = [self.points(s) for s in segs]
         names = self.world_spec.object_names
-        points = [[centroid(s.mask(n)) for n in names] for s in segs]
         last = points[-1]
         missing = [n for n, p in zip(names, last) if p is None]
         if missing:

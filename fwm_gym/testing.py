@@ -28,11 +28,11 @@ FAULTS = ("ok", "http500", "garbage", "slow", "drop", "wrong_count", "bad_shape"
 
 def copy_last_line(prompt: str, body: dict[str, Any]) -> str:
     """A 'model' that repeats the numbers of the prompt's last history line."""
-    lines = [line for line in prompt.split("\n") if re.match(r"t=\d+: ", line)]
+    lines = [line for line in prompt.split("\n")[:-1] if re.match(r"t=\d+: ", line)]  # the last one is the open line
     if not lines:
         return " nothing to copy"
-    values = lines[-1].split(": ", 1)[1].rsplit(", action=", 1)[0]
-    return " " + values + ", action="
+    values = re.sub(r"^action=[^,]*, ", "", lines[-1].split(": ", 1)[1])  # a difference mode's leading action
+    return " " + values.rsplit(", action=", 1)[0] + ", action="
 
 
 def embedded_answerer() -> Callable[[str, dict[str, Any]], str]:

@@ -247,7 +247,7 @@ def test_predictor_prompt_reuses_lines_yet_equals_a_fresh_build():
         supports_constrained = True
 
     spec = load_spec("cartpole")
-    predictor = LLMPredictor(spec, Backend(), max_context_steps=6)
+    predictor = LLMPredictor(spec, Backend(), mode="absolute", max_context_steps=6)
     fmt = PromptFormat.from_spec(spec)
     names = spec.object_names
     rng = np.random.default_rng(0)
@@ -314,11 +314,11 @@ def test_a_prompt_past_the_models_context_is_a_clear_error(tiny):
     xy = np.array([[h[o] for o in names] for h in history])
     requests = [PredictionRequest.for_world(spec, xy, [0] * 6, slot=s) for s in (0, 1)]
     with pytest.raises(BackendError, match=f"context of {context}"):
-        LLMPredictor(spec, backend).predict(requests)
-    predictions = LLMPredictor(spec, backend, on_backend_error="fallback").predict(requests)
+        LLMPredictor(spec, backend, mode="absolute").predict(requests)
+    predictions = LLMPredictor(spec, backend, mode="absolute", on_backend_error="fallback").predict(requests)
     assert [p.fallback for p in predictions] == ["constant_velocity"] * 2
     assert [p.stats["backend_errors"] for p in predictions] == [3, 3]  # the first try and two resamples
-    fits = LLMPredictor(spec, backend, max_context_steps=2).predict(requests)
+    fits = LLMPredictor(spec, backend, mode="absolute", max_context_steps=2).predict(requests)
     assert all("backend_errors" not in p.stats and p.stats["tokens_generated"] > 0 for p in fits)
 
 

@@ -167,15 +167,17 @@ def test_llm_rollout_is_seeded(temperature):
     assert rollout(11) == rollout(11)
 
 
-def test_free_decoding_answers_in_the_template():
+@pytest.mark.parametrize("mode, start", [("absolute", "cart x="), ("smooth-velocity", "cart dx=")])
+def test_free_decoding_answers_in_the_template(mode, start):
     # Greedy free-form completion of the open line parses on the first try (a prompt ending
     # in a space once made the model write "1: cart ..." and every answer fall back).
-    env = gym.make("FWM-CartPole-v0", predictor_kwargs={"decoding": "free", "sampling": {"temperature": 0.0, "max_new_tokens": 24}})
+    kwargs = {"mode": mode, "decoding": "free", "sampling": {"temperature": 0.0, "max_new_tokens": 24}}
+    env = gym.make("FWM-CartPole-v0", predictor_kwargs=kwargs)
     env.reset(seed=2)
     for a in (1, 0):
         _, _, _, _, info = env.step(a)
         assert info["prediction"]["fallback"] is None, info["predictor"]
-        assert info["predictor"]["answers"][0].lstrip().startswith("cart x=")
+        assert info["predictor"]["answers"][0].lstrip().startswith(start)
     assert info["fallbacks"] == {}
 
 

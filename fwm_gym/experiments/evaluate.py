@@ -150,7 +150,7 @@ def _summarise(world: World, rollouts: list[dict[str, Any]], k: int) -> dict[str
     return row
 
 
-def resolve_predictor(name: str, world: str | World, m: int) -> Any:
+def resolve_predictor(name: str, world: str | World, m: int, **kwargs: Any) -> Any:
     """A predictor from its command-line name.
 
     ``"llm"``, ``"llamacpp"``, ``"constant-velocity"``, ``"mlp:PATH"`` / ``"lstm:PATH"`` (a
@@ -175,7 +175,7 @@ def resolve_predictor(name: str, world: str | World, m: int) -> Any:
                 f"The {kind} baseline needs trained weights: '{kind}:PATH'; train them with: fwm-gym train --kind {kind} --data DATA --m {m} --out PATH"
             )
         return load_baseline(path.format(m=m))
-    return make_predictor(kind, get_world(world).world_spec)
+    return make_predictor(kind, get_world(world).world_spec, **kwargs)
 
 
 def run_grid(

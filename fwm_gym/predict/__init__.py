@@ -13,6 +13,7 @@ from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest, P
 from fwm_gym.predict.guard import guarded
 from fwm_gym.predict.kinematic import KINDS, KinematicPredictor, constant_acceleration, constant_velocity, frozen
 from fwm_gym.predict.llm import BackendError, LLMBackend, LLMPredictor, SamplingConfig
+from fwm_gym.predict.llm.modes import DEFAULT_MODE, MODES, get_mode
 from fwm_gym.spec import WorldSpec
 
 __all__ = [
@@ -33,7 +34,7 @@ __all__ = [
     "make_predictor",
 ]
 
-PREDICTORS = ("llm", "llamacpp", "http", *KINDS)
+PREDICTORS = ("llm", *(f"llm-{mode}" for mode in MODES), "llamacpp", "http", *KINDS)
 
 
 def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
@@ -42,7 +43,9 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
     * ``"llm"`` — the embedded Gemma 3 270M on ``transformers``. Keywords: ``dtype``
       (``"auto"``: bf16 where the CPU has native bf16, else ``"float32"``), ``sampling`` (dict of :class:`SamplingConfig` fields), ``decoding``
       (``"constrained"`` or ``"free"``), ``max_resamples``, ``max_context_steps``,
-      ``prefix_cache``, ``restricted_head``, ``speculate``.
+      ``prefix_cache``, ``restricted_head``, ``speculate``, ``mode`` (``"absolute"``, the paper's
+      lines; ``"velocity"``; ``"acceleration"``: see :mod:`fwm_gym.predict.llm.modes`) and
+      ``samples`` (answers per step, the median used). ``"llm-<mode>"`` names a mode directly.
     * ``"llamacpp"`` — the embedded GGUF on llama.cpp (optional extra ``llamacpp``). Keywords:
       ``model_path``, ``n_ctx``, ``threads``, and the predictor's ``sampling``, ``decoding``,
       ``max_resamples``, ``max_context_steps``, ``on_backend_error``.
@@ -50,8 +53,11 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
       ``base_url`` (required), ``model``, ``api_key_env``, ``timeout_s``, ``retries``,
       ``backoff_s``, ``max_concurrency``, and the predictor's ``sampling``, ``max_resamples``,
       ``max_context_steps``, ``on_backend_error``.
-    * ``"frozen"``, ``"constant-velocity"``, ``"constant-acceleration"`` — no keywords.
+    * ``"frozen"``, ``"constant-velocity"``, ``"constant-acceleration"``, ``"linear-fit"``,
+      ``"quadratic-fit"`` (least-squares fits over the last frames) — no keywords.
     """
+    if name.startswith("llm-"):  # llm-velocity: the embedded LLM in that prompt mode
+        return make_predictor("llm", spec, **{"mode": name[len("llm-") :], **kwargs})
     if name in KINDS:
         if kwargs:
             raise ValueError(f"The {name} predictor takes no arguments, got {sorted(kwargs)}")
@@ -61,6 +67,7 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
         from fwm_gym.predict.llm.transformers_backend import TransformersBackend
 
         kwargs = dict(kwargs)
+        get_mode(kwargs.get("mode", DEFAULT_MODE))  # a bad mode is refused before the model loads
         backend_kwargs = {k: kwargs.pop(k) for k in ("prefix_cache", "restricted_head", "speculate") if k in kwargs}
         model, tokenizer = load_embedded(kwargs.pop("dtype", "auto"))
         sampling = SamplingConfig(**kwargs.pop("sampling", {}))

@@ -36,6 +36,8 @@ class PredictionRequest:
         t0: the step index of ``history[0]`` (numbering of prompt lines).
         slot: which episode stream this is (from :meth:`Predictor.open_slot`); predictors may
             keep per-slot state such as a KV cache, and per-slot random streams.
+        observed: how many leading rows of ``history`` are segmented real frames (noisy);
+            the rows after them were imagined.
     """
 
     names: tuple[str, ...]
@@ -46,6 +48,7 @@ class PredictionRequest:
     max_step: float = float("inf")
     t0: int = 0
     slot: int = 0
+    observed: int = 0
 
     def __post_init__(self) -> None:
         self.names = tuple(self.names)

@@ -2,15 +2,20 @@
 
 * ``frozen``: the last latent held (what a model that only copies gives);
 * ``constant-velocity``: ``z_T + (z_T - z_{T-1})`` (also the guard's fallback);
-* ``constant-acceleration``: ``z_T + v_T + (v_T - v_{T-1})`` with ``v_t = z_t - z_{t-1}``.
+* ``constant-acceleration``: ``z_T + v_T + (v_T - v_{T-1})`` with ``v_t = z_t - z_{t-1}``;
+* ``linear-fit``: the least-squares line through the last :data:`FIT_WINDOW` latents, one step
+  on (:func:`fwm_gym.latent.fit_line`): constant velocity with the noise of the segmented
+  centroids averaged over the window instead of doubled by one difference;
+* ``quadratic-fit``: the least-squares parabola through the last :data:`FIT_WINDOW` latents,
+  one step on (constant acceleration, its noise averaged likewise).
 
 With too short a history each falls back to the next simpler one (no motion seen yet).
 
 Example:
     >>> import numpy as np
     >>> req = PredictionRequest(("a",), np.array([[[0.0, 2.0]], [[1.0, 2.0]], [[3.0, 2.0]]]), [0, 1, 1], (10, 10))
-    >>> [KinematicPredictor(kind).predict([req])[0].xy.tolist() for kind in KINDS]
-    [[[3.0, 2.0]], [[5.0, 2.0]], [[6.0, 2.0]]]
+    >>> [KinematicPredictor(kind).predict([req])[0].xy.round(2).tolist() for kind in KINDS]
+    [[[3.0, 2.0]], [[5.0, 2.0]], [[6.0, 2.0]], [[4.33, 2.0]], [[6.0, 2.0]]]
 """
 
 from __future__ import annotations
@@ -19,9 +24,14 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from fwm_gym.latent import fit_line
 from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest
 
-__all__ = ["KINDS", "KinematicPredictor", "frozen", "constant_velocity", "constant_acceleration"]
+__all__ = ["KINDS", "FIT_WINDOW", "KinematicPredictor", "frozen", "constant_velocity", "constant_acceleration", "linear_fit", "quadratic_fit"]
+
+FIT_WINDOW = 4
+"""Latents the fits take: the shipped specs' reset history ``m`` (older frames, or the
+predictions that replace them, would let a change of velocity at reset linger)."""
 
 
 def frozen(history: np.ndarray) -> np.ndarray:
@@ -45,10 +55,30 @@ def constant_acceleration(history: np.ndarray) -> np.ndarray:
     return 3 * history[-1] - 3 * history[-2] + history[-3]
 
 
+def linear_fit(history: np.ndarray) -> np.ndarray:
+    """The least-squares line through the last :data:`FIT_WINDOW` latents at ``T + 1``."""
+    z, v = fit_line(np.asarray(history, float), FIT_WINDOW)
+    return z + v
+
+
+def quadratic_fit(history: np.ndarray) -> np.ndarray:
+    """The least-squares parabola through the last :data:`FIT_WINDOW` latents at ``T + 1``;
+    with fewer than three latents, :func:`linear_fit`."""
+    h = np.asarray(history, float)[-FIT_WINDOW:]
+    if len(h) < 3:
+        return linear_fit(h)
+    t = np.arange(len(h), dtype=float) - (len(h) - 1)  # the last latent at t = 0
+    basis = np.stack([np.ones_like(t), t, t**2], 1)
+    coef = np.linalg.lstsq(basis, h.reshape(len(h), -1), rcond=None)[0]
+    return np.asarray((np.array([1.0, 1.0, 1.0]) @ coef).reshape(h.shape[1:]))
+
+
 KINDS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
     "frozen": frozen,
     "constant-velocity": constant_velocity,
     "constant-acceleration": constant_acceleration,
+    "linear-fit": linear_fit,
+    "quadratic-fit": quadratic_fit,
 }
 
 
@@ -56,7 +86,8 @@ class KinematicPredictor(BasePredictor):
     """One of :data:`KINDS` as a :class:`~fwm_gym.predict.base.Predictor`.
 
     Args:
-        kind: ``"frozen"``, ``"constant-velocity"`` or ``"constant-acceleration"``.
+        kind: one of :data:`KINDS` (``"frozen"``, ``"constant-velocity"``,
+            ``"constant-acceleration"``, ``"linear-fit"``, ``"quadratic-fit"``).
     """
 
     batched = True  # numpy on every row: a batch costs what its rows cost

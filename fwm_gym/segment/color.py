@@ -8,7 +8,9 @@ a blue axle than to black). Instead every pixel is projected onto the segment fr
 background to each object colour; the colour with the smallest residual wins, and ``alpha``
 says how much of the pixel is that colour: ``alpha >= core_alpha`` puts it in the object's mask
 (used for centroids), a smaller ``alpha`` only in its extent (moved along when a frame is
-rebuilt, so that no faint outline is left behind).
+rebuilt, so that no faint outline is left behind). In palette mode each object also gets its
+per-pixel coverage near its mask (a pixel where two objects meet unmixed into both), from which
+:class:`~fwm_gym.perception.Perception` takes sub-pixel centroids.
 
 Two modes:
 
@@ -57,6 +59,12 @@ class ColorSegmenterConfig:
         edge_px: the extent reaches at most this many pixels beyond the mask.
         n_colors: discovery mode, the number of k-means colours (background included).
         merge_distance: discovery mode, k-means centres closer than this RGB distance are merged.
+        soft: palette mode, also give each object's per-pixel coverage over its extent
+            (:attr:`Segmentation.weights`), from which centroids are sub-pixel precise.
+        soft_px: the coverage is counted at most this many pixels beyond the mask.
+        pair_margin: a pixel is unmixed as a blend of two object colours (and the background)
+            only when that explains it better than one colour by this RGB distance (one colour
+            fits any pixel a little better with a second one: the uint8 rounding).
     """
 
     core_alpha: float = 0.5
@@ -67,6 +75,9 @@ class ColorSegmenterConfig:
     edge_px: int = 2
     n_colors: int = 8
     merge_distance: float = 24.0
+    soft: bool = True
+    soft_px: int = 1
+    pair_margin: float = 1.0
 
 
 def check_frame(frame: np.ndarray) -> np.ndarray:
@@ -171,6 +182,47 @@ class ColorSegmenter:
         index = np.where(best_resid < cfg.max_residual, best, -1)
         return index, best_alpha, best_alpha >= cfg.core_alpha
 
+    def _coverage(self, frame: np.ndarray) -> np.ndarray:
+        """``(K, H, W)``: the fraction of each pixel covered by each colour.
+
+        Each pixel is unmixed as the background plus one colour, or plus two (where two objects
+        meet, say a pole drawn over a cart), whichever explains it best; a pixel that neither
+        explains within ``max_residual`` is covered by nothing.
+        """
+        cfg = self.config
+        assert self.background is not None and self._colors is not None, "segment after fit()"
+        full = (frame.astype(np.float32) - self.background).reshape(-1, 3)
+        # Only pixels off the background can be covered (most of a frame is background).
+        where = np.flatnonzero(np.abs(full).max(1) > 0)
+        d = full[where]
+        span = self._colors - self.background[None]  # (K, 3)
+        k = len(span)
+        single = np.clip(d @ span.T / (span**2).sum(1), 0.0, 1.0)  # (P, K)
+        resid = np.stack([np.linalg.norm(d - single[:, j, None] * span[j], axis=1) for j in range(k)], 1)
+        best = resid.argmin(1)
+        cover = np.zeros_like(single)
+        rows = np.arange(len(d))
+        cover[rows, best] = single[rows, best]
+        best_resid = resid[rows, best]
+        for i in range(k):
+            for j in range(i + 1, k):
+                a = np.stack([span[i], span[j]], 1)  # (3, 2)
+                gram = a.T @ a
+                if abs(np.linalg.det(gram)) < 1e-6 * float(np.abs(gram).max()) ** 2:
+                    continue  # collinear colours: one explains what the pair does
+                ab = np.clip(d @ a @ np.linalg.inv(gram), 0.0, 1.0)  # gram is symmetric
+                total = ab.sum(1, keepdims=True)
+                ab = np.where(total > 1.0, ab / np.maximum(total, 1e-9), ab)
+                r = np.linalg.norm(d - ab @ a.T, axis=1)
+                better = r < best_resid - cfg.pair_margin
+                cover[better] = 0.0
+                cover[better, i], cover[better, j] = ab[better, 0], ab[better, 1]
+                best_resid = np.where(better, r, best_resid)
+        cover[best_resid >= cfg.max_residual] = 0.0
+        out = np.zeros((len(full), k), np.float32)
+        out[where] = cover
+        return out.T.reshape(k, *frame.shape[:2])
+
     def _clean(self, mask: np.ndarray) -> np.ndarray:
         cfg = self.config
         m: np.ndarray = mask.astype(np.uint8)
@@ -194,15 +246,25 @@ class ColorSegmenter:
         if self.discovery:
             raise RuntimeError("Discovery mode segments sequences (identity needs tracking): use segment_sequence")
         frame = check_frame(frame)
+        cfg = self.config
         index, _, core = self._assign(frame)
         owner = np.asarray(self._owner)
-        masks, extents = [], []
+        cover = self._coverage(frame) if cfg.soft else None
+        masks, extents, weights = [], [], []
         for name in self.labels:
-            member = np.isin(index, np.flatnonzero(owner == name))
+            mine = np.flatnonzero(owner == name)
+            member = np.isin(index, mine)
             mask = self._clean(member & core)
+            extent = self._extent(mask, member)
             masks.append(mask)
-            extents.append(self._extent(mask, member))
-        return Segmentation(list(self.labels), np.asarray(masks, bool), np.asarray(extents, bool))
+            extents.append(extent)
+            if cover is not None:
+                # Only near the object's own pixels: elsewhere its colour is other structures
+                # (the track line) or noise.
+                near = cv2.dilate(mask.astype(np.uint8), np.ones((2 * cfg.soft_px + 1,) * 2, np.uint8)).astype(bool)
+                weights.append(np.where(near, cover[mine].sum(0), 0.0))
+        soft = np.asarray(weights, np.float32) if cover is not None else None
+        return Segmentation(list(self.labels), np.asarray(masks, bool), np.asarray(extents, bool), soft)
 
     def _components(self, frame: np.ndarray) -> list[tuple[str, np.ndarray, np.ndarray]]:
         index, _, core = self._assign(frame)

@@ -1,15 +1,20 @@
 """The LLM predictor: Algorithm 1's prompt to a language model, its answer back to centroids.
 
-The predictor knows the world (which coordinates are predicted, the prompt fragments, what
-displacement is plausible); a *backend* knows a model. A backend that can constrain decoding
-(``generate_numbers``) writes only digits into the template's gaps, so its answer always
-parses; any backend can ``complete`` free text, which is parsed with
-:func:`fwm_gym.predict.llm.prompt.parse_line`.
+The predictor knows the world (the prompt fragments, the mode of the lines); each request says
+which coordinates are predicted and what displacement is plausible; a *backend* knows a model.
+A backend that can constrain decoding (``generate_numbers``) writes only digits into the
+template's gaps, so its answer always parses; any backend can ``complete`` free text, which is
+parsed with :func:`fwm_gym.predict.llm.prompt.parse_line`.
+
+The *mode* (:mod:`fwm_gym.predict.llm.modes`) decides what the lines hold: the centroids (the
+paper's), their per-frame motion, or its change. With ``samples=n`` each request is answered
+``n`` times in the same batched call (rows of their own); the coordinate-wise median is the
+prediction, and the samples' spread and the fraction of them that is unsafe are in its stats.
 
 When an answer is unusable (does not parse, or fails the guard's checks: a displacement past the
 request's ``max_step``, say) the predictor resamples up to ``max_resamples`` times; if none is
-usable it answers NaN with the problems in its stats, and the guard
-(:func:`fwm_gym.predict.guard.guarded`) puts constant velocity in its place, counted.
+usable, the guard (:func:`fwm_gym.predict.guard.guarded`) puts constant velocity in its place,
+counted.
 """
 
 from __future__ import annotations
@@ -22,21 +27,30 @@ import numpy as np
 
 from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest
 from fwm_gym.predict.guard import guarded, unusable
-from fwm_gym.predict.kinematic import constant_velocity
 from fwm_gym.predict.llm.backend import BackendError, LLMBackend, NumberJob, SamplingConfig
+from fwm_gym.predict.llm.modes import DEFAULT_MODE, Mode, get_mode
 from fwm_gym.predict.llm.prompt import Field, ParseError, PromptFormat, format_number
+from fwm_gym.safety import is_safe
 from fwm_gym.spec import WorldSpec
 
 __all__ = ["LLMPredictor"]
+
+Ask = tuple[PromptFormat, str, list[str]]  # format, prompt, draft
 
 
 class LLMPredictor(BasePredictor):
     """Predicts the next centroids with a language model.
 
     Args:
-        spec: the world (its prompt fragments; what is predicted comes with each request).
+        spec: the world (its prompt fragments and safety predicate; what is predicted comes
+            with each request).
         backend: the model, e.g. :class:`fwm_gym.predict.llm.transformers_backend.TransformersBackend`.
-        sampling: temperature / top-p.
+        sampling: temperature / top-p (default: greedy in the difference modes, where a sampled
+            digit of a motion is integrated into every later position; the paper's top-p
+            sampling in ``"absolute"``).
+        mode: ``"absolute"`` (default, the paper's lines), ``"velocity"``, ``"smooth-velocity"``
+            or ``"acceleration"`` (see :mod:`fwm_gym.predict.llm.modes` and ``docs/fidelity.md``).
+        samples: answers per request (``> 1`` with a temperature above 0: the median is used).
         decoding: ``"constrained"`` (numbers only, the default where the backend supports it)
             or ``"free"`` (free-form completion, parsed afterwards; the paper's setting).
         max_resamples: new samples drawn for an unusable answer before falling back.
@@ -52,6 +66,8 @@ class LLMPredictor(BasePredictor):
         spec: WorldSpec,
         backend: LLMBackend,
         sampling: SamplingConfig | None = None,
+        mode: str = DEFAULT_MODE,
+        samples: int = 1,
         decoding: str = "constrained",
         max_resamples: int = 2,
         max_context_steps: int = 256,
@@ -63,72 +79,104 @@ class LLMPredictor(BasePredictor):
             raise ValueError(f"Backend {type(backend).__name__} cannot constrain decoding; use decoding='free'")
         if on_backend_error not in ("raise", "fallback"):
             raise ValueError(f"Expected on_backend_error 'raise' or 'fallback', got {on_backend_error!r}")
-        self.on_backend_error = on_backend_error
         if max_resamples < 0 or max_context_steps < 1:
             raise ValueError(f"Expected max_resamples >= 0 and max_context_steps >= 1, got {max_resamples}, {max_context_steps}")
+        if int(samples) < 1:
+            raise ValueError(f"Expected samples >= 1, got {samples!r}")
         super().__init__()
         self.spec = spec
         self.backend = backend
+        self.mode: Mode = get_mode(mode)
+        self.samples = int(samples)
         self.deterministic = backend.deterministic
         self.batched = backend.batched
-        self.sampling = sampling or SamplingConfig()
+        self.sampling = sampling or (SamplingConfig() if self.mode.order == 0 else SamplingConfig(temperature=0.0))
         self.decoding = decoding
+        self.on_backend_error = on_backend_error
         self.max_resamples = max_resamples
         self.max_context_steps = max_context_steps
         self._window_start: dict[int, int] = {}
-        self._lines: dict[int, tuple] = {}  # slot -> (key, latents, actions, formatted lines)
+        self._lines: dict[int, tuple] = {}  # slot -> (key, values, actions, formatted lines)
+
+    def _rows(self, slot: int) -> list[int]:
+        """The backend slots (KV caches, random streams) of ``slot``'s samples."""
+        return [slot * self.samples + j for j in range(self.samples)]
 
     def reset(self, slot: int, seed: int | None) -> None:
         self._window_start[slot] = 0
         self._lines.pop(slot, None)
-        self.backend.reset(slot, seed)
+        for j, row in enumerate(self._rows(slot)):  # one stream per sample, none shared with other seeds
+            self.backend.reset(row, seed if seed is None or self.samples == 1 else int(np.random.default_rng([seed, j]).integers(2**31)))
 
     def _prompt(self, req: PredictionRequest, fmt: PromptFormat) -> str:
         start = self._window_start.get(req.slot, 0)
         if len(req.history) - start > self.max_context_steps:
             start = len(req.history) - self.max_context_steps // 2 - 1
             self._window_start[req.slot] = start
-        rows, actions, t0 = req.history[start:], list(req.actions[start:]), req.t0 + start
+        order = self.mode.order
+        values, actions = self.mode.values(req.history[start:], max(0, req.observed - start)), list(req.actions[start:])
+        # The line of frame t holds the action taken there (absolute) or the one that led to it.
+        line_actions = actions[order - 1 : len(actions) - 1] if fmt.action_first else actions
+        t0 = req.t0 + start + order
         # The history only grows by a line a step: the lines written for this slot's previous
-        # prompt are reused as far as their latents and actions are unchanged (formatting
-        # every line of a long episode for 16 envs took 15% of a batched step).
-        key = (t0, req.names, fmt.spec)
+        # prompt are reused as far as their values and actions are unchanged (formatting every
+        # line of a long episode for 16 envs took 15% of a batched step).
+        key = (t0, req.names, fmt.spec, self.mode)
         old = self._lines.get(req.slot)
         n = 0
         if old is not None and old[0] == key:
-            k = min(len(old[1]), len(rows))
-            same = (old[1][:k] == rows[:k]).all(axis=(1, 2)) & np.array([a is b or np.array_equal(a, b) for a, b in zip(old[2], actions)], bool)
+            k = min(len(old[1]), len(values))
+            same = (old[1][:k] == values[:k]).all(axis=(1, 2)) & np.array(
+                [a is b or np.array_equal(a, b) for a, b in zip(old[2], line_actions)], bool
+            )
             n = k if same.all() else int(np.argmin(same))
         lines: list[str] = (list(old[3][:n]) if old is not None and n else []) + [
-            fmt.format_line(t0 + i, dict(zip(req.names, rows[i])), actions[i]) for i in range(n, len(rows))
+            fmt.format_line(t0 + i, dict(zip(req.names, values[i] + self.mode.offset)), line_actions[i]) for i in range(n, len(values))
         ]
-        self._lines[req.slot] = (key, rows.copy(), actions, lines)
-        return fmt.spec.r1 + "".join(line + "\n" for line in lines) + fmt.spec.r3.format(t=t0 + len(lines))
+        self._lines[req.slot] = (key, values.copy(), line_actions, lines)
+        header = fmt.spec.r1 + (self.mode.note + "\n" if self.mode.note else "")
+        return header + "".join(line + "\n" for line in lines) + fmt.open_line(t0 + len(lines), actions[-1])
 
     def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
-        """Predictions for many envs. Their first attempts go to the backend together (one
-        forward pass for all rows, or one concurrent round of requests, where it batches);
-        resamples go one by one."""
+        """Predictions for many envs. The first attempts of all their samples go to the backend
+        together (one forward pass for all rows, or one concurrent round of requests, where it
+        batches); resamples go one by one."""
         asks = [self._prepare(r) for r in requests]
-        first: list[Any] = [None] * len(requests)
-        if len(requests) > 1 and self.decoding == "free":
-            first = self.backend.complete_batch([(r.slot, prompt.rstrip(" ")) for r, (_, prompt, _) in zip(requests, asks)], self.sampling)
-        elif len(requests) > 1:
-            jobs = [NumberJob(r.slot, prompt, fmt.pieces(), fmt.grammar, draft) for r, (fmt, prompt, draft) in zip(requests, asks)]
+        jobs = [(row, r, ask) for r, ask in zip(requests, asks) for row in self._rows(r.slot)]
+        first: list[Any] = [None] * len(jobs)
+        if len(jobs) > 1 and self.decoding == "free":
+            first = self.backend.complete_batch([(row, prompt.rstrip(" ")) for row, _, (_, prompt, _) in jobs], self.sampling)
+        elif len(jobs) > 1:
+            number_jobs = [NumberJob(row, prompt, fmt.pieces(), fmt.grammar, draft) for row, _, (fmt, prompt, draft) in jobs]
             try:
-                answers = self.backend.generate_numbers_batch(jobs, self.sampling)
+                answers = self.backend.generate_numbers_batch(number_jobs, self.sampling)
             except BackendError:
                 if self.on_backend_error == "raise":
                     raise
                 answers = None  # each request asks again alone, and its failure is counted there
             if answers is not None:
-                first = [(self._joined(fmt, texts), st) for (fmt, _, _), (texts, st) in zip(asks, answers)]
-        return [self._predict_one(r, a, f) for r, a, f in zip(requests, asks, first)]
+                first = [(self._joined(ask[0], texts), st) for (_, _, ask), (texts, st) in zip(jobs, answers)]
+        answered = [self._predict_one(row, r, ask, f) for (row, r, ask), f in zip(jobs, first)]
+        return [self._combine(r, answered[i * self.samples : (i + 1) * self.samples]) for i, r in enumerate(requests)]
 
-    def _prepare(self, req: PredictionRequest) -> tuple[PromptFormat, str, list[str]]:
+    def _combine(self, req: PredictionRequest, samples: list[Prediction]) -> Prediction:
+        """One prediction from a request's samples: the coordinate-wise median of the usable ones."""
+        if len(samples) == 1:
+            return samples[0]
+        good = [p for p in samples if p.fallback != "constant_velocity"]
+        pool = np.stack([p.xy for p in good or samples])
+        stats: dict[str, Any] = {k: sum(p.stats.get(k, 0) for p in samples) for k in ("tokens_generated", "tokens_prefilled", "forward_passes")}
+        stats["latency_s"] = max(p.stats.get("latency_s", 0.0) for p in samples)  # decoded together
+        stats["answers"] = [a for p in samples for a in p.stats.get("answers", [])]
+        stats.update(samples=len(samples), usable_samples=len(good), sample_xy=[p.xy.tolist() for p in samples], spread=np.std(pool, axis=0).tolist())
+        stats["p_unsafe"] = float(np.mean([not is_safe(self.spec, dict(zip(req.names, map(tuple, p.xy)))) for p in samples]))
+        return Prediction(np.median(pool, axis=0), None if good else "constant_velocity", stats)
+
+    def _prepare(self, req: PredictionRequest) -> Ask:
         """The request's prompt format, prompt and draft."""
         fields = [Field(n, c) for n, row in zip(req.names, req.mask) for c, on in zip(("x", "y"), row) if on]
-        fmt = PromptFormat(self.spec.prompt, fields)
+        decimals = self.spec.prompt.decimals + (1 if self.mode.order else 0)  # motions are a few tenths of a pixel
+        fmt = PromptFormat(self.spec.prompt, fields, self.mode.prefix, self.mode.action_first, decimals)
         return fmt, self._prompt(req, fmt), self._draft(req, fmt)
 
     @staticmethod
@@ -137,22 +185,21 @@ class LLMPredictor(BasePredictor):
         return "".join(p + v for p, v in zip(fmt.pieces(), texts))
 
     def _draft(self, req: PredictionRequest, fmt: PromptFormat) -> list[str]:
-        """A draft for a backend that verifies drafts (it never changes the answer): the
-        constant-velocity guess, which is the last line itself where the model has been
-        repeating it (the embedded model mostly does) and its extrapolation where the model has
-        been moving the object."""
-        guess = constant_velocity(req.history)
-        return [format_number(float(guess[req.names.index(f.obj), f.index]), fmt.spec.decimals) for f in fmt.fields]
+        """A draft for a backend that verifies drafts (it never changes the answer): what the
+        mode's copying model would write (:meth:`Mode.draft`)."""
+        guess = self.mode.draft(req.history, req.observed)
+        guess = guess + self.mode.offset
+        return [format_number(float(guess[req.names.index(f.obj), f.index]), fmt.decimals) for f in fmt.fields]
 
-    def _ask(self, req: PredictionRequest, fmt: PromptFormat, prompt: str, draft: list[str]) -> tuple[str, dict[str, Any]]:
+    def _ask(self, row: int, fmt: PromptFormat, prompt: str, draft: list[str]) -> tuple[str, dict[str, Any]]:
         if self.decoding == "constrained":
-            texts, s = self.backend.generate_numbers(req.slot, prompt, fmt.pieces(), fmt.grammar, self.sampling, draft)
+            texts, s = self.backend.generate_numbers(row, prompt, fmt.pieces(), fmt.grammar, self.sampling, draft)
             return self._joined(fmt, texts), s
         # A completion prompt must not end in a space: the tokenizer would split it off the
         # next word (" cart"), and the model then writes something else.
-        return self.backend.complete(req.slot, prompt.rstrip(" "), self.sampling)
+        return self.backend.complete(row, prompt.rstrip(" "), self.sampling)
 
-    def _predict_one(self, req: PredictionRequest, ask: tuple[PromptFormat, str, list[str]], prefetched: Any = None) -> Prediction:
+    def _predict_one(self, row: int, req: PredictionRequest, ask: Ask, prefetched: Any = None) -> Prediction:
         fmt, prompt, draft = ask
         last = req.history[-1]
         stats: dict[str, Any] = {"tokens_generated": 0, "tokens_prefilled": 0, "latency_s": 0.0, "answers": []}
@@ -165,7 +212,7 @@ class LLMPredictor(BasePredictor):
                         raise prefetched
                     answer, s = prefetched
                 else:
-                    answer, s = self._ask(req, fmt, prompt, draft)
+                    answer, s = self._ask(row, fmt, prompt, draft)
             except BackendError as exc:
                 if self.on_backend_error == "raise":
                     raise
@@ -181,13 +228,14 @@ class LLMPredictor(BasePredictor):
                     stats[key] = stats.get(key, 0) + s[key]
             stats["answers"].append(answer)
             try:
-                values = fmt.parse(answer)
+                parsed = fmt.parse(answer)
             except ParseError as exc:
                 problems.append(str(exc))
                 continue
-            xy = last.copy()
-            for f, v in zip(fmt.fields, values):
-                xy[req.names.index(f.obj), f.index] = v
+            values = np.zeros_like(last)
+            for f, v in zip(fmt.fields, parsed):
+                values[req.names.index(f.obj), f.index] = v
+            xy = np.where(req.mask, self.mode.decode(req.history, values - self.mode.offset), last)
             problem = unusable(req, xy)
             if problem is not None:
                 problems.append(problem)

@@ -93,12 +93,23 @@ class NumberGrammar:
 class PromptFormat:
     """Writes history lines and the open line; knows the fields and the template pieces."""
 
-    def __init__(self, prompt: PromptSpec, fields: Sequence[Field]):
+    def __init__(self, prompt: PromptSpec, fields: Sequence[Field], prefix: str = "", action_first: bool = False, decimals: int | None = None):
+        """Args:
+        prompt: the spec's fragments.
+        fields: the predicted coordinates, in line order.
+        prefix: written before each coordinate's name (``"d"``: the line holds differences).
+        action_first: a line starts with the action that led to it (and the open line with the
+            action the predicted step answers to) instead of ending with its frame's action.
+        decimals: digits after the point (default: the spec's).
+        """
         if not fields:
             raise ValueError("Expected at least one predicted field, got none")
         self.spec = prompt
         self.fields = tuple(fields)
-        self.grammar = NumberGrammar(decimals=prompt.decimals)
+        self.prefix = prefix
+        self.action_first = action_first
+        self.decimals = prompt.decimals if decimals is None else int(decimals)
+        self.grammar = NumberGrammar(decimals=self.decimals)
 
     @classmethod
     def from_spec(cls, spec: WorldSpec, objects: Sequence[str] | None = None) -> PromptFormat:
@@ -113,18 +124,27 @@ class PromptFormat:
         previous = None
         for f in self.fields:
             if f.obj != previous:
-                out.append(("" if previous is None else ", ") + f"{f.obj} {f.coord}=")
+                out.append(("" if previous is None else ", ") + f"{f.obj} {self.prefix}{f.coord}=")
             else:
-                out.append(f" {f.coord}=")
+                out.append(f" {self.prefix}{f.coord}=")
             previous = f.obj
         return out
 
     def format_values(self, latent: Mapping[str, Sequence[float]]) -> str:
-        parts = [p + format_number(float(latent[f.obj][f.index]), self.spec.decimals) for p, f in zip(self.pieces(), self.fields)]
+        parts = [p + format_number(float(latent[f.obj][f.index]), self.decimals) for p, f in zip(self.pieces(), self.fields)]
         return "".join(parts)
 
+    def action_text(self, action: object) -> str:
+        return self.spec.action_format.format(a=format_action(action))
+
     def format_line(self, t: int, latent: Mapping[str, Sequence[float]], action: object) -> str:
-        return self.spec.r2.format(t=t) + self.format_values(latent) + ", " + self.spec.action_format.format(a=format_action(action))
+        if self.action_first:
+            return self.spec.r2.format(t=t) + self.action_text(action) + ", " + self.format_values(latent)
+        return self.spec.r2.format(t=t) + self.format_values(latent) + ", " + self.action_text(action)
+
+    def open_line(self, t: int, action: object = None) -> str:
+        """The line the model completes: ``r3``, and the action it answers to when it comes first."""
+        return self.spec.r3.format(t=t) + (self.action_text(action) + ", " if self.action_first else "")
 
     def build(self, latents: Sequence[Mapping[str, Sequence[float]]], actions: Sequence[object], t0: int = 0) -> str:
         """Algorithm 1: ``r1`` + one line per step + the open line ``r3`` (without its fields)."""
@@ -134,7 +154,7 @@ class PromptFormat:
         return self.spec.r1 + "".join(line + "\n" for line in lines) + self.spec.r3.format(t=t0 + len(lines))
 
     def parse(self, answer: str) -> list[float]:
-        return parse_line(answer, self.fields)
+        return parse_line(answer, self.fields, self.prefix)
 
 
 def format_action(action: object) -> str:
@@ -154,12 +174,13 @@ def format_action(action: object) -> str:
 _NUMBER = r"(-?(?:\d+\.?\d*|\.\d+))"
 
 
-def parse_line(answer: str, fields: Sequence[Field]) -> list[float]:
+def parse_line(answer: str, fields: Sequence[Field], prefix: str = "") -> list[float]:
     """Parse a completed line (``"cart x=75.3, pole x=75.4 y=59.9, action=..."``).
 
     Only the first line is read: a base model continues the table past it. The line must hold
     every field in template order, each as ``name coord=number`` or (after the first coordinate
-    of an object) ``coord=number``; after the last field only ``,`` (the action) may follow.
+    of an object) ``coord=number`` (``prefix`` before ``coord``: ``dx``); after the last field
+    only ``,`` (the action) may follow.
 
     Raises:
         ParseError: missing or misordered fields, a non-finite number, or other text.
@@ -171,11 +192,12 @@ def parse_line(answer: str, fields: Sequence[Field]) -> list[float]:
     values: list[float] = []
     previous = None
     for f in fields:
-        label = rf"{re.escape(f.obj)}\s+{f.coord}" if f.obj != previous else rf"(?:{re.escape(f.obj)}\s+)?{f.coord}"
+        coord = re.escape(prefix + f.coord)
+        label = rf"{re.escape(f.obj)}\s+{coord}" if f.obj != previous else rf"(?:{re.escape(f.obj)}\s+)?{coord}"
         sep = r"\s*" if previous is None else r"\s*,?\s*"
         m = re.compile(sep + label + r"\s*=\s*" + _NUMBER).match(line, pos)
         if m is None:
-            raise ParseError(f"Expected field {f.obj} {f.coord}=<number> at {line[pos : pos + 40]!r} in answer {line!r}")
+            raise ParseError(f"Expected field {f.obj} {prefix}{f.coord}=<number> at {line[pos : pos + 40]!r} in answer {line!r}")
         value = float(m.group(1))
         if not math.isfinite(value):
             raise ParseError(f"Non-finite value for {f.obj} {f.coord} in answer {line!r}")

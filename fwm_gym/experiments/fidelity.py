@@ -1,0 +1,285 @@
+"""``fwm-gym fidelity``: an open-loop benchmark that can tell predictors apart.
+
+The same real starts (:mod:`fwm_gym.experiments.fidelity_starts`: ``m`` reset frames, then
+``k`` real steps) are imagined by every predictor, open loop: the real actions, no feedback.
+Each step is one batched :meth:`~fwm_gym.predict.Predictor.predict` call for up to ``batch``
+rows (one forward pass for all of them with the LLM). Stochastic predictors (names starting
+with ``llm``, or not ``deterministic``) run ``samples`` rollouts per start with distinct seeds,
+as extra rows; their latent is the per-step coordinate-wise median of the rollouts, and the
+fraction of rollouts whose latent leaves the safe set within ``k`` is the predicted
+probability of being unsafe.
+
+Scored per world, policy, predictor and ``k`` (:func:`score`): the L2 and per-axis absolute
+centroid error against the real frame's segmented centroids (and against the exact
+:meth:`~fwm_gym.worlds.World.true_latent` where the world has one), in pixels of the spec's
+frame, with 95% bootstrap CIs over starts; the paired ratio to the best trivial predictor
+(frozen / constant velocity / constant acceleration, whichever has the lowest mean L2 there);
+the horizon-safety AUROC, Brier score, F1 and FPR ("safe" positive); seconds per imagined step.
+:mod:`fwm_gym.experiments.fidelity_report` writes the tables and the plot.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fwm_gym.experiments.fidelity_starts import FIDELITY_SEED, POLICIES, Starts, record_starts, start_rng
+from fwm_gym.experiments.metrics import safety_f1_fpr
+from fwm_gym.experiments.stats import RESAMPLES, auroc, bootstrap_ci, brier, paired_ratio_ci
+from fwm_gym.imagination import Imagination
+from fwm_gym.perception import Perception
+from fwm_gym.segment import ColorSegmenter
+from fwm_gym.worlds import get_world
+
+__all__ = [
+    "FIDELITY_SEED",
+    "POLICIES",
+    "REPORT_KS",
+    "TRIVIAL",
+    "Fidelity",
+    "OpenLoop",
+    "check_predictor",
+    "cpu_info",
+    "is_stochastic",
+    "open_loop",
+    "report_ks",
+    "run_fidelity",
+    "score",
+]
+
+log = logging.getLogger(__name__)
+
+TRIVIAL = ("frozen", "constant-velocity", "constant-acceleration")
+REPORT_KS = (1, 5, 10, 20, 30)
+
+
+def cpu_info() -> tuple[str, bool]:
+    """The CPU's model name and whether it has AMX bf16 (``/proc/cpuinfo``; ``"unknown"``
+    where there is none)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        import platform
+
+        return platform.processor() or "unknown", False
+    name = next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name")), "unknown")
+    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
+    return name, "amx_bf16" in flags
+
+
+def check_predictor(name: str) -> str | None:
+    """Why ``name`` is no predictor name of the benchmark, or ``None`` (without loading it)."""
+    from fwm_gym.predict import PREDICTORS
+
+    kind, sep, path = name.partition(":")
+    if kind in ("mlp", "lstm"):
+        return None if path else f"{kind} needs trained weights: '{kind}:PATH'"
+    # LLM modes are further names of make_predictor ("llm-velocity"): passed through, checked
+    # when built (before any start is recorded).
+    if sep or not (kind in PREDICTORS or kind.startswith("llm-")):
+        return f"expected one of {', '.join(PREDICTORS)}, an llm-MODE, mlp:PATH or lstm:PATH, got {name!r}"
+    return None
+
+
+def is_stochastic(name: str, predictor: Any) -> bool:
+    """Whether ``samples`` rollouts per start are run: the LLM modes, and unseeded predictors."""
+    return name.startswith("llm") or not getattr(predictor, "deterministic", True)
+
+
+def report_ks(k: int) -> list[int]:
+    """The horizons reported for a run of ``k`` steps: :data:`REPORT_KS` up to ``k``, and ``k``."""
+    return sorted({h for h in REPORT_KS if h <= k} | {k})
+
+
+@dataclass
+class OpenLoop:
+    """One predictor's open-loop rollouts of a set of starts.
+
+    Attributes:
+        xy: ``(S, N, k, n, 2)`` imagined latents of the ``N`` rollouts of each start.
+        first_unsafe: ``(S, N)`` the first imagined step whose latent is unsafe (``k + 1``: none).
+        fallbacks: ``(S, N, k)`` whether the guard replaced the predictor's answer.
+        step_s: seconds per imagined step of each batched step (its wall time over its rows).
+    """
+
+    xy: np.ndarray
+    first_unsafe: np.ndarray
+    fallbacks: np.ndarray
+    step_s: list[float] = field(default_factory=list)
+
+
+def open_loop(starts: Starts, predictor: Any, samples: int = 1, batch: int = 32, slots: list[int] | None = None, progress: bool = False) -> OpenLoop:
+    """Imagine ``starts.k`` steps from every start with ``predictor`` (a
+    :class:`~fwm_gym.predict.Predictor`), open loop, ``samples`` rollouts per start.
+
+    Args:
+        slots: the predictor's slots to use, one per batch row; more are opened (and appended)
+            when there are fewer than the rows of a batch.
+    """
+    if samples < 1 or batch < 1:
+        raise ValueError(f"Expected samples >= 1 and batch >= 1, got {samples}, {batch}")
+    world = get_world(starts.world)
+    spec = world.world_spec
+    eye = Perception(spec, ColorSegmenter.from_spec(spec))
+    drop_static = bool(world.surrogate_kwargs.get("drop_static", False))  # as the surrogate env
+    names, k, n = spec.object_names, starts.k, len(starts.starts)
+    rows = [(s, j) for s in range(n) for j in range(samples)]
+    slots = [] if slots is None else slots
+    while len(slots) < min(batch, len(rows)):
+        slots.append(predictor.open_slot())
+    reset = []
+    for st in starts.starts:  # segmented once per start, shared by its rollouts
+        segs = eye.segment(list(st.frames))
+        reset.append((segs, eye.latents(segs)[0]))
+    out = OpenLoop(np.zeros((n, samples, k, len(names), 2)), np.full((n, samples), k + 1), np.zeros((n, samples, k), bool))
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(rows) * k, desc="open loop", disable=not progress, leave=False)
+    for c in range(0, len(rows), batch):
+        chunk = rows[c : c + batch]
+        ims = []
+        for slot, (s, j) in zip(slots, chunk):
+            st = starts.starts[s]
+            predictor.reset(slot, int(start_rng(starts.seed, starts.world, starts.policy, st.index, 1, j).integers(2**31)))
+            segs, xy = reset[s]
+            ims.append(Imagination(spec, list(st.frames), st.reset_actions.tolist(), segs, xy, drop_static=drop_static, slot=slot, max_steps=k))
+        for t in range(k):
+            actions = [starts.starts[s].actions[t].tolist() for s, _ in chunk]
+            tic = time.perf_counter()
+            predictions = predictor.predict([im.request(a) for im, a in zip(ims, actions)])  # once per step for the batch
+            steps = [im.advance(a, p) for im, a, p in zip(ims, actions, predictions)]
+            out.step_s.append((time.perf_counter() - tic) / len(chunk))
+            for (s, j), step in zip(chunk, steps):
+                out.xy[s, j, t] = [step.latent[name] for name in names]
+                out.fallbacks[s, j, t] = step.prediction.fallback is not None
+                if not step.safe and out.first_unsafe[s, j] > k:
+                    out.first_unsafe[s, j] = t + 1
+            bar.update(len(chunk))
+    bar.close()
+    return out
+
+
+def _errors(pred: np.ndarray, real: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(S, k)`` L2 distance and ``(S, k, 2)`` absolute error per axis, each averaged over the
+    objects, of ``(S, k, n, 2)`` latents (NaN where a real centroid is)."""
+    d = pred - real
+    return np.sqrt((d**2).sum(-1)).mean(-1), np.abs(d).mean(-2)
+
+
+def score(
+    starts: Starts, results: dict[str, OpenLoop], threshold: float = 0.5, resamples: int = RESAMPLES, seed: int = 0
+) -> tuple[list[dict[str, Any]], dict[str, list[float]]]:
+    """The report rows (one per predictor and reported ``k``) and each predictor's mean L2
+    error at every step 1..k (the plot's curves).
+
+    ``results`` must hold the :data:`TRIVIAL` predictors. The bootstrap of a ``k`` resamples
+    the same starts for every predictor (seed ``seed + k``), so the ratios are paired. A start
+    whose real frame lost an object at step ``k`` is left out of that ``k``'s errors.
+    """
+    missing = [t for t in TRIVIAL if t not in results]
+    if missing:
+        raise ValueError(f"Expected the trivial predictors {list(TRIVIAL)} among the results, missing {missing}")
+    real = np.stack([s.real_xy for s in starts.starts])
+    has_true = bool(starts.starts) and starts.starts[0].true_xy is not None
+    true = np.stack([s.true_xy for s in starts.starts if s.true_xy is not None]) if has_true else None
+    labels = np.stack([s.labels for s in starts.starts])
+    med = {name: np.median(r.xy, axis=1) for name, r in results.items()}
+    err = {name: _errors(p, real) for name, p in med.items()}
+    err_true = {name: _errors(p, true) for name, p in med.items()} if true is not None else {}
+    curves = {name: [float(np.nanmean(col)) if np.isfinite(col).any() else math.nan for col in e[0].T] for name, e in err.items()}
+    rows = []
+    for k in report_ks(starts.k):
+        valid = np.isfinite(real[:, k - 1]).all(axis=(-1, -2))
+        means = {t: float(err[t][0][valid, k - 1].mean()) if valid.any() else math.nan for t in TRIVIAL}
+        best = min(TRIVIAL, key=lambda t: means[t] if math.isfinite(means[t]) else math.inf)
+        truth = np.asarray(labels[:, :k].all(axis=1), bool)
+        for name, r in results.items():
+            l2, ax = err[name][0][valid, k - 1], err[name][1][valid, k - 1]
+            row: dict[str, Any] = {"world": starts.world, "policy": starts.policy, "predictor": name, "k": k, "starts": int(valid.sum())}
+            row["skipped"], row["samples"] = starts.skipped, r.xy.shape[1]
+            boot = {"resamples": resamples, "seed": seed + k}
+            for key, values in (("l2", l2), ("mae_x", ax[:, 0]), ("mae_y", ax[:, 1])):
+                row[key], row[f"{key}_lo"], row[f"{key}_hi"] = bootstrap_ci(values, **boot)
+            row["best_trivial"] = best
+            row["ratio"], row["ratio_lo"], row["ratio_hi"] = paired_ratio_ci(l2, err[best][0][valid, k - 1], **boot)
+            if name in err_true:
+                row["l2_true"], row["l2_true_lo"], row["l2_true_hi"] = bootstrap_ci(err_true[name][0][:, k - 1], **boot)
+                row["mae_x_true"], row["mae_y_true"] = (float(v) for v in err_true[name][1][:, k - 1].mean(0))
+            p_safe = np.asarray(1.0 - (r.first_unsafe <= k).mean(axis=1))
+            row["unsafe"] = int((~truth).sum())
+            row["auroc"], row["brier"] = auroc(p_safe, truth), brier(p_safe, truth)
+            row["f1"], row["fpr"] = safety_f1_fpr((p_safe >= threshold).tolist(), truth.tolist())
+            row["fallback_rate"] = float(r.fallbacks[:, :, :k].mean())
+            row["s_per_step_p50"], row["s_per_step_p95"] = (float(v) for v in np.percentile(r.step_s, [50, 95]))
+            rows.append(row)
+    return rows, curves
+
+
+@dataclass
+class Fidelity:
+    """A benchmark run: the report rows, the error-vs-k curves and the starts of each
+    ``(world, policy)``, its settings and wall time."""
+
+    rows: list[dict[str, Any]]
+    curves: dict[tuple[str, str], dict[str, list[float]]]
+    starts: dict[tuple[str, str], Starts]
+    settings: dict[str, Any]
+    wall_s: float
+
+
+def run_fidelity(
+    worlds: Sequence[str],
+    policies: Sequence[str] = POLICIES,
+    predictors: Sequence[str] = (*TRIVIAL, "llm"),
+    n_starts: int = 200,
+    m: int = 4,
+    k: int = 30,
+    batch: int = 32,
+    samples: int = 1,
+    seed: int = FIDELITY_SEED,
+    threshold: float = 0.5,
+    cache: str | Path | None = None,
+    resamples: int = RESAMPLES,
+    keep_frames: bool = False,
+    progress: bool = False,
+    llm_kwargs: dict[str, Any] | None = None,
+) -> Fidelity:
+    """Run the benchmark; predictor names as :func:`fwm_gym.experiments.evaluate.resolve_predictor`
+    takes them (the :data:`TRIVIAL` ones are added when missing); ``llm_kwargs`` go to every
+    ``llm*`` predictor (``{"sampling": {"temperature": 0}}``, say)."""
+    from fwm_gym.experiments.evaluate import resolve_predictor
+
+    for p in policies:
+        if p not in POLICIES:
+            raise ValueError(f"Expected policies among {list(POLICIES)}, got {p!r}")
+    names = [*dict.fromkeys([*predictors, *TRIVIAL])]
+    settings = {"worlds": list(worlds), "policies": list(policies), "predictors": names, "starts": n_starts, "m": m, "k": k}
+    settings.update(batch=batch, samples=samples, seed=seed, threshold=threshold, llm_kwargs=llm_kwargs or {})
+    t0 = time.perf_counter()
+    rows, curves, all_starts = [], {}, {}
+    for world in worlds:
+        resolved = {name: resolve_predictor(name, world, m, **(llm_kwargs or {}) if name.startswith("llm") else {}) for name in names}
+        slots: dict[str, list[int]] = {name: [] for name in names}
+        for policy in policies:
+            starts = record_starts(world, policy, n_starts, m, k, seed, cache, keep_frames, progress)
+            log.info("%s/%s: %d starts, %d skipped", world, policy, len(starts.starts), starts.skipped)
+            if not starts.starts:
+                log.warning("%s/%s: no start recorded, nothing scored", world, policy)
+                continue
+            results = {}
+            for name, predictor in resolved.items():
+                n = samples if is_stochastic(name, predictor) else 1
+                tic = time.perf_counter()
+                results[name] = open_loop(starts, predictor, n, batch, slots[name], progress)
+                log.info("%s/%s/%s: %.1f s", world, policy, name, time.perf_counter() - tic)
+            got, curves[(world, policy)] = score(starts, results, threshold, resamples, seed)
+            rows += got
+            all_starts[(world, policy)] = starts
+    return Fidelity(rows, curves, all_starts, settings, time.perf_counter() - t0)

@@ -1,0 +1,289 @@
+"""The real starts of the fidelity benchmark (:mod:`fwm_gym.experiments.fidelity`).
+
+For each world and policy (``random``: uniform seeded actions; ``controller``: the world's
+image controller with its registry noise; ``held``: one seeded action held throughout), start ``i`` is generated from
+``(seed, world, policy, i)`` alone: a seeded burn-in of 0..40 real steps,
+:func:`~fwm_gym.perception.gather` of the ``m`` reset frames (every object in view), then ``k``
+more real steps under the same policy, recording actions, states, labels and the segmented
+centroids of the real frames. A start whose episode ends within those steps is tried again
+from a fresh episode of the same stream; one that fails every try is skipped (and counted).
+Starts can be cached as ``.npz`` (keyed by world, policy, m, k and seed).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import zlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from fwm_gym.experiments.data import MAX_TRIES, make_controller, make_real_world
+from fwm_gym.perception import Perception, gather
+from fwm_gym.segment import ColorSegmenter, Segmentation
+from fwm_gym.worlds import World, get_world
+
+__all__ = [
+    "FIDELITY_SEED",
+    "start_rng",
+    "POLICIES",
+    "Start",
+    "Starts",
+    "record_start",
+    "record_starts",
+]
+
+log = logging.getLogger(__name__)
+
+FIDELITY_SEED = 20_000  # apart from eval's TEST_SEED (10_000) and collect's seeds (0, ...)
+POLICIES = ("random", "controller", "held")
+_MAX_BURN_IN = 40
+# Steps a start may wait for every object to come into view (Gymnasium's lander starts above
+# the frame), as in eval.
+_MAX_WAIT = 300
+# Fresh episodes a start may take when its episode ends within the k recorded steps (a random
+# CartPole-v1 falls past 12 degrees within ~20 steps); each costs only the steps it ran.
+_START_TRIES = 50
+_CACHE_FORMAT = 1
+
+
+def start_rng(seed: int, world: str, policy: str, index: int, *extra: int) -> np.random.Generator:
+    """The random stream of start ``index`` of ``world`` under ``policy`` (``extra``: a
+    sub-stream, such as a rollout's predictor seed)."""
+    # crc32, not hash(): the same names give the same stream in every process.
+    return np.random.default_rng([seed, zlib.crc32(world.encode()), POLICIES.index(policy), index, *extra])
+
+
+@dataclass
+class Start:
+    """One recorded start: ``m`` real reset frames and the ``k`` real steps after them.
+
+    Attributes:
+        index: the start's number ``i``.
+        frames: ``(m, H, W, 3)`` reset frames.
+        reset_actions: the ``m - 1`` actions between them.
+        actions: ``(k,)`` actions of steps 1..k (step 1's is taken on the last reset frame).
+        states: ``(k, d)`` real ``info["state"]`` after each step.
+        labels: ``(k,)`` ground-truth safety of each step (:meth:`World.label`).
+        real_xy: ``(k, n, 2)`` segmented centroids of each real frame (NaN where an object was
+            not found).
+        true_xy: ``(k, n, 2)`` exact centroids of the states, or ``None`` (no true latent).
+        real_frames: ``(k, H, W, 3)`` the real frames, when kept.
+    """
+
+    index: int
+    frames: np.ndarray
+    reset_actions: np.ndarray
+    actions: np.ndarray
+    states: np.ndarray
+    labels: np.ndarray
+    real_xy: np.ndarray
+    true_xy: np.ndarray | None
+    real_frames: np.ndarray | None = None
+
+
+@dataclass
+class Starts:
+    """The starts of one world and policy: ``attempted`` of them, ``skipped`` lost (every try's
+    episode ended early, or an object stayed out of view)."""
+
+    world: str
+    policy: str
+    m: int
+    k: int
+    seed: int
+    starts: list[Start]
+    attempted: int
+
+    @property
+    def skipped(self) -> int:
+        return self.attempted - len(self.starts)
+
+
+def _policy(world: World, policy: str, env: gym.Env, seed: int) -> Callable[[Any], Any]:
+    if policy == "controller":
+        return make_controller(world, seed)
+    if policy not in POLICIES:
+        raise ValueError(f"Expected a policy among {list(POLICIES)}, got {policy!r}")
+    space = env.action_space
+    if policy == "held":  # the issue's "one action held": a pushed cart, a burning engine
+        space.seed(seed)
+        action = space.sample()
+        return lambda frame: action
+    if isinstance(space, gym.spaces.Discrete):
+        rng, n, first = np.random.default_rng(seed), int(space.n), int(space.start)
+        return lambda frame: first + int(rng.integers(n))
+    space.seed(seed)
+    return lambda frame: space.sample()
+
+
+def _centroids(eye: Perception, segs: Sequence[Segmentation], n: int) -> np.ndarray:
+    """``(T, n, 2)`` centroids of each frame by itself (Perception's own centroids: no
+    backfilling from other frames), NaN for a frame where an object is missing."""
+    out = np.full((len(segs), n, 2), np.nan)
+    for t, seg in enumerate(segs):
+        with contextlib.suppress(ValueError):  # an object not found: that frame stays NaN
+            out[t] = eye.latents([seg])[0][0]
+    return out
+
+
+def record_start(
+    world: str | World,
+    policy: str,
+    index: int,
+    m: int,
+    k: int,
+    seed: int = FIDELITY_SEED,
+    env: gym.Env | None = None,
+    keep_frames: bool = False,
+) -> Start | None:
+    """Start ``index`` of ``world`` under ``policy``; ``None`` when every try failed.
+
+    Args:
+        env: the world's real env to reuse (each start resets it with its own seed).
+        keep_frames: keep the ``k`` real frames too.
+    """
+    world = get_world(world)
+    spec = world.world_spec
+    eye = Perception(spec, ColorSegmenter.from_spec(spec))
+    own = env is None
+    env = make_real_world(world) if env is None else env
+    rng = start_rng(seed, world.name, policy, index)
+    reset_seed, burn_in, policy_seed = int(rng.integers(2**31)), int(rng.integers(0, _MAX_BURN_IN + 1)), int(rng.integers(2**31))
+    act = _policy(world, policy, env, policy_seed)
+    try:
+        for attempt in range(_START_TRIES):
+            # Later tries continue the env's stream seeded by the first: still this seed alone.
+            try:
+                got = gather(
+                    env,
+                    m,
+                    act,
+                    seed=reset_seed if attempt == 0 else None,
+                    burn_in=burn_in,
+                    in_view=eye.in_view,
+                    max_wait=_MAX_WAIT,
+                    max_tries=MAX_TRIES,
+                    frame_of=eye.frame,
+                )
+            except RuntimeError:
+                return None
+            if not eye.in_view(got.frames[-1]):
+                continue
+            frame, frames, actions, infos, ended = got.frames[-1], [], [], [], False
+            for _ in range(k):
+                action = act(frame)
+                obs, _, terminated, truncated, info = env.step(action)
+                frame = eye.frame(obs)
+                frames.append(frame)
+                actions.append(action)
+                infos.append(info)
+                if terminated or truncated:
+                    ended = True
+                    break
+            if ended:
+                continue
+            names = spec.object_names
+            states = np.stack([np.asarray(i["state"], np.float64) for i in infos])
+            true_xy = None
+            if world.state_to_latent is not None:
+                true_xy = np.array([[world.true_latent(s)[n] for n in names] for s in states], float)
+            return Start(
+                index,
+                np.stack(got.frames),
+                np.asarray(got.actions),
+                np.asarray(actions),
+                states,
+                np.array([world.label(i) for i in infos], bool),
+                _centroids(eye, eye.segment(frames), len(names)),
+                true_xy,
+                np.stack(frames) if keep_frames else None,
+            )
+        return None
+    finally:
+        if own:
+            env.close()
+
+
+def _cache_path(cache: Path, world: str, policy: str, m: int, k: int, seed: int) -> Path:
+    return cache / f"fidelity_{world}_{policy}_m{m}_k{k}_seed{seed}_v{_CACHE_FORMAT}.npz"
+
+
+def _load_cache(path: Path, n: int) -> list[Start] | None:
+    if not path.exists():
+        return None
+    with np.load(path) as d:
+        if int(d["attempted"]) < n:
+            return None
+        if len(d["index"]) == 0:
+            return []
+        true = d["true_xy"] if "true_xy" in d.files else None
+        a = {key: d[key] for key in ("frames", "reset_actions", "actions", "states", "labels", "real_xy")}
+        return [
+            Start(
+                int(i),
+                a["frames"][j],
+                a["reset_actions"][j],
+                a["actions"][j],
+                a["states"][j],
+                a["labels"][j],
+                a["real_xy"][j],
+                None if true is None else true[j],
+            )
+            for j, i in enumerate(d["index"])
+            if i < n
+        ]
+
+
+def _save_cache(path: Path, starts: list[Start], attempted: int) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays: dict[str, Any] = {"attempted": np.asarray(attempted), "index": np.asarray([s.index for s in starts], int)}
+    if starts:
+        for key in ("frames", "reset_actions", "actions", "states", "labels", "real_xy"):
+            arrays[key] = np.stack([getattr(s, key) for s in starts])
+        if starts[0].true_xy is not None:
+            arrays["true_xy"] = np.stack([s.true_xy for s in starts if s.true_xy is not None])
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
+
+
+def record_starts(
+    world: str | World,
+    policy: str,
+    n: int,
+    m: int,
+    k: int,
+    seed: int = FIDELITY_SEED,
+    cache: str | Path | None = None,
+    keep_frames: bool = False,
+    progress: bool = False,
+) -> Starts:
+    """Starts ``0..n-1`` of ``world`` under ``policy`` (:func:`record_start`), skipping those
+    that failed; read from / written to ``cache`` (a folder of ``.npz``) when given."""
+    world = get_world(world)
+    if n < 1 or m < 1 or k < 1:
+        raise ValueError(f"Expected starts, m, k >= 1, got {n}, {m}, {k}")
+    path = None if cache is None else _cache_path(Path(cache), world.name, policy, m, k, seed)
+    if path is not None and not keep_frames and (cached := _load_cache(path, n)) is not None:
+        log.info("%s/%s: %d starts from %s", world.name, policy, len(cached), path)
+        return Starts(world.name, policy, m, k, seed, cached, n)
+    from tqdm.auto import tqdm
+
+    env = make_real_world(world)
+    got = []
+    for i in tqdm(range(n), desc=f"starts {world.name}/{policy}", disable=not progress):
+        start = record_start(world, policy, i, m, k, seed, env, keep_frames)
+        if start is None:
+            log.warning("%s/%s: start %d skipped (episode ended early or objects out of view in every try)", world.name, policy, i)
+        else:
+            got.append(start)
+    env.close()
+    if path is not None:
+        _save_cache(path, got, n)
+    return Starts(world.name, policy, m, k, seed, got, n)

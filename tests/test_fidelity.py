@@ -1,0 +1,143 @@
+"""The open-loop fidelity benchmark: its statistics, a tiny run, the command line."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from fwm_gym.cli import main
+from fwm_gym.experiments.fidelity import TRIVIAL, run_fidelity
+from fwm_gym.experiments.fidelity_report import write_report
+from fwm_gym.experiments.stats import auroc, bootstrap_ci, brier, paired_ratio_ci
+from fwm_gym.perception import Perception
+from fwm_gym.segment import ColorSegmenter
+from fwm_gym.worlds import get_world
+
+
+def test_bootstrap_ci_contains_the_mean_and_shrinks_with_n():
+    rng = np.random.default_rng(0)
+    widths = []
+    for n in (20, 200, 2000):
+        x = rng.normal(3.0, 1.0, n)
+        mean, lo, hi = bootstrap_ci(x, seed=1)
+        assert lo <= mean <= hi and mean == pytest.approx(x.mean())
+        widths.append(hi - lo)
+    assert widths[0] > widths[1] > widths[2]
+    assert bootstrap_ci(x, seed=1) == bootstrap_ci(x, seed=1)  # seeded
+    assert all(math.isnan(v) for v in bootstrap_ci([]))
+
+
+def test_paired_ratio():
+    rng = np.random.default_rng(0)
+    b = rng.uniform(1, 2, 100)
+    assert paired_ratio_ci(b, b) == (1.0, 1.0, 1.0)
+    ratio, lo, hi = paired_ratio_ci(2 * b + rng.normal(0, 0.01, 100), b)
+    assert lo <= ratio <= hi and ratio == pytest.approx(2.0, abs=0.01) and hi - lo < 0.02  # paired: tight
+
+
+def test_auroc_and_brier():
+    labels = [True, True, False, False]
+    assert auroc([0.9, 0.8, 0.2, 0.1], labels) == 1.0
+    assert auroc([0.1, 0.2, 0.8, 0.9], labels) == 0.0
+    assert auroc([0.5, 0.5, 0.5, 0.5], labels) == 0.5
+    assert auroc([1.0, 0.5, 0.5, 0.0], labels) == 0.875  # one tie among four pairs
+    assert math.isnan(auroc([0.3, 0.4], [True, True]))
+    assert brier([1.0, 0.0, 0.5], [True, False, True]) == pytest.approx(0.25 / 3)
+    assert brier([0.0, 1.0], [True, False]) == 1.0
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return run_fidelity(["cartpole"], ["random"], ["frozen"], n_starts=2, m=3, k=3, resamples=200, keep_frames=True)
+
+
+def test_tiny_run_frozen_error_is_the_first_real_move(tiny):
+    spec = get_world("cartpole").world_spec
+    eye = Perception(spec, ColorSegmenter.from_spec(spec))  # the metric's centroids: Perception's own
+    starts = tiny.starts[("cartpole", "random")].starts
+    assert len(starts) == 2 and starts[0].real_frames is not None
+    dists = []
+    for st in starts:  # independently: the last reset frame's and the next real frame's centroids
+        before, after = (eye.latents(eye.segment([frame]))[0][0] for frame in (st.frames[-1], st.real_frames[0]))
+        dists.append(np.linalg.norm(after - before, axis=-1).mean())
+    row = next(r for r in tiny.rows if r["predictor"] == "frozen" and r["k"] == 1)
+    assert row["l2"] == pytest.approx(np.mean(dists), abs=1e-6)
+    assert row["starts"] == 2 and row["skipped"] == 0
+
+
+def test_tiny_run_rows_and_ratio(tiny, tmp_path):
+    assert {r["predictor"] for r in tiny.rows} == set(TRIVIAL)  # the trivial ones are added
+    assert sorted({r["k"] for r in tiny.rows}) == [1, 3]
+    for r in tiny.rows:
+        best = next(b for b in tiny.rows if b["k"] == r["k"] and b["predictor"] == r["best_trivial"])
+        assert (best["ratio"], best["ratio_lo"], best["ratio_hi"]) == (1.0, 1.0, 1.0)
+        assert r["ratio"] >= 1.0 - 1e-12 and "l2_true" in r  # no trivial one beats the best; a true latent
+        assert r["f1"] == 1.0 or math.isnan(r["f1"]) or r["unsafe"] >= 0
+    paths = write_report(tiny, tmp_path)
+    assert {p.name for p in paths} >= {"fidelity.csv", "fidelity.md"}
+    with (tmp_path / "fidelity.csv").open() as f:
+        assert len(list(csv.DictReader(f))) == len(tiny.rows)
+    md = (tmp_path / "fidelity.md").read_text()
+    assert "## cartpole / random (2 starts, 0 skipped)" in md and "CPU:" in md and "| frozen | 1 | 2 |" in md
+
+
+def test_the_same_starts_for_every_predictor():
+    a = run_fidelity(["cartpole"], ["random"], ["frozen"], n_starts=2, m=3, k=3, resamples=10)
+    b = run_fidelity(["cartpole"], ["random"], ["constant-velocity"], n_starts=2, m=3, k=3, resamples=10)
+    for sa, sb in zip(a.starts[("cartpole", "random")].starts, b.starts[("cartpole", "random")].starts):
+        assert np.array_equal(sa.frames, sb.frames) and np.array_equal(sa.actions, sb.actions)
+        assert np.array_equal(sa.states, sb.states) and np.array_equal(sa.real_xy, sb.real_xy, equal_nan=True)
+    assert {(r["predictor"], r["k"]): r["l2"] for r in a.rows} == {(r["predictor"], r["k"]): r["l2"] for r in b.rows}
+
+
+def test_cache_round_trip(tmp_path):
+    a = run_fidelity(["cartpole"], ["controller"], ["frozen"], n_starts=2, m=2, k=2, resamples=10, cache=tmp_path)
+    assert list(tmp_path.glob("*.npz"))
+    b = run_fidelity(["cartpole"], ["controller"], ["frozen"], n_starts=2, m=2, k=2, resamples=10, cache=tmp_path)
+    assert [r["l2"] for r in a.rows] == [r["l2"] for r in b.rows]
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--worlds", "pong"],
+        ["--predictors", "frozen,bogus"],
+        ["--predictors", "mlp"],
+        ["--policies", "greedy"],
+        ["--starts", "0"],
+        ["--threshold", "1.5"],
+    ],
+)
+def test_cli_bad_input_exits_2(argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["fidelity", *argv])
+    assert exc.value.code == 2
+    assert len(capsys.readouterr().err.strip().splitlines()[-1]) > 0
+
+
+def test_cli_tiny_run(tmp_path, capsys):
+    argv = ["fidelity", "--worlds", "cartpole", "--policies", "random", "--predictors", "frozen", "--starts", "2", "--k", "2", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("CPU: ") and "wall time" in out and (tmp_path / "fidelity.md").exists()
+
+
+@pytest.mark.slow
+def test_quick_like_run_with_the_llm(tmp_path):
+    fid = run_fidelity(["gym_cartpole"], ["controller"], [*TRIVIAL, "llm"], n_starts=4, m=4, k=3, batch=8, samples=2, resamples=100)
+    rows = [r for r in fid.rows if r["predictor"] == "llm"]
+    assert [r["k"] for r in rows] == [1, 3] and all(r["samples"] == 2 and r["starts"] == 4 for r in rows)
+    assert all(math.isfinite(r["l2"]) and math.isfinite(r["ratio"]) for r in rows)
+    assert write_report(fid, tmp_path)
+
+
+def test_the_held_policy_holds_one_action():
+    from fwm_gym.experiments.fidelity_starts import record_starts
+
+    starts = record_starts("cartpole", "held", 3, m=3, k=4, seed=5)
+    assert len(starts.starts) == 3
+    for start in starts.starts:
+        assert len({*np.asarray(start.reset_actions).tolist(), *np.asarray(start.actions).tolist()}) == 1
