@@ -124,20 +124,21 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def prediction_request(self, action: Any) -> PredictionRequest:
         """What :meth:`step` with ``action`` asks the predictor (nothing changes yet); a vector env
         asks the shared predictor for many envs at once, then calls :meth:`step_with_prediction`."""
+        return self._imagination_for(action).request(action)
+
+    def _imagination_for(self, action: Any) -> Imagination:
         if self.imagination is None:
             raise gym.error.ResetNeeded("Call reset() before step()")
         if not self.action_space.contains(action):
             raise ValueError(f"Expected an action in {self.action_space}, got {action!r} ({type(action).__name__})")
-        return self.imagination.request(action)
+        return self.imagination
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         return self.step_with_prediction(action, self.predictor.predict([self.prediction_request(action)])[0])
 
     def step_with_prediction(self, action: Any, prediction: Prediction) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """:meth:`step` with the predictor's answer to ``prediction_request(action)`` given."""
-        self.prediction_request(action)  # the same checks as step
-        assert self.imagination is not None
-        out = self.imagination.advance(action, prediction)
+        out = self._imagination_for(action).advance(action, prediction)
         self._frame = out.frame
         return out.frame.copy(), float(self.world_spec.reward_per_step), out.terminated, out.truncated, out.info(self.info_latency)
 
