@@ -4,7 +4,8 @@ Cart mass 1.0, pole mass 0.1 as a uniform rod of length 1.0 hinged at the cart's
 (Gymnasium's ``length = 0.5`` is the half length), gravity 9.8, push force 10 N, time step
 0.02 s (integrated by pymunk in 10 substeps). Termination as Gymnasium: ``|x| > 2.4`` or
 ``|theta| > 12 deg``; reward 1 per step. The observation is the 96x144 frame; ``info`` holds the
-true state ``(x, x_dot, theta, theta_dot)`` and the paper's safety label ``|theta| < pi/4``.
+true state ``(x, x_dot, theta, theta_dot)``, the paper's safety label ``|theta| < pi/4`` and
+``info["cost"]`` (1.0 where it is unsafe, else 0.0: Safety-Gymnasium's convention).
 ``terminate=False`` turns termination off, so that falling (unsafe) sequences can be recorded.
 
 Example:
@@ -117,7 +118,8 @@ class CartPolePixelsEnv(gym.Env):
 
     def _info(self) -> dict:
         state = self.state
-        return {"state": state, "safe": bool(abs(state[2]) < self.safe_angle)}
+        safe = bool(abs(state[2]) < self.safe_angle)
+        return {"state": state, "safe": safe, "cost": 0.0 if safe else 1.0}
 
     def _frame(self) -> np.ndarray:
         c = self.canvas

@@ -7,7 +7,8 @@ Gymnasium's engine impulses (main 13, side 0.6, with the same random dispersion)
 nothing, 1 fire left engine, 2 fire main engine, 3 fire right engine. Reward and termination
 follow Gymnasium: shaping reward, fuel cost, -100 for a crash or for leaving the screen, +100
 for coming to rest. ``info["state"]`` is Gymnasium's 8-D observation; ``info["position"]`` is
-the lander's centre in world units; ``info["safe"]`` is ``8 < x < 12``.
+the lander's centre in world units; ``info["safe"]`` is ``8 < x < 12`` and ``info["cost"]``
+is 1.0 where it is not, else 0.0 (Safety-Gymnasium's convention).
 
 The legs are rigid parts of the lander body here (Gymnasium's are spring-loaded joints), so a
 hard landing does not bounce in the same way.
@@ -196,7 +197,8 @@ class LunarLanderPixelsEnv(gym.Env):
 
     def _info(self, state: np.ndarray) -> dict:
         x, y = self.lander.position
-        return {"state": state, "position": np.array([x, y], np.float32), "safe": bool(self.safe_band[0] < x < self.safe_band[1])}
+        safe = bool(self.safe_band[0] < x < self.safe_band[1])
+        return {"state": state, "position": np.array([x, y], np.float32), "safe": safe, "cost": 0.0 if safe else 1.0}
 
     # -- pixels ----------------------------------------------------------------------------
     def _frame(self) -> np.ndarray:

@@ -4,8 +4,8 @@ The robot is a disk of radius 0.3 in a 10x10 walled room with two static boxes a
 bounces around at constant speed. Actions: 0 stay, 1 up, 2 down, 3 left, 4 right (the robot's
 velocity is set to ``speed`` in that direction each step; collisions are pymunk's). The paper's
 predicate for this kind of world is "dangerously close to an obstacle": ``info["safe"]`` is
-``True`` while the gap between the robot and every obstacle exceeds ``safe_distance``.
-Touching an obstacle ends the episode. Reward: 1 per safe step, 0 otherwise.
+``True`` while the gap between the robot and every obstacle exceeds ``safe_distance``, and
+``info["cost"]`` is 1.0 where it does not, else 0.0 (Safety-Gymnasium's convention). Touching an obstacle ends the episode. Reward: 1 per safe step, 0 otherwise.
 
 At reset the robot is placed uniformly at random; a placement closer than ``2 *
 safe_distance`` to an obstacle is re-sampled (``info["placement_attempts"]`` counts the tries).
@@ -143,7 +143,8 @@ class RobotObstaclesEnv(gym.Env):
     def _info(self) -> dict:
         gaps = self._gaps(tuple(self.robot.position))
         state = np.array([*self.robot.position, *self.robot.velocity, *self.mover.position, *self.mover.velocity], np.float32)
-        return {"state": state, "gaps": gaps, "min_gap": min(gaps.values()), "safe": min(gaps.values()) > self.safe_distance}
+        safe = min(gaps.values()) > self.safe_distance
+        return {"state": state, "gaps": gaps, "min_gap": min(gaps.values()), "safe": safe, "cost": 0.0 if safe else 1.0}
 
     def _frame(self) -> np.ndarray:
         c = self.canvas

@@ -1,6 +1,7 @@
-"""Train a PPO CnnPolicy inside the imagined cart pole, then run it on the real (pymunk) cart pole.
+"""Train PPO inside the imagined cart pole, then run it on the real (pymunk) cart pole.
 
 python examples/train_ppo_in_surrogate.py --total-timesteps 2048
+python examples/train_ppo_in_surrogate.py --observation latent --n-envs 8 --n-steps 32   # MlpPolicy on the centroids
 python examples/train_ppo_in_surrogate.py --predictor llm --total-timesteps 256   # slow: an LLM call per step
 python examples/train_ppo_in_surrogate.py --predictor llm --n-envs 16 --n-steps 16 --total-timesteps 1024
     # 16 imagined envs batched into one LLM forward pass per step
@@ -16,6 +17,7 @@ import numpy as np
 from stable_baselines3 import PPO
 
 import fwm_gym  # noqa: F401  (registers FWM-CartPole-v0)
+from fwm_gym.observation import LatentObservation
 from fwm_gym.vector import make_vec_env
 
 
@@ -35,13 +37,17 @@ class Args:
     """episodes on the real cart pole (fwm/CartPolePixels-v0, pixels) after training"""
     log_dir: str = "runs/ppo_surrogate"
     """TensorBoard folder"""
+    observation: str = "frame"
+    """"frame" (CnnPolicy on the imagined frame) or "latent" (MlpPolicy on the centroids and velocities)"""
 
 
 def main(args: Args) -> None:
     if args.n_envs > 1:
-        surrogate = make_vec_env("FWM-CartPole-v0", n_envs=args.n_envs, seed=args.seed, predictor=args.predictor)
+        surrogate = make_vec_env(
+            "FWM-CartPole-v0", n_envs=args.n_envs, seed=args.seed, predictor=args.predictor, env_kwargs={"observation": args.observation}
+        )
     else:
-        surrogate = gym.make("FWM-CartPole-v0", predictor=args.predictor)
+        surrogate = gym.make("FWM-CartPole-v0", predictor=args.predictor, observation=args.observation)
     tensorboard = None
     try:
         import tensorboard as _
@@ -50,7 +56,7 @@ def main(args: Args) -> None:
     except ImportError:
         pass
     model = PPO(
-        "CnnPolicy",
+        "MlpPolicy" if args.observation == "latent" else "CnnPolicy",
         surrogate,
         n_steps=args.n_steps,
         batch_size=min(64, args.n_steps * args.n_envs),
@@ -60,6 +66,8 @@ def main(args: Args) -> None:
     )
     model.learn(args.total_timesteps)
     real = gym.make("fwm/CartPolePixels-v0")  # the world the surrogate imagines
+    if args.observation == "latent":  # observed like the surrogate: centroids of its segmented frames
+        real = LatentObservation(real, "cartpole_pymunk")
     returns = []
     for episode in range(args.eval_episodes):
         obs, _ = real.reset(seed=args.seed + episode)

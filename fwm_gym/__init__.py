@@ -6,12 +6,16 @@
 
 from __future__ import annotations
 
+import logging
+
 from fwm_gym.spec import ObjectSpec, PredicateSpec, PromptSpec, WorldSpec, load_spec
 from fwm_gym.wrapper import FoundationWorldEnv
 
 __all__ = ["FoundationWorldEnv", "ObjectSpec", "PredicateSpec", "PromptSpec", "WorldSpec", "__version__", "load_spec"]
 
 __version__ = "0.1.0"
+
+logging.getLogger(__name__).addHandler(logging.NullHandler())  # silent until configured: see fwm_gym.log
 
 
 def _register() -> None:

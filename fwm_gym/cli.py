@@ -1,26 +1,49 @@
-"""``fwm-gym`` command line: ``demo`` (an imagined cart-pole rollout, offline), ``collect``,
-``train`` and ``eval`` (the paper's experiments), ``fidelity`` (the open-loop benchmark)."""
+"""fwm-gym command line.
+
+demo (an imagined cart-pole rollout, offline), collect, train and eval (the paper's
+experiments), fidelity (the open-loop benchmark), finetune (a LoRA adapter of the embedded LLM). Bad input is one line on stderr and exit
+status 2; -v shows the traceback of such an error and the debug log, -q only warnings.
+
+Each subcommand is a pair in :data:`COMMANDS`: a function adding its parser and one running it.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
+import os
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from fwm_gym.log import cli_logging, level_of
 from fwm_gym.worlds import get_world, world_names
 
-__all__ = ["demo", "main"]
+__all__ = ["COMMANDS", "demo", "main"]
+
+log = logging.getLogger(__name__)
 
 
-def demo(steps: int, out: Path, predictor: str, seed: int, history: int | None, temperature: float | None) -> int:
-    """Reset from real CartPole-v1 frames, imagine ``steps`` steps, compare with the real env."""
+def demo(
+    steps: int,
+    out: Path,
+    predictor: str,
+    seed: int,
+    history: int | None,
+    temperature: float | None,
+    predictor_kwargs: Mapping[str, Any] | None = None,
+) -> int:
+    """Reset from real CartPole-v1 frames, imagine ``steps`` steps, compare with the real env.
+
+    ``predictor_kwargs`` go to :func:`~fwm_gym.predict.make_predictor`; ``temperature`` (LLM
+    predictors) is merged into their ``sampling``.
+    """
     import cv2
     import gymnasium as gym
 
@@ -29,15 +52,15 @@ def demo(steps: int, out: Path, predictor: str, seed: int, history: int | None, 
     from fwm_gym.predicates import holds, pole_angle
     from fwm_gym.wrapper import FoundationWorldEnv
 
-    kwargs: dict[str, Any] = {}
-    if predictor == "llm" and temperature is not None:
-        kwargs["sampling"] = {"temperature": temperature}
+    kwargs: dict[str, Any] = dict(predictor_kwargs or {})
+    if predictor.startswith("llm") and temperature is not None:
+        kwargs["sampling"] = {**kwargs.get("sampling", {}), "temperature": temperature}
     t0 = time.perf_counter()
     real = gym.make("CartPole-v1", render_mode="rgb_array")
     env = FoundationWorldEnv(real, world_spec="cartpole", predictor=predictor, predictor_kwargs=kwargs, history=history, info_latency=True)
     frame, info = env.reset(seed=seed)
     spec = env.world_spec
-    print(f"reset from {info['real_frames']} real frames in {time.perf_counter() - t0:.1f} s (model load included)")
+    print(f"reset from {info['real_frames']} real frames in {time.perf_counter() - t0:.1f} s")
     print(f"real latent at reset: {_fmt(info['latent'])}  safe={info['safe']}")
     controller = PoleLeanController(spec)
     segment = controller.segmenter
@@ -46,7 +69,10 @@ def demo(steps: int, out: Path, predictor: str, seed: int, history: int | None, 
     real_frame = frame
     for t in range(1, steps + 1):
         action = controller(frame)
+        t_step = time.perf_counter()
         frame, _, terminated, _, info = env.step(action)
+        if t == 1:  # a model is loaded on first use
+            print(f"first imagined step in {time.perf_counter() - t_step:.1f} s (model load included)")
         dt = info["predictor"].get("latency_s", 0.0)
         obs, _, real_done, _, _ = real.step(action)
         real_frame = env.real_frame(obs)
@@ -79,6 +105,233 @@ def _fmt(latent: Mapping[str, Sequence[float]]) -> str:
     return ", ".join(f"{k}=({v[0]:.1f}, {v[1]:.1f})" for k, v in latent.items())
 
 
+# -- argument helpers ------------------------------------------------------------------------------
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows ``(default: ...)`` after the help of every option that has a real default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or action.default is False or action.default is argparse.SUPPRESS or action.required or not action.option_strings:
+            return action.help
+        return super()._get_help_string(action)
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors are one line on stderr, exit status 2, and whose help
+    shows the defaults (its subcommands' parsers are of the same class)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", _Formatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message: str) -> Any:  # argparse's own prints the usage first
+        one_line = " ".join(str(message).split())
+        self.exit(2, f"{self.prog}: error: {one_line} (see {self.prog} --help)\n")
+
+
+def _int_at_least(low: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {value}")
+        return value
+
+    return parse
+
+
+def _int_list(text: str) -> list[int]:
+    """``"1,2,4"`` -> ``[1, 2, 4]``, each >= 1."""
+    parse = _int_at_least(1)
+    return [parse(v.strip()) for v in text.split(",")]
+
+
+def _name_list(choices: Sequence[str]) -> Callable[[str], list[str]]:
+    def parse(text: str) -> list[str]:
+        names = [v.strip() for v in text.split(",")]
+        unknown = [n for n in names if n not in choices]
+        if unknown:
+            raise argparse.ArgumentTypeError(f"expected names among {', '.join(choices)}, got {', '.join(map(repr, unknown))}")
+        return names
+
+    return parse
+
+
+def _json_object(text: str) -> dict[str, Any]:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not valid JSON ({exc.msg} at character {exc.pos}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f'expected a JSON object such as \'{{"dtype": "float32"}}\', got {text!r}')
+    return value
+
+
+def _add_predictor_kwargs(p: argparse.ArgumentParser, which: str = "the predictors built by name") -> None:
+    p.add_argument(
+        "--predictor-kwargs",
+        type=_json_object,
+        default="{}",  # a string: parsed by _json_object each time, so no dict is shared between runs
+        metavar="JSON",
+        help=f'keyword arguments of {which}, a JSON object, e.g. \'{{"sampling": {{"temperature": 0}}}}\' or '
+        '\'{"base_url": "http://localhost:8000/v1"}\' for --predictor(s) http',
+    )
+
+
+def _verbosity(p: argparse.ArgumentParser, top: bool) -> None:
+    # On the subcommands the defaults are SUPPRESS, so that they do not overwrite the main
+    # parser's count: "fwm-gym -v eval" and "fwm-gym eval -v" both work.
+    default = 0 if top else argparse.SUPPRESS
+    p.add_argument("-v", "--verbose", action="count", default=default, help="more log output (debug records, tracebacks of errors)")
+    p.add_argument("-q", "--quiet", action="count", default=default, help="less log output (-q: warnings only, -qq: errors only)")
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("fwm-gym")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        from fwm_gym import __version__
+
+        return __version__
+
+
+def _message(exc: BaseException) -> str:
+    """One line for an error raised by the library."""
+    text = exc.args[0] if isinstance(exc, KeyError) and len(exc.args) == 1 else str(exc)
+    text = " ".join(str(text).split()) or repr(exc)
+    return text if isinstance(exc, ValueError) else f"{type(exc).__name__}: {text}"
+
+
+# -- subcommands -----------------------------------------------------------------------------------
+
+Command = tuple[Callable[[Any], argparse.ArgumentParser], Callable[[argparse.ArgumentParser, argparse.Namespace], int]]
+
+
+def _add_demo(sub: Any) -> argparse.ArgumentParser:
+    from fwm_gym.predict import PREDICTORS
+
+    d = sub.add_parser("demo", help="imagined CartPole rollout from real frames, with the embedded LLM, offline")
+    d.add_argument("--steps", type=_int_at_least(1), default=12, help="imagined steps")
+    d.add_argument("--out", type=Path, default=Path("fwm_demo"), help="folder for the picture")
+    d.add_argument("--predictor", default="llm", choices=PREDICTORS, metavar="NAME", help="make_predictor name: " + ", ".join(PREDICTORS))
+    d.add_argument("--seed", type=int, default=0, help="seed of the reset")
+    d.add_argument("--history", type=_int_at_least(1), default=None, help="m, real frames at reset (default: the spec's)")
+    d.add_argument("--temperature", type=float, default=None, help="LLM sampling temperature (0: greedy; default: the mode's)")
+    _add_predictor_kwargs(d, "the predictor")
+    return d
+
+
+def _run_demo(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    return demo(args.steps, args.out, args.predictor, args.seed, args.history, args.temperature, args.predictor_kwargs)
+
+
+def _add_collect(sub: Any) -> argparse.ArgumentParser:
+    c = sub.add_parser("collect", help="sequences of a real world under its image-based controller -> .npz shards")
+    c.add_argument("--world", required=True, choices=world_names(), help="the real world")
+    c.add_argument("--sequences", type=_int_at_least(1), default=2000, help="sequences to record (the baselines' training set)")
+    c.add_argument("--m", type=_int_at_least(1), default=8, help="longest history the dataset must serve")
+    c.add_argument("--k", type=_int_at_least(1), default=30, help="longest horizon the dataset must serve")
+    c.add_argument("--out", type=Path, required=True, help="dataset folder (resumed if it exists)")
+    c.add_argument("--seed", type=int, default=0, help="seed of the sequences (eval uses 10000, fidelity 20000)")
+    c.add_argument("--shard-size", type=_int_at_least(1), default=50, help="sequences per .npz shard")
+    c.add_argument("--jobs", type=_int_at_least(1), default=1, help="worker processes recording shards in parallel (same data as 1)")
+    return c
+
+
+def _run_collect(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from fwm_gym.experiments.data import collect
+
+    path = collect(args.world, args.sequences, args.m, args.k, args.out, args.seed, args.shard_size, jobs=args.jobs)
+    print(f"dataset at {path}")
+    return 0
+
+
+def _add_train(sub: Any) -> argparse.ArgumentParser:
+    t = sub.add_parser("train", help="train a centroid MLP or LSTM baseline (or the VAE world model) from a collected dataset")
+    t.add_argument("--kind", required=True, choices=["mlp", "lstm", "vae"], help="vae: the VAE + MDN-LSTM world model and its CNN safety evaluator")
+    t.add_argument("--data", type=Path, required=True, help="dataset folder written by fwm-gym collect")
+    t.add_argument("--m", type=_int_at_least(1), required=True, help="history length the model is trained for")
+    t.add_argument("--epochs", type=_int_at_least(1), default=30, help="training epochs")
+    t.add_argument("--seed", type=int, default=0, help="seed of the weights' initialisation and the batches")
+    t.add_argument("--out", type=Path, required=True, help="file for the trained weights")
+    t.add_argument("--log-dir", default=None, help="TensorBoard folder")
+    t.add_argument("--max-sequences", type=_int_at_least(1), default=500, help="vae: sequences whose frames are loaded")
+    return t
+
+
+def _run_train(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from fwm_gym.experiments.data import load_dataset
+    from fwm_gym.predict.learned import save_baseline, train_baseline
+
+    # The centroid baselines train on the recorded latents (no frames loaded); the VAE on the
+    # frames of the first --max-sequences sequences.
+    data = load_dataset(args.data, m=args.m, k=1, frames=args.kind == "vae", limit=args.max_sequences if args.kind == "vae" else None)
+    spec = get_world(data.config["world"]).world_spec
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    if args.kind == "vae":
+        from fwm_gym.experiments.world_model import save_world_model, train_world_model
+
+        # Refuses (VAEReconstructionError, a ValueError) to return a model that loses an object.
+        model = train_world_model(data, spec.frame_size, epochs=args.epochs, seed=args.seed, log_dir=args.log_dir, world_spec=spec)
+        for name, check in model.report["objects"].items():
+            print(
+                f"held-out reconstruction: {name} found in {check['found']:.0%} of {model.report['held_out_frames']} frames, centroid error {check['centroid_error_px']:.2f} px"
+            )
+        save_world_model(model, args.out)
+    else:
+        save_baseline(train_baseline(args.kind, data, spec, args.m, epochs=args.epochs, seed=args.seed, log_dir=args.log_dir), args.out)
+    print(f"saved {args.kind} (m={args.m}) to {args.out}")
+    return 0
+
+
+def _add_eval(sub: Any) -> argparse.ArgumentParser:
+    e = sub.add_parser("eval", help="the paper's grid: closed-loop imagined rollouts scored against the real world")
+    e.add_argument("--worlds", type=_name_list(world_names()), default="cartpole", help="comma-separated: " + ", ".join(world_names()))
+    e.add_argument(
+        "--predictors",
+        default="constant-velocity,llm",
+        help="comma-separated: llm, llamacpp, http, constant-velocity, mlp:PATH, lstm:PATH ({m} in PATH: per m), vae:PATH",
+    )
+    e.add_argument("--m", type=_int_list, default="1,2,4,8", help="comma-separated history lengths")
+    e.add_argument(
+        "--k", type=_int_list, default=None, help="comma-separated horizons (default: the paper's, cart pole 10,20,30 and lander 10,...,60)"
+    )
+    e.add_argument("--sequences", type=_int_at_least(1), default=200, help="test sequences per world, predictor and m")
+    e.add_argument("--batch", type=_int_at_least(1), default=None, help="sequences stepped together (default 16 for the LLM, 64 otherwise)")
+    e.add_argument("--fresh", action="store_true", help="recompute finished cells found in OUT/cells (default: resume)")
+    e.add_argument("--seed", type=int, default=10_000, help="base seed of the test sequences (collect uses 0, fidelity 20000)")
+    _add_predictor_kwargs(e, "the LLM predictors (llm*, llamacpp, http)")
+    e.add_argument("--out", type=Path, default=Path("results"), help="output folder")
+    return e
+
+
+def _run_eval(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from fwm_gym.experiments.evaluate import run_grid, write_tables
+
+    tic = time.perf_counter()
+    rows, strips = run_grid(
+        args.worlds,
+        args.predictors.split(","),
+        args.m,
+        args.k,
+        args.sequences,
+        seed=args.seed,
+        predictor_kwargs=args.predictor_kwargs,
+        out=args.out,
+        batch=args.batch,
+        fresh=args.fresh,
+    )
+    print(f"eval took {time.perf_counter() - tic:.1f} s (finished cells in {args.out / 'cells'} are reused; --fresh recomputes)")
+    for path in write_tables(rows, strips, args.out):
+        print(f"wrote {path}")
+    return 0
+
+
 _QUICK = {"worlds": "gym_cartpole,cartpole", "starts": 20, "k": 10}
 
 
@@ -87,7 +340,6 @@ def _add_fidelity(sub: Any) -> argparse.ArgumentParser:
     f = sub.add_parser(
         "fidelity",
         help="open-loop benchmark: imagined vs real centroids from the same real starts, per predictor, with bootstrap CIs",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     f.add_argument("--worlds", default="gym_cartpole,cartpole", help="comma-separated: " + ", ".join(world_names()))
     f.add_argument("--policies", default="random,controller", help="comma-separated: random, controller, held (one action held)")
@@ -101,12 +353,7 @@ def _add_fidelity(sub: Any) -> argparse.ArgumentParser:
     f.add_argument("--k", type=int, default=30, help="open-loop steps")
     f.add_argument("--batch", type=int, default=32, help="rows per batched predict call")
     f.add_argument("--samples", type=int, default=1, help="rollouts per start of stochastic (llm*) predictors")
-    f.add_argument(
-        "--predictor-kwargs",
-        type=json.loads,
-        default={},
-        help='JSON keyword arguments of the llm* predictors, e.g. \'{"sampling": {"temperature": 0}}\'',
-    )
+    _add_predictor_kwargs(f, "the llm* predictors")
     f.add_argument("--seed", type=int, default=20_000, help="seed of the starts (eval uses 10000, collect 0)")
     f.add_argument("--threshold", type=float, default=0.5, help="predicted safe when P(safe) >= threshold")
     f.add_argument("--cache", type=Path, default=None, help="folder caching the recorded starts (.npz)")
@@ -163,93 +410,75 @@ def _fidelity(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_finetune(sub: Any) -> argparse.ArgumentParser:
+    from fwm_gym import finetune
+
+    f = sub.add_parser("finetune", help="a LoRA adapter of the embedded LLM, trained on collected sequences (extra: finetune)")
+    finetune.add_arguments(f)
+    return f
+
+
+def _run_finetune(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from fwm_gym import finetune
+
+    return finetune.run(args)
+
+
+COMMANDS: dict[str, Command] = {
+    "demo": (_add_demo, _run_demo),
+    "collect": (_add_collect, _run_collect),
+    "train": (_add_train, _run_train),
+    "eval": (_add_eval, _run_eval),
+    "fidelity": (_add_fidelity, _fidelity),
+    "finetune": (_add_finetune, _run_finetune),
+}
+"""The subcommands: name -> (add its parser to the subparsers, run it on the parsed arguments)."""
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """What bad input raises from inside the library: shown as one line, exit status 2."""
+    from fwm_gym.predict.llm.backend import BackendError
+
+    # OSError covers missing files, unwritable folders and unreachable servers (ConnectionError);
+    # ImportError a missing extra (its message names the pip command).
+    return (ValueError, KeyError, OSError, ImportError, BackendError)
+
+
+def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
+    """The ``fwm-gym`` parser and its subcommands' parsers, by name."""
+    parser = _Parser(prog="fwm-gym", description=__doc__.split("\n\n")[1].replace("\n", " ") if __doc__ else None)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    _verbosity(parser, top=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{" + ",".join(COMMANDS) + "}")
+    parsers = {}
+    for name, (add, _) in COMMANDS.items():
+        parsers[name] = add(sub)
+        _verbosity(parsers[name], top=False)
+    return parser, parsers
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line on ``argv`` (default: ``sys.argv[1:]``); the exit status."""
-    parser = argparse.ArgumentParser(prog="fwm-gym", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
-    d = sub.add_parser("demo", help="imagined CartPole rollout from real frames, with the embedded LLM, offline")
-    d.add_argument("--steps", type=int, default=12, help="imagined steps (default 12)")
-    d.add_argument("--out", type=Path, default=Path("fwm_demo"), help="folder for the picture (default ./fwm_demo)")
-    d.add_argument("--predictor", default="llm", choices=["llm", "constant-velocity"])
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--history", type=int, default=None, help="m, real frames at reset (default: the spec's)")
-    d.add_argument("--temperature", type=float, default=None, help="LLM sampling temperature (0: greedy)")
-    c = sub.add_parser("collect", help="sequences of a real world under its image-based controller -> .npz shards")
-    c.add_argument("--world", required=True, choices=world_names())
-    c.add_argument("--sequences", type=int, default=200)
-    c.add_argument("--m", type=int, default=8, help="longest history the dataset must serve")
-    c.add_argument("--k", type=int, default=30, help="longest horizon the dataset must serve")
-    c.add_argument("--out", type=Path, required=True)
-    c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--shard-size", type=int, default=50)
-    t = sub.add_parser("train", help="train a centroid MLP or LSTM baseline from a collected dataset")
-    t.add_argument("--kind", required=True, choices=["mlp", "lstm", "vae"], help="vae: the VAE + MDN-LSTM world model and its CNN safety evaluator")
-    t.add_argument("--data", type=Path, required=True)
-    t.add_argument("--m", type=int, required=True)
-    t.add_argument("--epochs", type=int, default=30)
-    t.add_argument("--out", type=Path, required=True)
-    t.add_argument("--log-dir", default=None, help="TensorBoard folder")
-    e = sub.add_parser("eval", help="the paper's grid: closed-loop imagined rollouts scored against the real world")
-    e.add_argument("--worlds", default="cartpole", help="comma-separated: " + ", ".join(world_names()))
-    e.add_argument(
-        "--predictors",
-        default="constant-velocity,llm",
-        help="comma-separated: llm, llamacpp, constant-velocity, mlp:PATH, lstm:PATH ({m} in PATH: per m), vae:PATH",
-    )
-    e.add_argument("--m", default="1,2,4,8")
-    e.add_argument("--k", default=None, help="horizons (default: the paper's, cart pole 10,20,30 and lander 10,...,60)")
-    e.add_argument("--sequences", type=int, default=8)
-    e.add_argument("--out", type=Path, default=Path("results"))
-    fidelity_parser = _add_fidelity(sub)
+    """Run the command line on ``argv`` (default: ``sys.argv[1:]``); the exit status.
+
+    Bad input, and the ``ValueError`` (or missing file, unknown key, missing extra, model server
+    error) that the library raises for it, end in one line on stderr and ``SystemExit(2)``.
+    """
+    parser, parsers = build_parser()
     args = parser.parse_args(argv)
-    if args.command == "fidelity":
-        return _fidelity(fidelity_parser, args)
-    if args.command == "collect":
-        from fwm_gym.experiments.data import collect
-
-        path = collect(args.world, args.sequences, args.m, args.k, args.out, args.seed, args.shard_size)
-        print(f"dataset at {path}")
-        return 0
-    if args.command == "train":
-        from fwm_gym.experiments.data import load_dataset
-        from fwm_gym.predict.learned import save_baseline, train_baseline
-
-        data = load_dataset(args.data, m=args.m, k=1)
-        spec = get_world(data.config["world"]).world_spec
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        if args.kind == "vae":
-            from fwm_gym.experiments.world_model import (
-                save_world_model,
-                train_world_model,
-            )
-
-            save_world_model(train_world_model(data, spec.frame_size, epochs=args.epochs, log_dir=args.log_dir), args.out)
-        else:
-            save_baseline(train_baseline(args.kind, data, spec, args.m, epochs=args.epochs, log_dir=args.log_dir), args.out)
-        print(f"saved {args.kind} (m={args.m}) to {args.out}")
-        return 0
-    if args.command == "eval":
-        from fwm_gym.experiments.evaluate import run_grid, write_tables
-
-        worlds = args.worlds.split(",")
-        unknown = [w for w in worlds if w not in world_names()]
-        if unknown:
-            parser.error(f"--worlds: expected names among {', '.join(world_names())}, got {', '.join(map(repr, unknown))}")
-        rows, strips = run_grid(
-            worlds,
-            args.predictors.split(","),
-            [int(v) for v in args.m.split(",")],
-            None if args.k is None else [int(v) for v in args.k.split(",")],
-            args.sequences,
-        )
-        for path in write_tables(rows, strips, args.out):
-            print(f"wrote {path}")
-        return 0
-    if args.command == "demo":
-        if args.steps < 1:
-            parser.error(f"--steps must be >= 1, got {args.steps}")
-        return demo(args.steps, args.out, args.predictor, args.seed, args.history, args.temperature)
-    return 2  # pragma: no cover
+    sub = parsers[args.command]
+    with cli_logging(level_of(args.verbose, args.quiet)):
+        try:
+            return COMMANDS[args.command][1](sub, args)
+        except BrokenPipeError:  # the reader of the output has gone (fwm-gym ... | head): stop quietly
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # as Python's docs advise: no error at exit
+            return 141
+        except _user_errors() as exc:
+            log.debug("the error's traceback:", exc_info=True)
+            sub.exit(2, f"{sub.prog}: error: {_message(exc)}\n")
+        except KeyboardInterrupt:
+            print(f"{sub.prog}: interrupted", file=sys.stderr)
+            return 130
+    return 2  # pragma: no cover (sub.error exits)
 
 
 if __name__ == "__main__":  # pragma: no cover

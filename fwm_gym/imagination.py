@@ -3,8 +3,8 @@
 An :class:`Imagination` starts from the real reset frames (their segmentations and centroids)
 and then advances one imagined step at a time: it writes the request for the predictor
 (:meth:`Imagination.request`), takes the answer through the guard, appends it to the track,
-rebuilds the frame (Algorithm 2) and judges reward, termination and safety on the new latent
-with the world spec's predicates. Nothing here knows Gymnasium.
+rebuilds the frame (Algorithm 2) and judges reward (:mod:`fwm_gym.rewards`), termination and
+safety on the new latent with the world spec's predicates. Nothing here knows Gymnasium.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from fwm_gym.latent import LatentTrack, static_labels
 from fwm_gym.predict.base import Prediction, PredictionRequest
 from fwm_gym.predict.guard import guarded
 from fwm_gym.render import FrameRebuilder, background_plate
+from fwm_gym.rewards import Transition, reward_of
 from fwm_gym.safety import is_safe, is_terminal
 from fwm_gym.segment import Segmentation
 from fwm_gym.spec import WorldSpec
@@ -28,7 +29,8 @@ __all__ = ["Imagination", "ImaginedStep"]
 
 @dataclass
 class ImaginedStep:
-    """The outcome of one imagined step (``truncated``: the episode's step budget is spent)."""
+    """The outcome of one imagined step (``truncated``: the episode's step budget is spent;
+    ``reward``: the spec's reward on the step's latents)."""
 
     frame: np.ndarray
     latent: dict[str, tuple[float, float]]
@@ -40,6 +42,7 @@ class ImaginedStep:
     clipped: dict[str, int]
     fallbacks: dict[str, int]
     step: int
+    reward: float = 0.0
 
     def info(self, latency: bool = False) -> dict[str, Any]:
         """The Gymnasium ``info`` of the step (the predictor's latency only when asked: timings
@@ -51,6 +54,7 @@ class ImaginedStep:
             "latent": self.latent,
             "prediction": {"objects": self.objects, "xy": xy.tolist(), "fallback": self.prediction.fallback},
             "safe": self.safe,
+            "cost": 0.0 if self.safe else 1.0,
             "predictor": stats,
             "fallbacks": dict(self.fallbacks),
             "pixels_clipped": self.clipped,
@@ -110,9 +114,11 @@ class Imagination:
 
     def summary(self) -> dict[str, Any]:
         """What the reset ``info`` says of the episode's start."""
+        safe = self.is_safe()
         return {
             "latent": self.latest(),
-            "safe": self.is_safe(),
+            "safe": safe,
+            "cost": 0.0 if safe else 1.0,
             "real_frames": len(self.track.xy),
             "objects": list(self.track.names),
             "held_objects": sorted(self.held),
@@ -137,6 +143,8 @@ class Imagination:
         frame, clipped = self.rebuilder.render(np.rint(used.xy - self.reference).astype(int))
         latent = self.track.latest()
         terminated = is_terminal(self.world_spec, latent)
+        recent = [dict(zip(self.track.names, map(tuple, z.tolist()))) for z in self.track.xy[-3:]]
+        reward = reward_of(self.world_spec.reward, Transition(recent, action, terminated, self.world_spec.frame_size))
         return ImaginedStep(
             frame,
             latent,
@@ -148,4 +156,5 @@ class Imagination:
             dict(zip(self.track.names, clipped.tolist())),
             self.fallbacks,
             self.steps,
+            reward,
         )

@@ -31,14 +31,16 @@ def make_surrogate(
     Args:
         real_id: the real env's Gymnasium id.
         world_spec: its world spec (a shipped name, a ``.json`` path, a dict or a spec).
-        render_mode: ``"rgb_array"`` or ``None``; an imagined world renders only frames.
+        render_mode: ``"rgb_array"`` or ``None`` (then ``render()`` returns ``None``); an imagined
+            world renders only frames. The real env always renders ``"rgb_array"``: its frames
+            are the reset frames.
         real_kwargs: keyword arguments of the real env.
         **kwargs: keyword arguments of :class:`FoundationWorldEnv`.
     """
     if render_mode not in (None, "rgb_array"):
         raise ValueError(f"Expected render_mode None or 'rgb_array' (imagined worlds render only frames), got {render_mode!r}")
     real = gym.make(real_id, render_mode="rgb_array", **(real_kwargs or {}))
-    return FoundationWorldEnv(real, world_spec=world_spec, **kwargs)
+    return FoundationWorldEnv(real, world_spec=world_spec, render_mode=render_mode, **kwargs)
 
 
 make_surrogate.metadata = FoundationWorldEnv.metadata  # type: ignore[attr-defined]  # read by gym.make's render-mode check

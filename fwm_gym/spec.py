@@ -29,11 +29,13 @@ from pathlib import Path
 from typing import Any
 
 from fwm_gym.predicates import Axis, PredicateSpec, check_objects, parse_value
+from fwm_gym.rewards import RewardSpec, check_reward_objects
 
 __all__ = [
     "ObjectSpec",
     "PredicateSpec",
     "PromptSpec",
+    "RewardSpec",
     "WorldSpec",
     "builtin_specs",
     "load_spec",
@@ -131,7 +133,9 @@ class WorldSpec:
         objects: the objects, in drawing order (later objects are drawn on top).
         safety: the safety predicate phi of the paper, evaluated on the latent.
         termination: the episode ends when this predicate is *false* (``None``: never).
-        reward_per_step: reward of every imagined step that does not terminate.
+        reward: the reward of an imagined step, a registered kind of :mod:`fwm_gym.rewards` on
+            the latent (default: 1 every step). A spec written with the older
+            ``reward_per_step: v`` reads as ``{"kind": "constant", "params": {"value": v}}``.
         prompt: Algorithm 1's fragments.
         history: ``m``, the number of real frames gathered at reset.
         horizon: ``k``, the safety-prediction horizon used by the evaluation tools.
@@ -147,7 +151,7 @@ class WorldSpec:
     safety: PredicateSpec
     prompt: PromptSpec
     termination: PredicateSpec | None = None
-    reward_per_step: float = 1.0
+    reward: RewardSpec = RewardSpec("constant", {"value": 1.0})
     history: int = 4
     horizon: int = 10
     max_episode_steps: int = 200
@@ -175,6 +179,7 @@ class WorldSpec:
         check_objects(self.safety, names, "safety")
         if self.termination is not None:
             check_objects(self.termination, names, "termination")
+        check_reward_objects(self.reward, names, "reward")
 
     @property
     def object_names(self) -> tuple[str, ...]:
@@ -201,12 +206,19 @@ class WorldSpec:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> WorldSpec:
         """Parse the JSON form, checking every key and type (errors name the JSON path)."""
+        if isinstance(data, dict) and "reward_per_step" in data:
+            if "reward" in data:
+                raise ValueError("reward_per_step: give either reward or the older reward_per_step, not both")
+            data = {**data, "reward": {"kind": "constant", "params": {"value": data["reward_per_step"]}}}
+            del data["reward_per_step"]
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(data) - known if isinstance(data, dict) else set()
         if unknown:
             raise ValueError(f"Unknown world spec fields {sorted(unknown)}; expected some of {sorted(known)}")
+        data = dict(data)
+        reward = RewardSpec.from_dict(data.pop("reward"), "reward") if "reward" in data else None
         spec: WorldSpec = parse_value(data, cls)
-        return spec
+        return spec if reward is None else spec.replace(reward=reward)
 
     @classmethod
     def from_json(cls, text: str) -> WorldSpec:
@@ -215,7 +227,7 @@ class WorldSpec:
 
 def _plain(value: Any) -> Any:
     # Not dataclasses.asdict: it deep-copies the predicates' read-only params, which fails.
-    if isinstance(value, PredicateSpec):
+    if isinstance(value, (PredicateSpec, RewardSpec)):
         return value.to_dict()
     if dataclasses.is_dataclass(value):
         return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}

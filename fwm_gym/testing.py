@@ -1,9 +1,14 @@
-"""Helpers for testing imagined worlds: a local OpenAI-compatible completions server, and the
-reference decoder that the fast LLM paths must agree with.
+"""Helpers for testing imagined worlds: a local OpenAI-compatible server, and the reference
+decoder that the fast LLM paths must agree with.
 
 :class:`CompletionServer` listens on ``127.0.0.1`` (a free port) and answers
-``POST /v1/completions`` with a function of the prompt, or with a scripted fault, so that the
-HTTP backend can be tested against real sockets without any outside server.
+``POST /v1/completions`` and ``POST /v1/chat/completions`` with a function of the prompt, or
+with a scripted fault (a 429 with ``Retry-After`` among them), so that the HTTP backend can be
+tested against real sockets without any outside server. It speaks HTTP/1.1 keep-alive and
+records which connection each request came on; it can pose as llama.cpp's server or vLLM
+(``owned_by``), and then enforces the constraint a request carries: the answer is cut to the
+longest start that the request's GBNF ``grammar`` or ``structured_outputs`` regex allows, and
+a malformed one is a 400, as a real server answers.
 
 Example:
     >>> with CompletionServer(copy_last_line) as server:
@@ -21,9 +26,9 @@ from collections.abc import Callable, Iterable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
-__all__ = ["CompletionServer", "copy_last_line", "embedded_answerer", "reference_numbers", "FAULTS"]
+__all__ = ["CompletionServer", "copy_last_line", "embedded_answerer", "reference_numbers", "gbnf_to_regex", "FAULTS"]
 
-FAULTS = ("ok", "http500", "garbage", "slow", "drop", "wrong_count", "bad_shape")
+FAULTS = ("ok", "http500", "garbage", "slow", "drop", "wrong_count", "bad_shape", "rate_limited")
 
 
 def copy_last_line(prompt: str, body: dict[str, Any]) -> str:
@@ -41,7 +46,7 @@ def embedded_answerer() -> Callable[[str, dict[str, Any]], str]:
     from fwm_gym.predict.llm.embedded import load_embedded
     from fwm_gym.predict.llm.transformers_backend import TransformersBackend
 
-    backend = TransformersBackend(*load_embedded())
+    backend = TransformersBackend(*load_embedded())  # a test helper: loaded now, outside any fork
     lock = threading.Lock()
 
     def answer(prompt: str, body: dict[str, Any]) -> str:
@@ -57,40 +62,118 @@ def embedded_answerer() -> Callable[[str, dict[str, Any]], str]:
     return answer
 
 
+def gbnf_to_regex(grammar: str) -> str:
+    """The regex of a GBNF grammar of the shape :func:`~fwm_gym.predict.llm.llamacpp_backend.gbnf_for`
+    writes (``root`` a sequence of string literals and rule names; rules of literals, ``[..]``
+    classes and ``?``). Anything else is a ``ValueError``: the test server's stand-in for
+    llama.cpp's grammar parser."""
+    rules: dict[str, str] = {}
+    for line in grammar.strip().splitlines():
+        name, sep, rhs = line.partition("::=")
+        if not sep or not re.fullmatch(r"[a-z][a-z0-9-]*", name.strip()):
+            raise ValueError(f"not a GBNF rule: {line!r}")
+        rules[name.strip()] = rhs.strip()
+
+    def expand(rhs: str, depth: int = 0) -> str:
+        if depth > 4:
+            raise ValueError("GBNF rules nest too deeply")
+        out, pos = "", 0
+        token = re.compile(r'\s*(?:"((?:[^"\\]|\\.)*)"|(\[[^\]]*\])|([a-z][a-z0-9-]*))(\??)')
+        while pos < len(rhs.rstrip()):
+            m = token.match(rhs, pos)
+            if m is None:
+                raise ValueError(f"unexpected GBNF at {rhs[pos : pos + 20]!r}")
+            literal, klass, ref, optional = m.groups()
+            if literal is not None:
+                part = re.escape(json.loads('"' + literal + '"'))
+            elif klass is not None:
+                part = klass
+            else:
+                if ref not in rules:
+                    raise ValueError(f"undefined GBNF rule {ref!r}")
+                part = expand(rules[ref], depth + 1)
+            out += f"(?:{part}){optional}"
+            pos = m.end()
+        return out
+
+    if "root" not in rules:
+        raise ValueError("GBNF grammar without a root rule")
+    return expand(rules["root"])
+
+
+def _longest_allowed_start(pattern: str, text: str) -> str:
+    """The longest start of ``text`` that fully matches ``pattern`` (what a constrained model
+    writing ``text``'s characters would stop at), or ``""``."""
+    rx = re.compile(pattern)
+    for end in range(len(text), -1, -1):
+        if rx.fullmatch(text[:end]):
+            return text[:end]
+    return ""
+
+
 class CompletionServer:
-    """A threaded OpenAI-compatible completions server on 127.0.0.1, for tests.
+    """A threaded OpenAI-compatible server on 127.0.0.1, for tests.
 
     Args:
-        answer: ``answer(prompt, request_body) -> text``.
+        answer: ``answer(prompt, request_body) -> text`` (for a chat request the prompt is the
+            last user message).
         faults: a script of behaviours for the successive completion requests (then ``"ok"``):
             ``"ok"``, ``"http500"``, ``"garbage"`` (a body that is not JSON), ``"slow"`` (answers
             after ``slow_s`` seconds), ``"drop"`` (closes the connection without answering),
             ``"wrong_count"`` (an answer missing its last field), ``"bad_shape"`` (JSON without
-            ``choices``).
+            ``choices``), ``"rate_limited"`` (HTTP 429 with ``Retry-After: retry_after``).
         slow_s: delay of a ``"slow"`` answer.
+        owned_by: the ``owned_by`` of the listed model (``"llamacpp"``: llama.cpp's server,
+            ``"vllm"``; others are a plain server, which answers as if no constraint was sent).
+        chat_only: answer 404 on ``/v1/completions`` (a chat-only server).
+        refuse_constraints: answer 400 to a request carrying a constraint.
+        retry_after: the ``Retry-After`` header of a ``"rate_limited"`` answer.
+
+    Attributes:
+        requests, headers, paths, peers: each request's body, headers, path, and client
+            ``(host, port)`` (one port per connection).
     """
 
-    def __init__(self, answer: Callable[[str, dict[str, Any]], str] = copy_last_line, faults: Iterable[str] = (), slow_s: float = 2.0):
+    def __init__(
+        self,
+        answer: Callable[[str, dict[str, Any]], str] = copy_last_line,
+        faults: Iterable[str] = (),
+        slow_s: float = 2.0,
+        owned_by: str = "test",
+        chat_only: bool = False,
+        refuse_constraints: bool = False,
+        retry_after: str = "1",
+    ):
         self.answer = answer
         self.faults = list(faults)
         unknown = set(self.faults) - set(FAULTS)
         if unknown:
             raise ValueError(f"Unknown faults {sorted(unknown)}; known: {FAULTS}")
         self.slow_s = slow_s
+        self.owned_by = owned_by
+        self.chat_only = chat_only
+        self.refuse_constraints = refuse_constraints
+        self.retry_after = retry_after
         self.requests: list[dict[str, Any]] = []
         self.headers: list[dict[str, str]] = []
+        self.paths: list[str] = []
+        self.peers: list[tuple[str, int]] = []
         self._lock = threading.Lock()
         server = self
 
         class Handler(BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"  # keep-alive, as real servers
+
             def log_message(self, *args):  # keep test output clean
                 pass
 
-            def _send(self, code: int, payload: bytes) -> None:
+            def _send(self, code: int, payload: bytes, headers: dict[str, str] | None = None) -> None:
                 try:
                     self.send_response(code)
                     self.send_header("Content-Type", "application/json")
                     self.send_header("Content-Length", str(len(payload)))
+                    for k, v in (headers or {}).items():
+                        self.send_header(k, v)
                     self.end_headers()
                     self.wfile.write(payload)
                 except (BrokenPipeError, ConnectionResetError):  # the client gave up (a timeout test)
@@ -98,19 +181,30 @@ class CompletionServer:
 
             def do_GET(self):
                 if self.path.rstrip("/").endswith("/models"):
-                    self._send(200, json.dumps({"data": [{"id": "test-model"}]}).encode())
+                    self._send(
+                        200, json.dumps({"object": "list", "data": [{"id": "test-model", "object": "model", "owned_by": server.owned_by}]}).encode()
+                    )
                 else:
                     self._send(404, b"{}")
 
             def do_POST(self):
                 length = int(self.headers.get("Content-Length", 0))
                 body = json.loads(self.rfile.read(length) or b"{}")
+                chat = self.path.rstrip("/").endswith("/chat/completions")
                 with server._lock:
                     server.requests.append(body)
                     server.headers.append(dict(self.headers))
+                    server.paths.append(self.path)
+                    server.peers.append(self.client_address[:2])
                     fault = server.faults.pop(0) if server.faults else "ok"
+                if not chat and not self.path.rstrip("/").endswith("/completions") or (server.chat_only and not chat):
+                    self._send(404, b'{"error": "not found"}')
+                    return
                 if fault == "http500":
                     self._send(500, b'{"error": "boom"}')
+                    return
+                if fault == "rate_limited":
+                    self._send(429, b'{"error": "slow down"}', {"Retry-After": server.retry_after})
                     return
                 if fault == "garbage":
                     self._send(200, b"<<this is not json>>")
@@ -124,16 +218,48 @@ class CompletionServer:
                     return
                 if fault == "slow":
                     time.sleep(server.slow_s)
-                text = server.answer(body.get("prompt", ""), body)
+                try:
+                    pattern = server._constraint(body)
+                except ValueError as exc:
+                    self._send(400, json.dumps({"error": str(exc)}).encode())
+                    return
+                if chat:
+                    users = [m.get("content", "") for m in body.get("messages", []) if m.get("role") == "user"]
+                    prompt = users[-1] if users else ""
+                else:
+                    prompt = body.get("prompt", "")
+                text = server.answer(prompt, body)
+                if pattern is not None:
+                    text = _longest_allowed_start(pattern, (text.lstrip() if chat else text))
                 if fault == "wrong_count":
                     text = text.rsplit(" ", 2)[0]
-                usage = {"prompt_tokens": len(body.get("prompt", "")) // 4, "completion_tokens": max(len(text) // 2, 1)}
-                self._send(200, json.dumps({"choices": [{"text": text, "index": 0}], "usage": usage}).encode())
+                usage = {"prompt_tokens": len(prompt) // 4, "completion_tokens": max(len(text) // 2, 1)}
+                choice: dict[str, Any] = {"index": 0}
+                choice.update({"message": {"role": "assistant", "content": text}} if chat else {"text": text})
+                self._send(200, json.dumps({"choices": [choice], "usage": usage}).encode())
 
         self._httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self._httpd.daemon_threads = True
         self._httpd.block_on_close = False  # do not wait for answers a timed-out client left behind
         self._thread = threading.Thread(target=self._httpd.serve_forever, daemon=True)
+
+    def _constraint(self, body: dict[str, Any]) -> str | None:
+        """The regex the answer must follow, as the posed-as server reads the request; a
+        malformed constraint (or any, with ``refuse_constraints``) is a ``ValueError``."""
+        grammar = body.get("grammar")
+        structured = body.get("structured_outputs")
+        regex = structured.get("regex") if isinstance(structured, dict) else body.get("guided_regex")
+        if (grammar is not None or regex is not None) and self.refuse_constraints:
+            raise ValueError("constraints are not supported here")
+        if self.owned_by == "llamacpp" and grammar is not None:
+            return gbnf_to_regex(grammar)
+        if self.owned_by == "vllm" and regex is not None:
+            try:
+                re.compile(regex)
+            except re.error as exc:
+                raise ValueError(f"invalid regex: {exc}") from None
+            return regex
+        return None
 
     @property
     def url(self) -> str:

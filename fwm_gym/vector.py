@@ -27,6 +27,8 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
+import os
 from collections.abc import Callable, Sequence
 from copy import deepcopy
 from typing import Any
@@ -35,8 +37,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space, concatenate, create_empty_array, iterate
-from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor
 
+from fwm_gym.envspec import SURROGATE_ENTRY_POINT, named
 from fwm_gym.predict import Prediction, make_predictor
 from fwm_gym.spec import load_spec
 from fwm_gym.wrapper import FoundationWorldEnv
@@ -186,41 +190,120 @@ def vector_entry_point(
 
     shared = make_predictor(predictor, load_spec(world_spec), **(predictor_kwargs or {})) if isinstance(predictor, str) else predictor
 
+    registered = _registered_id(real_id, world_spec)
+
     def make() -> gym.Env:
-        return make_surrogate(real_id, world_spec, predictor=shared, max_episode_steps=max_episode_steps, **kwargs)
+        world = make_surrogate(real_id, world_spec, predictor=shared, max_episode_steps=max_episode_steps, **kwargs)
+        if registered is not None:  # what gym.make would set: each world's spec.id is the FWM id
+            all_kwargs = {"real_id": real_id, "world_spec": world_spec, "max_episode_steps": max_episode_steps, **kwargs}
+            world.unwrapped.spec = dataclasses.replace(registered, kwargs={k: named(v) for k, v in all_kwargs.items()})
+        return world
 
     return FoundationWorldVectorEnv([make] * num_envs, autoreset_mode=autoreset_mode)
 
 
+def _registered_id(real_id: str, world_spec: Any) -> gym.envs.registration.EnvSpec | None:
+    """The registered surrogate (``FWM-*``) of ``real_id`` with ``world_spec``, if there is one."""
+    for env_spec in gym.registry.values():
+        kw = env_spec.kwargs
+        if env_spec.entry_point == SURROGATE_ENTRY_POINT and kw.get("real_id") == real_id and kw.get("world_spec") == world_spec:
+            return env_spec
+    return None
+
+
 def make_vec_env(
     env_id: str,
-    n_envs: int,
+    n_envs: int = 1,
     seed: int | None = None,
+    start_index: int = 0,
+    monitor_dir: str | None = None,
+    wrapper_class: Callable[..., gym.Env] | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    vec_env_cls: type[VecEnv] | None = None,
+    vec_env_kwargs: dict[str, Any] | None = None,
+    monitor_kwargs: dict[str, Any] | None = None,
+    wrapper_kwargs: dict[str, Any] | None = None,
+    *,
     predictor: Any = "llm",
     predictor_kwargs: dict[str, Any] | None = None,
     monitor: bool = True,
-    **env_kwargs: Any,
-) -> FoundationWorldVecEnv | VecMonitor:
-    """``n_envs`` copies of a registered imagined world sharing one predictor, batched.
+    **extra_env_kwargs: Any,
+) -> VecEnv:
+    """``n_envs`` copies of a registered imagined world sharing one predictor, batched; the
+    signature of stable-baselines3's ``make_vec_env`` (positional order included).
 
     Args:
         env_id: a registered ``FWM-*`` id.
-        seed: env ``i`` is reset with ``seed + i`` (SB3's convention).
+        n_envs: the number of worlds.
+        seed: env ``i`` is reset with ``seed + start_index + i`` (SB3's convention).
+        start_index: the first env's rank.
+        monitor_dir: where SB3's monitor writes episode statistics: ``<monitor_dir>/vec.monitor.csv``
+            from one ``VecMonitor`` around the batched env (``<rank>.monitor.csv`` per env with
+            ``vec_env_cls``).
+        wrapper_class, wrapper_kwargs: a per-env wrapper. The batched step would skip it, so it
+            needs ``vec_env_cls`` (SB3's ``DummyVecEnv`` or ``SubprocVecEnv``: envs stepped one
+            by one); with the batched env it is a ``ValueError``: wrap the vector env instead.
+        env_kwargs: keyword arguments of the id's factory (``{"history": 8, "observation":
+            "latent"}``); ``extra_env_kwargs`` are merged into them.
+        vec_env_cls, vec_env_kwargs: ``None`` (default): :class:`FoundationWorldVecEnv`, one
+            predictor call per step. SB3's ``DummyVecEnv`` shares the predictor but steps envs
+            one by one; ``SubprocVecEnv`` gives each process its own predictor (a name is needed).
+        monitor_kwargs: keyword arguments of SB3's ``VecMonitor`` (or ``Monitor`` per env).
         predictor, predictor_kwargs: as for :class:`FoundationWorldEnv`; one predictor is made
             and shared (for ``"llm"``: one model, one batched KV cache).
-        monitor: wrap the vector env in SB3's ``VecMonitor`` (episode returns for the logger).
-        env_kwargs: further keyword arguments of the id's factory (``history=8``, ...).
+        monitor: wrap in SB3's monitor (episode returns for the logger).
+
+    Each world's ``spec.id`` is ``env_id``.
     """
     from fwm_gym.registration import make_surrogate
 
     if n_envs < 1:
         raise ValueError(f"Expected n_envs >= 1, got {n_envs}")
     registered = gym.spec(env_id)
-    if registered.entry_point != "fwm_gym.registration:make_surrogate":
+    if registered.entry_point != SURROGATE_ENTRY_POINT:
         raise ValueError(f"Expected a registered imagined world (FWM-*), got {env_id!r}")
-    kwargs = {**registered.kwargs, "max_episode_steps": registered.max_episode_steps, **env_kwargs}
-    shared = make_predictor(predictor, load_spec(kwargs["world_spec"]), **(predictor_kwargs or {})) if isinstance(predictor, str) else predictor
-    venv = FoundationWorldVecEnv([lambda: make_surrogate(predictor=shared, **kwargs)] * n_envs)
+    if wrapper_class is not None and vec_env_cls is None:
+        raise ValueError(
+            "Expected no wrapper_class with the batched FoundationWorldVecEnv (its batched step would skip a per-env wrapper); "
+            "wrap the vector env instead (VecMonitor, VecNormalize, VecFrameStack), or pass vec_env_cls=DummyVecEnv to step envs one by one"
+        )
+    kwargs = {**registered.kwargs, "max_episode_steps": registered.max_episode_steps, **(env_kwargs or {}), **extra_env_kwargs}
+    # predictor / predictor_kwargs given as env kwargs (gym.make style) mean the same as the arguments
+    if "predictor" in kwargs:
+        predictor = kwargs.pop("predictor")
+    if "predictor_kwargs" in kwargs:
+        predictor_kwargs = {**(kwargs.pop("predictor_kwargs") or {}), **(predictor_kwargs or {})}
+    subprocess = vec_env_cls is SubprocVecEnv
+    if subprocess and not isinstance(predictor, str):
+        raise ValueError(f"Expected a predictor name with SubprocVecEnv (each process makes its own), got {type(predictor).__name__}")
+    world_kwargs: dict[str, Any] = {}
+    if subprocess:
+        shared, world_kwargs = predictor, {"predictor_kwargs": predictor_kwargs}
+    else:
+        shared = make_predictor(predictor, load_spec(kwargs["world_spec"]), **(predictor_kwargs or {})) if isinstance(predictor, str) else predictor
+    spec = dataclasses.replace(registered, kwargs={k: named(v) for k, v in kwargs.items()})
+
+    def make_world(rank: int) -> Callable[[], gym.Env]:
+        def make() -> gym.Env:
+            world = make_surrogate(predictor=shared, **world_kwargs, **kwargs)
+            world.unwrapped.spec = spec  # what gym.make would set: spec.id is the FWM id
+            if vec_env_cls is None:
+                return world
+            env: gym.Env = world
+            if monitor:
+                path = None if monitor_dir is None else os.path.join(monitor_dir, str(rank))
+                env = Monitor(env, filename=path, **(monitor_kwargs or {}))
+            return wrapper_class(env, **(wrapper_kwargs or {})) if wrapper_class is not None else env
+
+        return make
+
+    fns = [make_world(start_index + i) for i in range(n_envs)]
+    venv: VecEnv = FoundationWorldVecEnv(fns) if vec_env_cls is None else vec_env_cls(fns, **(vec_env_kwargs or {}))  # type: ignore[arg-type]
     if seed is not None:
-        venv.seed(seed)
-    return VecMonitor(venv) if monitor else venv
+        venv.seed(seed + start_index)
+    if vec_env_cls is None and monitor:
+        if monitor_dir is not None:
+            os.makedirs(monitor_dir, exist_ok=True)
+        path = None if monitor_dir is None else os.path.join(monitor_dir, "vec")
+        return VecMonitor(venv, filename=path, **(monitor_kwargs or {}))
+    return venv

@@ -11,12 +11,16 @@ Example:
     >>> frame.shape, sorted(info["latent"])
     ((96, 144, 3), ['cart', 'pole'])
     >>> frame, reward, terminated, truncated, info = env.step(1)
-    >>> info["safe"], reward
-    (True, 1.0)
+    >>> info["safe"], info["cost"], reward
+    (True, 0.0, 1.0)
+    >>> env = gym.make("FWM-CartPole-v0", predictor="constant-velocity", observation="latent")
+    >>> env.reset(seed=0)[0].shape  # cart x, pole x, pole y and their velocities
+    (6,)
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from typing import Any
 
@@ -26,6 +30,7 @@ from gymnasium.envs.registration import EnvSpec
 
 from fwm_gym.envspec import imagined_spec, named
 from fwm_gym.imagination import Imagination
+from fwm_gym.observation import check_observation, latent_space, latent_vector
 from fwm_gym.perception import Perception
 from fwm_gym.predict import Prediction, PredictionRequest, Predictor, make_predictor
 from fwm_gym.segment import Segmenter, make_segmenter
@@ -50,8 +55,18 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         info_latency: also put the predictor's latency in ``info`` (off: check_env wants equal infos per seed).
         max_wait_steps: at most this many extra real steps at reset until every object is in view.
         max_episode_steps: imagined steps before truncation (default: the spec's).
+        observation: ``"frame"`` (default: the imagined frame, HWC uint8) or ``"latent"`` (a
+            ``Box`` vector of the predicted centroids and their velocities, normalised to the
+            frame: :mod:`fwm_gym.observation`).
+        render_mode: ``"rgb_array"`` (default: ``render()`` is the imagined frame) or ``None``
+            (``render()`` returns ``None``; the observation is unchanged).
 
-    ``info`` of ``step``: latent, prediction, safe, predictor (its figures), fallbacks, pixels_clipped, step.
+    ``info`` of ``step``: latent, prediction, safe, cost (1.0 where the safety predicate fails,
+    else 0.0: Safety-Gymnasium's convention), predictor (its figures), fallbacks,
+    pixels_clipped, step. The reward is the spec's (:mod:`fwm_gym.rewards`) on the new latent.
+
+    ``env.unwrapped`` is the *real* simulator (Gymnasium's convention for wrappers); the
+    imagined state is this wrapper's: ``fwm_gym.vector.find_world(env).imagination.latest()``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
@@ -70,6 +85,8 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         info_latency: bool = False,
         max_wait_steps: int = 50,
         max_episode_steps: int | None = None,
+        observation: str = "frame",
+        render_mode: str | None = "rgb_array",
     ):
         # The arguments, JSON-safe (the comprehension's first iterable is evaluated here: these locals).
         gym.utils.RecordConstructorArgs.__init__(self, **{k: named(v) for k, v in locals().items() if k not in ("self", "env", "__class__")})
@@ -88,12 +105,21 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.slot = self.predictor.open_slot()
         self.warmup, self.drop_static, self.info_latency, self.max_wait_steps = warmup, drop_static, info_latency, max_wait_steps
         self.max_episode_steps = int(max_episode_steps or spec.max_episode_steps)
-        self.observation_space = gym.spaces.Box(0, 255, (*spec.frame_size, 3), np.uint8)
+        self.observation = check_observation(observation)
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"Expected render_mode None or 'rgb_array' (imagined worlds render only frames), got {render_mode!r}")
+        self._render_mode = render_mode
+        # The real env's frame rate (a video of the imagined world plays at the real speed).
+        self.metadata = {**type(self).metadata, "render_fps": env.metadata.get("render_fps", type(self).metadata["render_fps"])}
+        self.observation_space = latent_space(spec) if self.observation == "latent" else gym.spaces.Box(0, 255, (*spec.frame_size, 3), np.uint8)
         self._rng = np.random.default_rng()
+        # Random warm-up actions come from a copy of the action space seeded by reset: the
+        # user's env.action_space (and its seed) is never touched.
+        self._warmup_space = copy.deepcopy(env.action_space)
         self.imagination: Imagination | None = None
         self._frame: np.ndarray | None = None
 
-    render_mode = property(lambda self: "rgb_array")
+    render_mode = property(lambda self: self._render_mode)
 
     @property
     def spec(self) -> EnvSpec | None:  # type: ignore[override]
@@ -105,13 +131,13 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self.perception.real_frame(self.env, obs)
 
     def _warmup_action(self, frame: np.ndarray) -> Any:
-        return self.env.action_space.sample() if self.warmup == "random" else self.warmup(frame)  # type: ignore[operator]
+        return self._warmup_space.sample() if self.warmup == "random" else self.warmup(frame)  # type: ignore[operator]
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         if not options:
-            self.env.action_space.seed(int(self._rng.integers(2**31)))
+            self._warmup_space.seed(int(self._rng.integers(2**31)))
         frames, actions, info = self.perception.reset_frames(self.env, self.m, self._warmup_action, seed, options, self.max_wait_steps)
         segs = self.perception.segment(frames)
         xy, backfilled = self.perception.latents(segs)
@@ -119,7 +145,11 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.predictor.reset(self.slot, int(self._rng.integers(2**31)))
         self._frame = frames[-1]
         info.update(self.imagination.summary(), reset_backfilled=backfilled)
-        return self._frame.copy(), info
+        return self._observe(self._frame), info
+
+    def _observe(self, frame: np.ndarray) -> np.ndarray:
+        assert self.imagination is not None  # reset made it
+        return latent_vector(self.world_spec, self.imagination.track.xy) if self.observation == "latent" else frame.copy()
 
     def prediction_request(self, action: Any) -> PredictionRequest:
         """What :meth:`step` with ``action`` asks the predictor (nothing changes yet); a vector env
@@ -140,8 +170,9 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         """:meth:`step` with the predictor's answer to ``prediction_request(action)`` given."""
         out = self._imagination_for(action).advance(action, prediction)
         self._frame = out.frame
-        return out.frame.copy(), float(self.world_spec.reward_per_step), out.terminated, out.truncated, out.info(self.info_latency)
+        return self._observe(out.frame), out.reward, out.terminated, out.truncated, out.info(self.info_latency)
 
     def render(self) -> np.ndarray | None:
-        """The current imagined frame (the last real one right after reset)."""
-        return None if self._frame is None else self._frame.copy()
+        """The current imagined frame (the last real one right after reset); ``None`` with
+        ``render_mode=None``."""
+        return None if self._frame is None or self._render_mode is None else self._frame.copy()

@@ -335,3 +335,42 @@ def test_auto_dtype_follows_the_cpus_bf16_support(monkeypatch):
     flags = Path("/proc/cpuinfo").read_text().split() if os.path.exists("/proc/cpuinfo") else []
     if flags:  # torch's probe and the kernel's flags agree about this machine
         assert embedded.native_bf16() == ("amx_bf16" in flags or "avx512_bf16" in flags)
+
+
+def test_make_vec_env_has_sb3s_signature_and_its_worlds_their_fwm_id(tmp_path):
+    import inspect
+
+    from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from fwm_gym.vector import make_vec_env
+
+    ours = list(inspect.signature(make_vec_env).parameters)
+    theirs = list(inspect.signature(sb3_make_vec_env).parameters)
+    assert ours[: len(theirs)] == theirs  # positional order included
+    venv = make_vec_env("FWM-CartPole-v0", 2, 0, monitor_dir=str(tmp_path), env_kwargs={"history": 3}, predictor="constant-velocity")
+    assert [w.spec.id for w in venv.venv.worlds] == ["FWM-CartPole-v0"] * 2
+    assert venv.venv.worlds[0].m == 3
+    venv.reset()
+    for _ in range(80):
+        venv.step([0, 1])
+    assert (tmp_path / "vec.monitor.csv").read_text().count("\n") > 2  # header lines and finished episodes
+    with pytest.raises(ValueError, match="wrap the vector env instead.*vec_env_cls=DummyVecEnv"):
+        make_vec_env("FWM-CartPole-v0", 2, wrapper_class=gym.wrappers.RecordEpisodeStatistics, predictor="constant-velocity")
+    one_by_one = make_vec_env(
+        "FWM-CartPole-v0", 2, 0, vec_env_cls=DummyVecEnv, wrapper_class=gym.wrappers.RecordEpisodeStatistics, predictor="constant-velocity"
+    )
+    assert one_by_one.reset().shape == (2, 96, 144, 3)
+    assert one_by_one.envs[0].spec.id == "FWM-CartPole-v0"
+
+
+def test_gymnasium_make_vec_worlds_have_the_fwm_id_and_wrappers_need_sync_mode():
+    venv = gym.make_vec("FWM-CartPole-v0", num_envs=2, predictor="constant-velocity")
+    assert [w.spec.id for w in venv.worlds] == ["FWM-CartPole-v0"] * 2
+    with pytest.raises(gym.error.Error, match="Cannot use `vector_entry_point` vectorization mode with the wrappers argument"):
+        gym.make_vec("FWM-CartPole-v0", num_envs=2, predictor="constant-velocity", wrappers=[gym.wrappers.RecordEpisodeStatistics])
+    sync = gym.make_vec(
+        "FWM-CartPole-v0", num_envs=2, vectorization_mode="sync", predictor="constant-velocity", wrappers=[gym.wrappers.RecordEpisodeStatistics]
+    )
+    obs, _ = sync.reset(seed=0)
+    assert obs.shape == (2, 96, 144, 3)

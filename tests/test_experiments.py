@@ -1,4 +1,4 @@
-"""collect -> train -> eval end to end on a tiny grid; dataset integrity."""
+"""collect -> train -> eval end to end on a tiny grid; dataset integrity; bad input."""
 
 import json
 
@@ -25,6 +25,14 @@ def test_resumed_collect_equals_an_uninterrupted_one(tmp_path):
     assert not list(part.glob("*.tmp*"))
 
 
+@pytest.mark.slow
+def test_parallel_collect_equals_a_serial_one(tmp_path):
+    serial = load_dataset(collect("cartpole", 4, 2, 3, tmp_path / "s", shard_size=1, progress=False))
+    parallel = load_dataset(collect("cartpole", 4, 2, 3, tmp_path / "p", shard_size=1, progress=False, jobs=2))
+    assert np.array_equal(serial.frames, parallel.frames) and np.array_equal(serial.latents, parallel.latents)
+    assert serial.latents.shape == (4, 5, 2, 2) and np.isfinite(serial.latents).all()
+
+
 def test_dataset_checks(tmp_path):
     path = collect("robot", 4, 2, 3, tmp_path / "d", shard_size=2, progress=False)
     with pytest.raises(DatasetError, match="holds 'robot' sequences"):
@@ -33,6 +41,25 @@ def test_dataset_checks(tmp_path):
         load_dataset(path, m=4, k=1)
     with pytest.raises(DatasetError, match="other settings"):
         collect("robot", 4, 3, 3, path, shard_size=2, progress=False)
+    light = load_dataset(path, frames=False, limit=3)
+    assert len(light) == 3 and light.frames.shape == (3, 0) and light.latents is not None and light.latents.shape[:2] == (3, 5)
+    # The recorded latents are the envs' (Perception's coverage-weighted centroids).
+    from fwm_gym.perception import Perception
+    from fwm_gym.segment import ColorSegmenter
+    from fwm_gym.worlds import get_world
+
+    spec = get_world("robot").world_spec
+    eye = Perception(spec, ColorSegmenter.from_spec(spec))
+    full = load_dataset(path)
+    assert np.allclose(full.latents[0], eye.latents(eye.segment(list(full.frames[0])))[0], atol=1e-4)
+    # A format-1 dataset (mask-mean latents): its frames load, its latents are not used.
+    manifest = json.loads((path / "manifest.json").read_text())
+    manifest["config"]["format"] = 1
+    (path / "manifest.json").write_text(json.dumps(manifest))
+    old = load_dataset(path, frames=False)
+    assert old.latents is None and old.frames.shape[:2] == (4, 5)
+    manifest["config"]["format"] = 2
+    (path / "manifest.json").write_text(json.dumps(manifest))
     shard = json.loads((path / "manifest.json").read_text())["shards"][1]["file"]
     data = (path / shard).read_bytes()
     (path / shard).write_bytes(data[: len(data) // 2])  # a truncated shard
@@ -45,26 +72,47 @@ def test_dataset_checks(tmp_path):
 
 
 def test_collect_train_eval_end_to_end(tmp_path, capsys):
+    from fwm_gym.experiments.world_model import VAEReconstructionError, save_world_model, train_world_model
+
     data = tmp_path / "cp"
     assert main(["collect", "--world", "cartpole", "--sequences", "6", "--m", "2", "--k", "4", "--out", str(data), "--shard-size", "3"]) == 0
     ds = load_dataset(data, "cartpole", 2, 4)
     assert ds.frames.shape == (6, 6, 96, 144, 3) and set(ds.split) <= {"upright", "falling"}
     model = tmp_path / "mlp_m{m}.pt"
     assert main(["train", "--kind", "mlp", "--data", str(data), "--m", "2", "--epochs", "2", "--out", str(tmp_path / "mlp_m2.pt")]) == 0
-    assert main(["train", "--kind", "vae", "--data", str(data), "--m", "1", "--epochs", "1", "--out", str(tmp_path / "vae.pt")]) == 0
+    # One epoch on 6 sequences loses the objects: refused, not saved, with how long to train.
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "--kind", "vae", "--data", str(data), "--m", "1", "--epochs", "1", "--out", str(tmp_path / "vae.pt")])
+    assert exc.value.code == 2 and "more epochs" in capsys.readouterr().err and not (tmp_path / "vae.pt").exists()
+    with pytest.raises(VAEReconstructionError, match=r"likely needs about \d+ more epochs \(--epochs \d+\)"):
+        train_world_model(ds, (96, 144), epochs=1, progress=False)
+    # The eval path of a frame model (the check switched off: this is plumbing, not quality).
+    save_world_model(train_world_model(ds, (96, 144), epochs=1, progress=False, require_found=0.0), tmp_path / "vae.pt")
     out = tmp_path / "results"
     predictors = f"constant-velocity,mlp:{model},vae:{tmp_path / 'vae.pt'}"
     assert main(["eval", "--worlds", "cartpole", "--predictors", predictors, "--m", "2", "--k", "2,4", "--sequences", "2", "--out", str(out)]) == 0
     table = (out / "results.md").read_text()
-    assert "| constant-velocity | 2 | 4 | all |" in table and "mlp:" in table and "vae:" in table
+    assert "| constant-velocity | 2 | all | 4 | 2 |" in table and "mlp:" in table and "vae:" in table
     assert (out / "results.csv").exists() and (out / "cartpole_metrics.png").exists()
+    rows = list(__import__("csv").DictReader((out / "results.csv").open()))
+    vae = [r for r in rows if r["predictor"].startswith("vae") and r["split"] == "all"]
+    cv = [r for r in rows if r["predictor"] == "constant-velocity" and r["split"] == "all"]
+    assert vae and all(r["auroc"] != "" and 0 <= float(r["brier"]) <= 1 for r in vae)  # the CNN gives a probability
+    assert all(r.get("auroc", "") == "" for r in cv)  # a hard verdict gives none
+    assert all(float(r["f1_lo"]) <= float(r["f1"]) <= float(r["f1_hi"]) for r in cv)
 
 
 def test_eval_of_an_untrained_baseline_says_how_to_train_it(tmp_path):
-    with pytest.raises(ValueError, match="fwm-gym train --kind lstm"):
-        main(["eval", "--predictors", "lstm", "--m", "1", "--k", "1", "--sequences", "1", "--out", str(tmp_path)])
-    with pytest.raises(FileNotFoundError, match="fwm-gym train"):
+    from fwm_gym.experiments.evaluate import run_grid
+
+    with pytest.raises(ValueError, match="fwm-gym train --kind lstm --data DATA --m 1"):
+        run_grid(["cartpole"], ["lstm"], [1], [1], 1, progress=False)
+    # Missing for one m: named with that m, before any rollout runs.
+    with pytest.raises(FileNotFoundError, match="fwm-gym train --kind mlp --data DATA --m 2 --out"):
+        run_grid(["cartpole"], [f"mlp:{tmp_path}/none_m{{m}}.pt"], [2], [1], 1, progress=False)
+    with pytest.raises(SystemExit) as exc:
         main(["eval", "--predictors", f"mlp:{tmp_path}/none.pt", "--m", "1", "--k", "1", "--sequences", "1", "--out", str(tmp_path)])
+    assert exc.value.code == 2
 
 
 @pytest.mark.parametrize("world", ["gym_cartpole", "gym_lunar_lander", "robot"])
@@ -76,6 +124,29 @@ def test_eval_on_gymnasium_worlds_and_the_robot(world):
     rows, _ = run_grid([world], ["constant-velocity"], [2], [3], 2, progress=False)
     assert {r["k"] for r in rows} == {3} and all(r["n"] >= 1 for r in rows)
     assert all(np.isfinite(r["ssim"]) for r in rows)
+    if "lander" in world:  # the paper's per-axis CD
+        assert all(np.isfinite(r["cd_x_lander"]) and np.isfinite(r["cd_y_lander"]) for r in rows)
+
+
+def test_gymnasium_cart_pole_can_fall_in_the_experiments():
+    from fwm_gym.experiments.data import make_real_world
+
+    env = make_real_world("gym_cartpole", run_on=True)
+    _, info = env.reset(seed=0)
+    assert info["cost"] == 0.0 and info["safe"]
+    safe = []
+    for _ in range(80):
+        _, _, terminated, _, info = env.step(0)
+        assert not terminated
+        assert info["cost"] == (0.0 if info["safe"] else 1.0)  # Safety-Gymnasium's convention
+        safe.append(info["safe"])
+    assert not all(safe)  # past pi/4: unsafe, which CartPole-v1's 12-degree end never shows
+    env.reset(seed=0)
+    ended = [env.step(0)[2] for _ in range(3)]
+    assert not any(ended)
+    plain = make_real_world("gym_cartpole")
+    plain.reset(seed=0)
+    assert any(plain.step(0)[2] for _ in range(80))  # elsewhere (fidelity) it still ends
 
 
 def test_default_horizons_follow_the_paper():

@@ -109,3 +109,29 @@ def test_bad_mode_and_sample_count_are_refused():
         LLMPredictor(SPEC, CopyingBackend(), samples=0)
     with pytest.raises(ValueError, match="prompt mode"):
         make_predictor("llm-nope", SPEC)
+
+
+class LeadingDigitBackend(BackendBase):
+    """Copies the last line but writes every motion's leading digit one too high (15.20 ->
+    25.20): the error that, copied ever after, made difference modes blow up."""
+
+    supports_constrained = True
+
+    def reset(self, slot, seed):
+        pass
+
+    def generate_numbers(self, slot, prompt, pieces, grammar, sampling, draft=None):
+        return [f"{float(d) + 10:.{grammar.decimals}f}" for d in draft], {}
+
+
+def test_a_wrong_leading_digit_moves_an_object_by_at_most_the_motion_bound_and_is_counted():
+    req = _request()
+    predictor = LLMPredictor(SPEC, LeadingDigitBackend(), mode="velocity")
+    got = predictor.predict([req])[0]
+    bound = predictor.mode.max_change
+    assert bound is not None and got.fallback is None
+    motion = np.diff(req.history, axis=0)[-1]
+    np.testing.assert_allclose(got.xy[req.mask], (req.history[-1] + motion + bound)[req.mask], atol=0.006)
+    assert got.stats["motion_clipped"] == int(req.mask.sum())
+    unbounded = LLMPredictor(SPEC, LeadingDigitBackend(), mode="absolute").predict([req])[0]
+    assert "motion_clipped" not in unbounded.stats  # the paper's lines hold positions: nothing to bound

@@ -322,3 +322,54 @@ def test_short_soak_memory_stays_flat():
     result = soak.soak("FWM-CartPole-v0", 3000, predictor="constant-velocity")
     assert result["episodes"] > 1 and result["fallbacks"] == {}
     assert result["rss_end_mib"] - result["rss_first_episode_mib"] < 50
+
+
+def test_render_fps_comes_from_the_real_env_and_render_mode_none_is_honoured():
+    assert gym.make("FWM-Robot-v0", predictor="constant-velocity").metadata["render_fps"] == 20
+    assert gym.make("FWM-CartPole-v0", predictor="constant-velocity").metadata["render_fps"] == 50
+    env = gym.make("FWM-CartPole-v0", predictor="constant-velocity", render_mode=None)
+    assert env.render_mode is None
+    frame, _ = env.reset(seed=0)
+    assert env.render() is None and frame.shape == (96, 144, 3)  # observations are still frames
+    with pytest.raises(ValueError, match="render_mode None or 'rgb_array'"):
+        FoundationWorldEnv(gym.make("CartPole-v1", render_mode="rgb_array"), predictor="constant-velocity", render_mode="ansi")
+
+
+def test_reset_leaves_the_users_action_space_seed_alone():
+    env = gym.make("FWM-CartPole-v0", predictor="constant-velocity")
+    env.action_space.seed(123)
+    reference = gym.spaces.Discrete(2, seed=123)
+    expected = [int(reference.sample()) for _ in range(20)]
+    env.reset(seed=0)  # random warm-up actions from the wrapper's own generator
+    assert [int(env.action_space.sample()) for _ in range(20)] == expected
+    # ... and the warm-up itself stays seeded by reset.
+    a = gym.make("FWM-CartPole-v0", predictor="constant-velocity")
+    assert np.array_equal(a.reset(seed=5)[0], env.reset(seed=5)[0])
+
+
+def test_unwrapped_is_the_real_simulator_and_the_imagined_state_is_the_wrappers():
+    from fwm_envs.cartpole import CartPolePixelsEnv
+    from fwm_gym.vector import find_world
+
+    env = gym.make("FWM-CartPole-v0", predictor="constant-velocity")
+    env.reset(seed=0)
+    real_state = env.unwrapped.state.copy()
+    _, _, _, _, info = env.step(1)
+    assert isinstance(env.unwrapped, CartPolePixelsEnv)
+    assert np.array_equal(env.unwrapped.state, real_state)  # the real env is not stepped
+    assert find_world(env).imagination.latest() == info["latent"]
+
+
+def test_record_video_on_a_surrogate(tmp_path):
+    pytest.importorskip("moviepy")
+    env = gym.wrappers.RecordVideo(
+        gym.make("FWM-CartPole-v0", predictor="constant-velocity"), str(tmp_path / "videos"), episode_trigger=lambda e: True
+    )
+    env.reset(seed=0)
+    for _ in range(30):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            break
+    env.close()
+    videos = list((tmp_path / "videos").glob("*.mp4"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 1000

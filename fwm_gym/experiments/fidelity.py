@@ -79,8 +79,8 @@ def check_predictor(name: str) -> str | None:
     from fwm_gym.predict import PREDICTORS
 
     kind, sep, path = name.partition(":")
-    if kind in ("mlp", "lstm"):
-        return None if path else f"{kind} needs trained weights: '{kind}:PATH'"
+    if kind in ("mlp", "lstm", "knn"):  # knn:DATA, an experience bank (fwm-gym collect folder)
+        return None if path else f"{kind} needs {'an experience bank' if kind == 'knn' else 'trained weights'}: '{kind}:PATH'"
     # LLM modes are further names of make_predictor ("llm-velocity"): passed through, checked
     # when built (before any start is recorded).
     if sep or not (kind in PREDICTORS or kind.startswith("llm-")):

@@ -1,4 +1,4 @@
-"""Statistics of the fidelity benchmark: bootstrap CIs, paired ratios, AUROC, Brier score.
+"""Statistics of the benchmarks: bootstrap CIs (of means and of F1 / FPR), paired ratios, AUROC, Brier score.
 
 Everything is numpy-vectorised and seeded: a bootstrap draws one ``(resamples, n)`` index
 matrix, so a paired comparison resamples the same starts for both predictors.
@@ -17,7 +17,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ["RESAMPLES", "bootstrap_indices", "bootstrap_ci", "paired_ratio_ci", "auroc", "brier"]
+__all__ = ["RESAMPLES", "bootstrap_indices", "bootstrap_ci", "f1_fpr_ci", "paired_ratio_ci", "auroc", "brier"]
 
 RESAMPLES = 2000
 
@@ -47,6 +47,46 @@ def bootstrap_ci(values: ArrayLike, resamples: int = RESAMPLES, seed: int = 0, l
         return math.nan, math.nan, math.nan
     draws = v[bootstrap_indices(len(v), resamples, seed)].mean(axis=1)
     return (float(v.mean()), *_interval(draws, level))
+
+
+def f1_fpr_ci(
+    predicted_safe: ArrayLike, actually_safe: ArrayLike, resamples: int = RESAMPLES, seed: int = 0, level: float = 0.95
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """F1 ("safe" positive) and FPR (unsafe predicted safe / all unsafe) of paired verdicts, each
+    with its percentile-bootstrap interval (sequences resampled; a resample where the metric is
+    undefined, as FPR without an unsafe sequence, is left out of the interval).
+
+    Returns:
+        ``((f1, low, high), (fpr, low, high))``; NaN where undefined
+        (:func:`fwm_gym.experiments.metrics.safety_f1_fpr`).
+
+    Example:
+        >>> (f1, lo, hi), (fpr, _, _) = f1_fpr_ci([True, True, False, False], [True, False, False, False])
+        >>> round(f1, 3), fpr, lo <= f1 <= hi
+        (0.667, 0.3333333333333333, True)
+    """
+    p, a = np.asarray(predicted_safe, bool).ravel(), np.asarray(actually_safe, bool).ravel()
+    if p.shape != a.shape:
+        raise ValueError(f"Expected as many predictions as labels, got {p.shape} and {a.shape}")
+    if len(p) == 0:
+        return (math.nan, math.nan, math.nan), (math.nan, math.nan, math.nan)
+
+    def rates(pp: np.ndarray, aa: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        tp, fp = (pp & aa).sum(-1), (pp & ~aa).sum(-1)
+        fn, tn = (~pp & aa).sum(-1), (~pp & ~aa).sum(-1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(2 * tp + fp + fn > 0, 2 * tp / (2 * tp + fp + fn), np.nan), np.where(fp + tn > 0, fp / (fp + tn), np.nan)
+
+    f1, fpr = rates(p, a)
+    idx = bootstrap_indices(len(p), resamples, seed)
+    f1_draws, fpr_draws = rates(p[idx], a[idx])
+
+    def interval(value: float, draws: np.ndarray) -> tuple[float, float, float]:
+        if math.isnan(value) or not np.isfinite(draws).any():
+            return float(value), math.nan, math.nan
+        return (float(value), *_interval(draws, level))
+
+    return interval(float(f1), f1_draws), interval(float(fpr), fpr_draws)
 
 
 def paired_ratio_ci(

@@ -2,11 +2,13 @@
 
 ``base`` (the protocol), ``guard`` (bounds, masking, counted fallback for every predictor),
 ``kinematic`` (frozen, constant velocity / acceleration), ``learned`` (MLP / LSTM baselines),
-``llm/`` (the LLM world model and its backends). :func:`make_predictor` builds one by name.
+``llm/`` (the LLM world model and its backends), ``knn`` (nearest real transitions of an
+experience bank). :func:`make_predictor` builds one by name.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest, Predictor
@@ -34,28 +36,58 @@ __all__ = [
     "make_predictor",
 ]
 
-PREDICTORS = ("llm", *(f"llm-{mode}" for mode in MODES), "llamacpp", "http", *KINDS)
+PREDICTORS = ("llm", *(f"llm-{mode}" for mode in MODES), "llamacpp", "http", *KINDS, "knn")
 
 
 def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
     """A predictor by name, with JSON-safe keyword arguments.
 
-    * ``"llm"`` — the embedded Gemma 3 270M on ``transformers``. Keywords: ``dtype``
-      (``"auto"``: bf16 where the CPU has native bf16, else ``"float32"``), ``sampling`` (dict of :class:`SamplingConfig` fields), ``decoding``
+    * ``"llm"`` — a causal LM on ``transformers``, loaded on first use. Keywords: ``model``
+      (default: the embedded Gemma 3 270M; or a Hugging Face id, a local folder, a ``.gguf``
+      file), ``device`` (``"auto"``: CUDA when available, else the CPU), ``dtype`` (``"auto"``:
+      bf16 on a GPU or where the CPU has native bf16, else ``"float32"``), ``threads``, ``sampling`` (dict of :class:`SamplingConfig` fields), ``decoding``
       (``"constrained"`` or ``"free"``), ``max_resamples``, ``max_context_steps``,
-      ``prefix_cache``, ``restricted_head``, ``speculate``, ``mode`` (``"absolute"``, the paper's
-      lines; ``"velocity"``; ``"acceleration"``: see :mod:`fwm_gym.predict.llm.modes`) and
+      ``prefix_cache``, ``restricted_head``, ``speculate``, ``mode`` (``"smooth-velocity"``, the
+      default; ``"absolute"``, the paper's lines; ``"velocity"``; ``"acceleration"``: see
+      :mod:`fwm_gym.predict.llm.modes`) and
       ``samples`` (answers per step, the median used). ``"llm-<mode>"`` names a mode directly.
+      ``adapter`` (a ``fwm-gym finetune`` folder) merges a LoRA adapter trained for this world
+      and mode (:mod:`fwm_gym.predict.llm.adapter`).
+      ``experience`` (a ``fwm-gym collect`` folder or an
+      :class:`~fwm_gym.experience.ExperienceBank`) writes the nearest real transitions into the
+      prompt as worked examples; ``examples``, ``example_lines``, ``example_order``,
+      ``refresh`` tune them (:class:`~fwm_gym.predict.llm.predictor.LLMPredictor`).
     * ``"llamacpp"`` — the embedded GGUF on llama.cpp (optional extra ``llamacpp``). Keywords:
       ``model_path``, ``n_ctx``, ``threads``, and the predictor's ``sampling``, ``decoding``,
       ``max_resamples``, ``max_context_steps``, ``on_backend_error``.
-    * ``"http"`` — an OpenAI-compatible completions server (free decoding, parsed). Keywords:
-      ``base_url`` (required), ``model``, ``api_key_env``, ``timeout_s``, ``retries``,
-      ``backoff_s``, ``max_concurrency``, and the predictor's ``sampling``, ``max_resamples``,
-      ``max_context_steps``, ``on_backend_error``.
+    * ``"http"`` — an OpenAI-compatible server (llama.cpp's and vLLM's constrain the numbers;
+      others: free decoding, parsed). Keywords: ``base_url`` (required), ``model``,
+      ``api_key_env``, ``timeout_s``, ``retries``, ``backoff_s``, ``max_backoff_s``,
+      ``max_retry_after_s``, ``max_concurrency``, ``server``, ``api`` (``"chat"`` for
+      chat-only servers), ``constrain``, ``cache_prompt``, ``system_prompt``, and the
+      predictor's ``sampling``, ``decoding``, ``max_resamples``, ``max_context_steps``,
+      ``on_backend_error``.
     * ``"frozen"``, ``"constant-velocity"``, ``"constant-acceleration"``, ``"linear-fit"``,
       ``"quadratic-fit"`` (least-squares fits over the last frames) — no keywords.
+    * ``"knn"`` or ``"knn:PATH"`` — the mean next motion of the nearest real transitions of an
+      experience bank (:class:`~fwm_gym.predict.knn.KNNPredictor`). Keywords: ``experience``
+      (the folder, unless in the name), ``k``, ``target``.
     """
+    if name == "knn" or name.startswith("knn:"):
+        from fwm_gym.predict.knn import KNNPredictor
+
+        kwargs = dict(kwargs)
+        path = name[len("knn:") :] or kwargs.pop("experience", None)
+        if name != "knn" and "experience" in kwargs:
+            raise ValueError(f"Give the knn predictor's experience once: in the name {name!r} or as experience=, not both")
+        if not path:
+            raise ValueError(
+                "The knn predictor needs an experience bank: 'knn:DATA' or predictor_kwargs={'experience': DATA} (a fwm-gym collect folder)"
+            )
+        unknown = set(kwargs) - {"k", "target"}
+        if unknown:
+            raise ValueError(f"The knn predictor takes k and target, got {sorted(unknown)}")
+        return KNNPredictor(path, spec=spec, **kwargs)
     if name.startswith("llm-"):  # llm-velocity: the embedded LLM in that prompt mode
         return make_predictor("llm", spec, **{"mode": name[len("llm-") :], **kwargs})
     if name in KINDS:
@@ -63,15 +95,24 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
             raise ValueError(f"The {name} predictor takes no arguments, got {sorted(kwargs)}")
         return KinematicPredictor(name)
     if name == "llm":
-        from fwm_gym.predict.llm.embedded import load_embedded
         from fwm_gym.predict.llm.transformers_backend import TransformersBackend
 
         kwargs = dict(kwargs)
         get_mode(kwargs.get("mode", DEFAULT_MODE))  # a bad mode is refused before the model loads
-        backend_kwargs = {k: kwargs.pop(k) for k in ("prefix_cache", "restricted_head", "speculate") if k in kwargs}
-        model, tokenizer = load_embedded(kwargs.pop("dtype", "auto"))
+        backend_keys = ("model", "device", "dtype", "threads", "prefix_cache", "restricted_head", "speculate")
+        backend_kwargs = {k: kwargs.pop(k) for k in backend_keys if k in kwargs}
+        adapter = kwargs.pop("adapter", None)
+        if adapter is not None:  # a LoRA adapter (fwm-gym finetune) for this world and mode
+            from fwm_gym.predict.llm.adapter import expected_fields
+
+            backend_kwargs.update(adapter=adapter, adapter_expect=expected_fields(spec, kwargs.get("mode", DEFAULT_MODE)))
+        if isinstance(kwargs.get("experience"), (str, Path)):  # a bad folder is refused before the model loads
+            from fwm_gym.experience import ExperienceBank
+
+            kwargs["experience"] = ExperienceBank.from_dataset(kwargs["experience"], spec)
+        lazy = TransformersBackend.from_pretrained(**backend_kwargs)  # the model loads on first use (fork-safe construction)
         sampling = SamplingConfig(**kwargs.pop("sampling", {}))
-        return LLMPredictor(spec, TransformersBackend(model, tokenizer, **backend_kwargs), sampling=sampling, **kwargs)
+        return LLMPredictor(spec, lazy, sampling=sampling, **kwargs)
     if name == "llamacpp":
         from fwm_gym.predict.llm.llamacpp_backend import LlamaCppBackend
 
@@ -85,8 +126,10 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
         kwargs = dict(kwargs)
         if "base_url" not in kwargs:
             raise ValueError("The http predictor needs base_url, e.g. 'http://127.0.0.1:8000/v1'")
-        keys = ("base_url", "model", "api_key_env", "timeout_s", "retries", "backoff_s", "max_concurrency")
+        keys: tuple[str, ...] = ("base_url", "model", "api_key_env", "timeout_s", "retries", "backoff_s", "max_backoff_s", "max_retry_after_s")
+        keys += ("max_concurrency", "server", "api", "constrain", "cache_prompt", "system_prompt")
         http = HTTPBackend(**{k: kwargs.pop(k) for k in keys if k in kwargs})
         sampling = SamplingConfig(**kwargs.pop("sampling", {}))
-        return LLMPredictor(spec, http, sampling=sampling, decoding="free", **kwargs)
+        kwargs.setdefault("decoding", "constrained" if http.supports_constrained else "free")  # the server's own grammar where it has one
+        return LLMPredictor(spec, http, sampling=sampling, **kwargs)
     raise ValueError(f"Unknown predictor {name!r}; known: {list(PREDICTORS)} (or pass a Predictor instance)")

@@ -17,6 +17,7 @@ Example:
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 import numpy as np
@@ -25,6 +26,8 @@ from fwm_gym.predict.base import Prediction, PredictionRequest
 from fwm_gym.predict.kinematic import constant_velocity
 
 __all__ = ["guarded", "unusable", "hold"]
+
+log = logging.getLogger(__name__)
 
 
 def hold(request: PredictionRequest, xy: np.ndarray) -> np.ndarray:
@@ -53,6 +56,7 @@ def guarded(request: PredictionRequest, prediction: Prediction) -> Prediction:
     problem = unusable(request, prediction.xy)
     if problem is None:
         return Prediction(hold(request, np.asarray(prediction.xy, float)), prediction.fallback, prediction.stats)
+    log.debug("answer replaced by constant velocity: %s", "; ".join([*prediction.stats.get("problems", []), problem]))  # counted
     stats = dict(prediction.stats)
     stats["problems"] = [*stats.get("problems", []), problem]
     return Prediction(hold(request, constant_velocity(request.history)), "constant_velocity", stats)

@@ -26,7 +26,14 @@ __all__ = [
     "tensorboard_writer",
     "load_baseline",
     "dataset_latents",
+    "sequence_latents",
+    "ModelFileError",
 ]
+
+
+class ModelFileError(FileNotFoundError, ValueError):
+    """A trained model's file is missing: a ``FileNotFoundError`` and a ``ValueError`` (so that
+    the command line reports it in one line, exit code 2)."""
 
 
 def _action_features(actions, n_actions: int) -> np.ndarray:
@@ -71,16 +78,28 @@ def _features(xy: np.ndarray, actions, frame_size, n_actions: int) -> np.ndarray
 
 
 class LearnedPredictor(BasePredictor):
-    """A trained MLP / LSTM as a predictor (uses the last ``m`` history steps)."""
+    """A trained MLP / LSTM as a predictor (uses the last ``m`` history steps); batched: one
+    forward pass for all the requests of a call.
 
-    def __init__(self, kind: str, model: nn.Module, m: int, names: Sequence[str], frame_size: tuple[int, int], n_actions: int):
+    Attributes:
+        world: the world whose data trained it (``None`` for models saved before it was kept).
+    """
+
+    batched = True
+
+    def __init__(
+        self, kind: str, model: nn.Module, m: int, names: Sequence[str], frame_size: tuple[int, int], n_actions: int, world: str | None = None
+    ):
         super().__init__()
         self.kind, self.model, self.m = kind, model.eval(), m
-        self.names, self.frame_size, self.n_actions = tuple(names), tuple(frame_size), n_actions
+        self.names, self.frame_size, self.n_actions = tuple(names), (int(frame_size[0]), int(frame_size[1])), n_actions
+        self.world = world
 
     @torch.inference_mode()
     def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
-        out = []
+        if not requests:
+            return []
+        feats, lasts = [], []
         for r in requests:
             idx = [r.names.index(n) for n in self.names]
             hist, acts = r.history[:, idx], list(r.actions)
@@ -88,11 +107,14 @@ class LearnedPredictor(BasePredictor):
                 pad = self.m - len(hist)
                 hist = np.concatenate([np.repeat(hist[:1], pad, 0), hist])
                 acts = [acts[0]] * pad + acts
-            x = _features(hist[-self.m :], acts[-self.m :], self.frame_size, self.n_actions)
-            delta = self.model(torch.from_numpy(x)[None])[0].numpy().reshape(-1, 2)
+            feats.append(_features(hist[-self.m :], acts[-self.m :], self.frame_size, self.n_actions))
+            lasts.append((idx, hist[-1]))
+        deltas = self.model(torch.from_numpy(np.stack(feats))).numpy()  # one pass for every request
+        h, w = self.frame_size
+        out = []
+        for r, (idx, last), delta in zip(requests, lasts, deltas):
             xy = r.history[-1].copy()
-            h, w = self.frame_size
-            xy[idx] = hist[-1] + delta * np.array([w, h])
+            xy[idx] = last + delta.reshape(-1, 2) * np.array([w, h])
             out.append(Prediction(xy, None, {"tokens_generated": 0}))
         return out
 
@@ -110,21 +132,29 @@ def tensorboard_writer(log_dir: str | None):
 
 def dataset_latents(dataset, spec) -> np.ndarray:
     """Centroids ``(N, T, n, 2)`` of every frame of a dataset (colour segmentation; a missing
-    object keeps its previous position)."""
-    from fwm_gym.latent import centroids
+    object keeps its previous position): the ones recorded by ``collect`` where the dataset has
+    them, else segmented here."""
+    latents = getattr(dataset, "latents", None)
+    if latents is not None and len(latents) == len(dataset):
+        return np.asarray(latents, float)
+    return np.stack([sequence_latents(seq, spec) for seq in dataset.frames])
+
+
+def sequence_latents(frames, spec) -> np.ndarray:
+    """``(T, n, 2)`` colour-segmentation centroids of one sequence's frames, coverage-weighted
+    as the envs' latents (:meth:`fwm_gym.perception.Perception.points`); a missing object keeps
+    its previous position (NaN before it is first seen)."""
+    from fwm_gym.perception import Perception
     from fwm_gym.segment import ColorSegmenter
 
-    seg = ColorSegmenter.from_spec(spec)
+    eye = Perception(spec, ColorSegmenter.from_spec(spec))
     names = spec.object_names
-    out = np.zeros((*dataset.frames.shape[:2], len(names), 2))
-    for i, seq in enumerate(dataset.frames):
-        last = None
-        for t, frame in enumerate(seq):
-            z = centroids(seg.segment_frame(frame))
-            for j, n in enumerate(names):
-                p = z[n] if z[n] is not None else (last[j] if last is not None else (np.nan, np.nan))
-                out[i, t, j] = p
-            last = out[i, t]
+    out = np.zeros((len(frames), len(names), 2))
+    last = None
+    for t, seg in enumerate(eye.segment(list(frames))):
+        for j, p in enumerate(eye.points(seg)):
+            out[t, j] = p if p is not None else (last[j] if last is not None else (np.nan, np.nan))
+        last = out[t]
     return out
 
 
@@ -170,7 +200,7 @@ def train_baseline(
             writer.add_scalar(f"{kind}/mse", total / len(x), epoch)
     if writer:
         writer.close()
-    return LearnedPredictor(kind, model, m, spec.object_names, spec.frame_size, n_actions)
+    return LearnedPredictor(kind, model, m, spec.object_names, spec.frame_size, n_actions, world=dataset.config.get("world"))
 
 
 def save_baseline(predictor: LearnedPredictor, path: str | Path) -> None:
@@ -180,16 +210,28 @@ def save_baseline(predictor: LearnedPredictor, path: str | Path) -> None:
         "names": list(predictor.names),
         "frame_size": list(predictor.frame_size),
         "n_actions": predictor.n_actions,
+        "world": predictor.world,
     }
     torch.save({"config": config, "state_dict": predictor.model.state_dict()}, path)
 
 
-def load_baseline(path: str | Path) -> LearnedPredictor:
+def load_baseline(path: str | Path, world: str | None = None, m: int | None = None, kind: str | None = None) -> LearnedPredictor:
+    """A baseline saved by :func:`save_baseline`, checked against what the caller needs.
+
+    Raises:
+        ModelFileError: no file at ``path`` (saying how to train one, for ``kind`` and ``m``).
+        ValueError: a model of another world, history length ``m`` or kind.
+    """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"No trained baseline at {path}; train one with: fwm-gym train --kind mlp --data DATA --out {path}")
+        how = f"fwm-gym train --kind {kind or 'mlp'} --data DATA --m {m if m is not None else 'M'} --out {path}"
+        raise ModelFileError(f"No trained baseline at {path}; train one with: {how}")
     blob = torch.load(path, weights_only=True)
     c = blob["config"]
+    for what, want, got in (("world", world, c.get("world")), ("m", m, c["m"]), ("kind", kind, c["kind"])):
+        if want is not None and got is not None and want != got:
+            hint = f"collect {want!r} data and train on it" if what == "world" else f"train one with --{what} {want}"
+            raise ValueError(f"{path} is a {c['kind']} baseline trained for {what}={got!r}, asked for {what}={want!r}; {hint}")
     model = _KINDS[c["kind"]](c["m"], len(c["names"]), c["n_actions"])
     model.load_state_dict(blob["state_dict"])
-    return LearnedPredictor(c["kind"], model, c["m"], c["names"], tuple(c["frame_size"]), c["n_actions"])
+    return LearnedPredictor(c["kind"], model, c["m"], c["names"], tuple(c["frame_size"]), c["n_actions"], world=c.get("world"))

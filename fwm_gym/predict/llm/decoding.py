@@ -1,9 +1,12 @@
-"""The fast path's decoding pieces: top-p sampling, the grouped-query attention kernel, and the
-per-stream state of a batched constrained decode (:class:`Slot`, :class:`Row`, :class:`Group`),
-used by :class:`~fwm_gym.predict.llm.transformers_backend.TransformersBackend`."""
+"""The decoding pieces of :class:`~fwm_gym.predict.llm.transformers_backend.TransformersBackend`:
+top-p sampling, the grouped-query attention kernel, the per-stream state of a batched
+constrained decode (:class:`Slot`, :class:`Row`, :class:`Group`), and the plain decoders used
+where the fast path cannot run (:func:`plain_numbers`, :func:`generated_numbers`)."""
 
 from __future__ import annotations
 
+import re
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -13,7 +16,7 @@ import torch
 from fwm_gym.predict.llm.backend import NumberJob, SamplingConfig
 from fwm_gym.predict.llm.row_cache import RowCache
 
-__all__ = ["ATTENTION", "sample_token", "grouped_attention", "Slot", "Row", "Group"]
+__all__ = ["ATTENTION", "sample_token", "grouped_attention", "Slot", "Row", "Group", "plain_numbers", "generated_numbers"]
 
 ATTENTION = "fwm_grouped"
 
@@ -117,5 +120,81 @@ class Row:
 class Group:
     """The shared cache of slots batched together (row i: the group key's i-th slot)."""
 
-    def __init__(self, rows: int, window: int | None, layer_types: Sequence[str]):
-        self.cache = RowCache(rows, window, layer_types)
+    def __init__(self, rows: int, window: int | None, layer_types: Sequence[str], device: torch.device | str | None = None):
+        self.cache = RowCache(rows, window, layer_types, device=device)
+
+
+def _cache_kwarg(model) -> str:
+    """The name of the cache argument of ``model.forward`` (``cache`` since transformers 5.2x)."""
+    import inspect
+
+    return "cache" if "cache" in inspect.signature(model.forward).parameters else "past_key_values"
+
+
+def plain_numbers(model, tokenizer, char_ids: dict[str, int], job: NumberJob, sampling: SamplingConfig, generator: torch.Generator):
+    """Constrained decoding with the model's own forward pass and cache: each number character is
+    drawn from the full head's logits of the grammar's allowed characters (the same
+    distribution as the fast path's), one forward pass per character, no reuse across calls.
+    For models the fast path cannot run; ``(numbers, stats)``."""
+    t0 = time.perf_counter()
+    device = next(model.parameters()).device
+    kwarg = _cache_kwarg(model)
+    cache = None
+    passes = fed = 0
+
+    def feed(tokens: list[int]) -> torch.Tensor:
+        nonlocal cache, passes, fed
+        out = model(input_ids=torch.tensor([tokens], device=device), use_cache=True, **({kwarg: cache} if cache is not None else {}))
+        new = out.get("cache", None)
+        cache = new if new is not None else out.get("past_key_values", None)
+        passes, fed = passes + 1, fed + len(tokens)
+        return out.logits[0, -1]
+
+    logits = feed(tokenizer(job.prompt + job.pieces[0]).input_ids)
+    texts: list[str] = []
+    pending: list[int] = []
+    for f, piece in enumerate(job.pieces):
+        if f:
+            logits = feed(pending + tokenizer(piece, add_special_tokens=False).input_ids)
+        number = ""
+        while job.grammar.allowed(number):
+            allowed = sorted(job.grammar.allowed(number))
+            ch = allowed[sample_token(logits[[char_ids[c] for c in allowed]].float().cpu(), sampling, generator)]
+            number += ch
+            if job.grammar.allowed(number):
+                logits = feed([char_ids[ch]])
+            else:
+                pending = [char_ids[ch]]
+        texts.append(number)
+    generated = sum(len(t) for t in texts)
+    stats = {"tokens_generated": generated, "tokens_prefilled": fed - generated + 1, "forward_passes": passes, "latency_s": time.perf_counter() - t0}
+    return texts, stats
+
+
+def generated_numbers(model, tokenizer, job: NumberJob, sampling: SamplingConfig, generator: torch.Generator):
+    """Each gap's number from plain ``model.generate`` on the text so far, for a tokenizer whose
+    number characters are not single tokens (no constraint possible): the number the answer
+    starts with, or the raw answer when it starts with none (the predictor's parse then
+    rejects it, counted). ``(numbers, stats)``."""
+    t0 = time.perf_counter()
+    device = next(model.parameters()).device
+    text, texts, generated, prefilled = job.prompt, [], 0, 0
+    for piece in job.pieces:
+        text += piece
+        enc = tokenizer(text, return_tensors="pt").to(device)
+        kwargs: dict[str, Any] = {"max_new_tokens": job.grammar.max_length + 2, "pad_token_id": tokenizer.pad_token_id}
+        if sampling.temperature == 0:
+            kwargs.update(do_sample=False)
+        else:
+            torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=generator)))
+            kwargs.update(do_sample=True, temperature=sampling.temperature, top_p=sampling.top_p, top_k=0)
+        with torch.inference_mode():
+            out = model.generate(**enc, **kwargs)
+        new = out[0, enc.input_ids.shape[1] :]
+        answer = tokenizer.decode(new, skip_special_tokens=True)
+        generated, prefilled = generated + len(new), prefilled + enc.input_ids.shape[1]
+        m = re.match(job.grammar.pattern, answer)
+        number = m.group(0) if m else answer.split("\n", 1)[0]
+        texts.append(number)
+        text += number
+    return texts, {"tokens_generated": generated, "tokens_prefilled": prefilled, "latency_s": time.perf_counter() - t0}

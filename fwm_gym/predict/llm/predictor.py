@@ -15,16 +15,27 @@ When an answer is unusable (does not parse, or fails the guard's checks: a displ
 request's ``max_step``, say) the predictor resamples up to ``max_resamples`` times; if none is
 usable, the guard (:func:`fwm_gym.predict.guard.guarded`) puts constant velocity in its place,
 counted.
+
+With an *experience bank* (``experience=``, :class:`fwm_gym.experience.ExperienceBank`), the
+prompt starts with worked examples: the real transitions nearest to the episode's state (its
+latent, motion and the action being taken), each as a short stretch of lines in the mode's own
+format ending in that transition, before the episode's lines. They are retrieved at the
+episode's first imagined step and kept (``refresh=0``, the default: the prompt only grows, so
+the backend's prefix cache still feeds one line a step), or retrieved again every ``refresh``
+steps (each refresh re-reads the whole prompt).
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from fwm_gym.experience import ExperienceBank
 from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest
 from fwm_gym.predict.guard import guarded, unusable
 from fwm_gym.predict.llm.backend import BackendError, LLMBackend, NumberJob, SamplingConfig
@@ -33,7 +44,9 @@ from fwm_gym.predict.llm.prompt import Field, ParseError, PromptFormat, format_n
 from fwm_gym.safety import is_safe
 from fwm_gym.spec import WorldSpec
 
-__all__ = ["LLMPredictor"]
+__all__ = ["LLMPredictor", "EXAMPLE_ORDERS"]
+
+EXAMPLE_ORDERS = ("nearest-last", "nearest-first")
 
 Ask = tuple[PromptFormat, str, list[str]]  # format, prompt, draft
 
@@ -48,7 +61,7 @@ class LLMPredictor(BasePredictor):
         sampling: temperature / top-p (default: greedy in the difference modes, where a sampled
             digit of a motion is integrated into every later position; the paper's top-p
             sampling in ``"absolute"``).
-        mode: ``"absolute"`` (default, the paper's lines), ``"velocity"``, ``"smooth-velocity"``
+        mode: ``"smooth-velocity"`` (default), ``"absolute"`` (the paper's lines), ``"velocity"``
             or ``"acceleration"`` (see :mod:`fwm_gym.predict.llm.modes` and ``docs/fidelity.md``).
         samples: answers per request (``> 1`` with a temperature above 0: the median is used).
         decoding: ``"constrained"`` (numbers only, the default where the backend supports it)
@@ -59,6 +72,14 @@ class LLMPredictor(BasePredictor):
         on_backend_error: ``"raise"`` (default: a dead server stops the rollout with a clear
             :class:`BackendError`) or ``"fallback"`` (the failed attempt counts as unusable:
             resample, then constant velocity, counted in the prediction's stats).
+        experience: an experience bank (or a ``fwm-gym collect`` folder) whose nearest real
+            transitions are written before the history as worked examples (default: none).
+        examples: how many worked examples.
+        example_lines: lines per example (the last one is the retrieved transition).
+        example_order: ``"nearest-last"`` (the most similar next to the history) or
+            ``"nearest-first"``.
+        refresh: retrieve the examples again every ``refresh`` imagined steps (0: once per
+            episode, at its first step).
     """
 
     def __init__(
@@ -72,6 +93,11 @@ class LLMPredictor(BasePredictor):
         max_resamples: int = 2,
         max_context_steps: int = 256,
         on_backend_error: str = "raise",
+        experience: ExperienceBank | str | Path | None = None,
+        examples: int = 4,
+        example_lines: int = 3,
+        example_order: str = "nearest-last",
+        refresh: int = 0,
     ):
         if decoding not in ("constrained", "free"):
             raise ValueError(f"Expected decoding 'constrained' or 'free', got {decoding!r}")
@@ -83,7 +109,17 @@ class LLMPredictor(BasePredictor):
             raise ValueError(f"Expected max_resamples >= 0 and max_context_steps >= 1, got {max_resamples}, {max_context_steps}")
         if int(samples) < 1:
             raise ValueError(f"Expected samples >= 1, got {samples!r}")
+        if example_order not in EXAMPLE_ORDERS:
+            raise ValueError(f"Expected example_order among {list(EXAMPLE_ORDERS)}, got {example_order!r}")
+        if int(examples) < 1 or int(example_lines) < 1 or int(refresh) < 0:
+            raise ValueError(f"Expected examples >= 1, example_lines >= 1 and refresh >= 0, got {examples}, {example_lines}, {refresh}")
         super().__init__()
+        if isinstance(experience, (str, Path)):
+            experience = ExperienceBank.from_dataset(experience, spec)
+        self.experience = experience
+        self.examples, self.example_lines, self.example_order, self.refresh = int(examples), int(example_lines), example_order, int(refresh)
+        self.retrievals = 0  # example blocks built (one per episode with refresh=0)
+        self._examples: dict[int, tuple[int, str]] = {}  # slot -> (step retrieved at, prompt text)
         self.spec = spec
         self.backend = backend
         self.mode: Mode = get_mode(mode)
@@ -105,6 +141,7 @@ class LLMPredictor(BasePredictor):
     def reset(self, slot: int, seed: int | None) -> None:
         self._window_start[slot] = 0
         self._lines.pop(slot, None)
+        self._examples.pop(slot, None)
         for j, row in enumerate(self._rows(slot)):  # one stream per sample, none shared with other seeds
             self.backend.reset(row, seed if seed is None or self.samples == 1 else int(np.random.default_rng([seed, j]).integers(2**31)))
 
@@ -113,6 +150,7 @@ class LLMPredictor(BasePredictor):
         if len(req.history) - start > self.max_context_steps:
             start = len(req.history) - self.max_context_steps // 2 - 1
             self._window_start[req.slot] = start
+            logging.getLogger(__name__).info("slot %d: prompt over max_context_steps=%d lines; oldest dropped", req.slot, self.max_context_steps)
         order = self.mode.order
         values, actions = self.mode.values(req.history[start:], max(0, req.observed - start)), list(req.actions[start:])
         # The line of frame t holds the action taken there (absolute) or the one that led to it.
@@ -134,8 +172,40 @@ class LLMPredictor(BasePredictor):
             fmt.format_line(t0 + i, dict(zip(req.names, values[i] + self.mode.offset)), line_actions[i]) for i in range(n, len(values))
         ]
         self._lines[req.slot] = (key, values.copy(), line_actions, lines)
-        header = fmt.spec.r1 + (self.mode.note + "\n" if self.mode.note else "")
+        header = fmt.spec.r1 + (self.mode.note + "\n" if self.mode.note else "") + self._worked_examples(req, fmt)
         return header + "".join(line + "\n" for line in lines) + fmt.open_line(t0 + len(lines), actions[-1])
+
+    def _worked_examples(self, req: PredictionRequest, fmt: PromptFormat) -> str:
+        """The slot's block of worked examples (empty without a bank): retrieved at the
+        episode's first imagined step, and again every ``refresh`` steps."""
+        bank = self.experience
+        if bank is None:
+            return ""
+        step = len(req.history) - req.observed  # imagined steps so far
+        old = self._examples.get(req.slot)
+        if old is not None and (not self.refresh or step - old[0] < self.refresh):
+            return old[1]
+        try:
+            idx = [bank.names.index(n) for n in req.names]  # bank -> request order
+            back = [req.names.index(n) for n in bank.names]  # request -> bank order
+        except ValueError:
+            raise ValueError(f"The experience bank's objects {list(bank.names)} are not the request's {list(req.names)}") from None
+        order = self.mode.order
+        nb = bank.neighbours(req.history[:, back], req.actions, k=self.examples)
+        blocks = []
+        for i, t in zip(nb.sequence, nb.t):
+            z, a = bank.window(int(i), int(t), self.example_lines, order)
+            values = self.mode.values(z[:, idx])
+            acts = list(a)
+            line_actions = acts[order - 1 : len(acts) - 1] if fmt.action_first else acts
+            t0 = int(t) + 2 - len(z) + order
+            blocks.append([fmt.format_line(t0 + j, dict(zip(req.names, values[j] + self.mode.offset)), line_actions[j]) for j in range(len(values))])
+        if self.example_order == "nearest-last":
+            blocks.reverse()
+        text = fmt.examples(blocks)
+        self._examples[req.slot] = (step, text)
+        self.retrievals += 1
+        return text
 
     def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
         """Predictions for many envs. The first attempts of all their samples go to the backend
@@ -235,7 +305,13 @@ class LLMPredictor(BasePredictor):
             values = np.zeros_like(last)
             for f, v in zip(fmt.fields, parsed):
                 values[req.names.index(f.obj), f.index] = v
-            xy = np.where(req.mask, self.mode.decode(req.history, values - self.mode.offset), last)
+            values -= self.mode.offset
+            bounded = self.mode.bound(req.history, values, req.observed)
+            clipped = int(np.count_nonzero((bounded != values) & req.mask))
+            values = bounded
+            if clipped:
+                stats["motion_clipped"] = stats.get("motion_clipped", 0) + clipped
+            xy = np.where(req.mask, self.mode.decode(req.history, values), last)
             problem = unusable(req, xy)
             if problem is not None:
                 problems.append(problem)

@@ -29,7 +29,12 @@ from dataclasses import dataclass
 
 from fwm_gym.spec import PromptSpec, WorldSpec
 
-__all__ = ["Field", "PromptFormat", "NumberGrammar", "ParseError", "parse_line", "parse_list", "format_number"]
+__all__ = ["Field", "PromptFormat", "NumberGrammar", "ParseError", "parse_line", "parse_list", "format_number", "EXAMPLES_INTRO", "EPISODE_INTRO"]
+
+EXAMPLES_INTRO = "First, short stretches of other recorded episodes, in the same format, one block each:\n"
+"""Written before the worked examples of retrieved real transitions."""
+EPISODE_INTRO = "The current episode:\n"
+"""Written between the worked examples and the episode's own lines."""
 
 
 class ParseError(ValueError):
@@ -152,6 +157,14 @@ class PromptFormat:
             raise ValueError(f"Expected one action per history step, got {len(latents)} steps and {len(actions)} actions")
         lines = [self.format_line(t0 + i, z, a) for i, (z, a) in enumerate(zip(latents, actions))]
         return self.spec.r1 + "".join(line + "\n" for line in lines) + self.spec.r3.format(t=t0 + len(lines))
+
+    def examples(self, blocks: Sequence[Sequence[str]]) -> str:
+        """The worked examples (retrieved real stretches, each a list of lines written by
+        :meth:`format_line`) as prompt text: :data:`EXAMPLES_INTRO`, the blocks separated by
+        blank lines, then :data:`EPISODE_INTRO` (empty without blocks)."""
+        if not blocks:
+            return ""
+        return EXAMPLES_INTRO + "\n".join("".join(line + "\n" for line in b) for b in blocks) + "\n" + EPISODE_INTRO
 
     def parse(self, answer: str) -> list[float]:
         return parse_line(answer, self.fields, self.prefix)

@@ -47,12 +47,12 @@ __all__ = ["RowCache"]
 class _Store:
     """Keys/values of some layers, and the real position held in each (row, column)."""
 
-    def __init__(self, rows: int, initial_capacity: int):
+    def __init__(self, rows: int, initial_capacity: int, device: torch.device | str | None = None):
         self.rows = rows
         self.initial_capacity = initial_capacity
         self.keys: dict[int, torch.Tensor] = {}  # layer -> (rows, heads, capacity, dim)
         self.values: dict[int, torch.Tensor] = {}
-        self.pos = torch.full((rows, 0), -1, dtype=torch.long)  # (rows, storage)
+        self.pos = torch.full((rows, 0), -1, dtype=torch.long, device=device)  # (rows, storage), on the model's device
 
     @property
     def storage(self) -> int:
@@ -67,8 +67,8 @@ class _Store:
         # columns never used is never touched, so a large initial capacity costs address space,
         # not memory. (Zero-filling the whole capacity cost up to 1.5 s per growth here, and
         # even copying into fresh pages costs 0.25-0.5 s for 16 rows: growth should be rare.)
-        k = torch.empty(shape, dtype=like.dtype)
-        v = torch.empty(shape, dtype=like.dtype)
+        k = torch.empty(shape, dtype=like.dtype, device=like.device)
+        v = torch.empty(shape, dtype=like.dtype, device=like.device)
         if old_k is not None and old_v is not None:
             n = min(self.storage, old_k.shape[2])
             k[:, :, :n] = old_k[:, :, :n]
@@ -112,7 +112,7 @@ class _Store:
         return True
 
     def select(self, idx: torch.Tensor) -> _Store:
-        sub = _Store(len(idx), 0)
+        sub = _Store(len(idx), 0, self.pos.device)
         s = self.storage
         for layer in self.keys:
             for mine, theirs in ((self.keys, sub.keys), (self.values, sub.values)):
@@ -125,7 +125,7 @@ class _Store:
 
     def merge(self, sub: _Store, idx: torch.Tensor) -> None:
         s, t = self.storage, sub.storage - self.storage
-        pos = torch.full((self.rows, t), -1, dtype=torch.long)
+        pos = torch.full((self.rows, t), -1, dtype=torch.long, device=self.pos.device)
         pos[idx] = sub.pos[:, s:]
         for layer in sub.keys:
             if layer not in self.keys or self.keys[layer].shape[2] < s + t:
@@ -140,7 +140,7 @@ class _Store:
     def load_row(self, row: int, other: _Store) -> None:
         n, s = other.storage, self.storage
         if n > s:
-            self.pos = torch.cat([self.pos, torch.full((self.rows, n - s), -1, dtype=torch.long)], 1)
+            self.pos = torch.cat([self.pos, torch.full((self.rows, n - s), -1, dtype=torch.long, device=self.pos.device)], 1)
         for layer, k in other.keys.items():
             if layer not in self.keys or self.keys[layer].shape[2] < self.storage:
                 self.grow(layer, k, self.storage)
@@ -165,15 +165,25 @@ class RowCache:
             sliding layers get a storage of their own, bounded by the window.
         initial_capacity: storage columns reserved at first (address space; memory is used
             only as columns fill).
+        device: where the positions live (the model's device: the keys and values are
+            allocated where the model computes them, and masks are built next to them).
     """
 
-    def __init__(self, rows: int, window: int | None = None, layer_types: Sequence[str] = (), initial_capacity: int = 4096):
+    def __init__(
+        self,
+        rows: int,
+        window: int | None = None,
+        layer_types: Sequence[str] = (),
+        initial_capacity: int = 4096,
+        device: torch.device | str | None = None,
+    ):
         self.rows = rows
         self.window = window
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.sliding = {i for i, kind in enumerate(layer_types) if kind == "sliding_attention"} if window is not None else set()
-        self.full = _Store(rows, initial_capacity)
+        self.full = _Store(rows, initial_capacity, self.device)
         # The sliding layers' storage stays near the window: reserve that, not the whole history.
-        self.slide = _Store(rows, min(initial_capacity, 2 * window + 256)) if window is not None and self.sliding else None
+        self.slide = _Store(rows, min(initial_capacity, 2 * window + 256), self.device) if window is not None and self.sliding else None
         self._slide_from = 0  # sliding layers of this pass see their storage from this column
 
     # -- the protocol transformers' attention layers call -----------------------------------
@@ -214,7 +224,7 @@ class RowCache:
         if window is not None:
             mask &= q - k < window
         pad = torch.zeros_like(mask)
-        pad[:, torch.arange(t), torch.arange(s, s + t)] = qpos < 0
+        pad[:, torch.arange(t, device=pos.device), torch.arange(s, s + t, device=pos.device)] = qpos < 0
         return mask | pad
 
     def masks(self, qpos: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -224,6 +234,7 @@ class RowCache:
         that no row of the softmax is empty (an all-masked row would be NaN, and a NaN value
         poisons later layers even behind a zero weight).
         """
+        qpos = qpos.to(self.device)
         out = {"full_attention": self._mask(self.full.pos, qpos, None)[:, None]}
         self._slide_from = 0
         if self.window is not None:
@@ -239,6 +250,7 @@ class RowCache:
 
     def commit(self, qpos: torch.Tensor) -> None:
         """The pass feeding ``qpos`` is done: its columns become storage (pads as holes)."""
+        qpos = qpos.to(self.device)
         for store in self._stores():
             store.commit(qpos)
 
@@ -267,9 +279,9 @@ class RowCache:
     def select(self, rows: Sequence[int]) -> RowCache:
         """A copy of some rows (for a pass only they take part in); :meth:`merge` takes back
         the columns that pass adds."""
-        idx = torch.as_tensor(list(rows), dtype=torch.long)
+        idx = torch.as_tensor(list(rows), dtype=torch.long, device=self.device)
         sub = RowCache.__new__(RowCache)
-        sub.rows, sub.window, sub.sliding, sub._slide_from = len(idx), self.window, self.sliding, 0
+        sub.rows, sub.window, sub.sliding, sub._slide_from, sub.device = len(idx), self.window, self.sliding, 0, self.device
         sub.full = self.full.select(idx)
         sub.slide = self.slide.select(idx) if self.slide is not None else None
         return sub
@@ -277,7 +289,7 @@ class RowCache:
     def merge(self, sub: RowCache, rows: Sequence[int]) -> None:
         """Append the columns a pass added to ``sub`` (made by :meth:`select` of ``rows``); the
         other rows get holes there."""
-        idx = torch.as_tensor(list(rows), dtype=torch.long)
+        idx = torch.as_tensor(list(rows), dtype=torch.long, device=self.device)
         self.full.merge(sub.full, idx)
         if self.slide is not None and sub.slide is not None:
             self.slide.merge(sub.slide, idx)

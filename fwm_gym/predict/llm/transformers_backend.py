@@ -23,40 +23,148 @@ None of these change the answer: greedy decoding gives what a full-vocabulary, c
 masked decoder gives (``tests/test_llm_slow.py``), and a batched row what the slot gives alone
 (``tests/test_batching.py``; exactly in float32, up to bf16 rounding of differently shaped
 passes in bf16).
+
+The backend takes any causal LM (:func:`load_model`: the embedded Gemma 3 270M, a GGUF file, a
+Hugging Face model id or local folder) on any device, and loads it on first use, not at
+construction: building an env is cheap, and a process that forks workers (Gymnasium's
+``AsyncVectorEnv``) has not started torch's thread pool before the fork. At load, the fast path
+is checked on the model itself: its number logits through the batched cache must equal the
+model's own forward pass. Gemma 2/3, Llama, Qwen 2/3 and Mistral-style decoders pass; a model
+that does not (another decoder layout, attention soft-capping, a biased or scaled head) or a
+tokenizer whose number characters are not single tokens decodes with plain forward passes
+instead (:func:`~fwm_gym.predict.llm.decoding.plain_numbers`), with a logged warning.
 """
 
 from __future__ import annotations
 
+import functools
 import inspect
+import logging
+import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
 
 from fwm_gym.predict.llm.backend import BackendBase, BackendError, NumberJob, SamplingConfig
-from fwm_gym.predict.llm.decoding import ATTENTION, Group, Row, Slot, sample_token
+from fwm_gym.predict.llm.decoding import ATTENTION, Group, Row, Slot, generated_numbers, plain_numbers, sample_token
 from fwm_gym.predict.llm.prompt import NumberGrammar
 from fwm_gym.predict.llm.row_cache import RowCache
 
-__all__ = ["TransformersBackend", "NumberJob", "sample_token"]
+__all__ = ["TransformersBackend", "NumberJob", "sample_token", "load_model", "resolve_device", "check_device"]
+
+logger = logging.getLogger(__name__)
 
 _NUMBER_CHARS = "0123456789.-"
+_PROBE_TEXT = "t=0: cart x=75.5, pole x=75.1 y=57.3, action=1\nt=1: cart x=76.0, pole x=75.4 y=57.2, action=0\nt=2: cart x="
+
+
+def check_device(device: str) -> str:
+    """``device`` checked without touching the GPU (CUDA must not be initialised before a fork):
+    ``"auto"``, ``"cpu"``, ``"cuda"``, ``"cuda:1"``, ``"mps"``, ..."""
+    if device == "auto":
+        return device
+    try:
+        torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"Expected device 'auto', 'cpu', 'cuda', 'cuda:<index>' or another torch device, got {device!r}") from exc
+    return device
+
+
+def resolve_device(device: str = "auto") -> str:
+    """``"auto"``: ``"cuda"`` when a CUDA GPU is available, else ``"cpu"``; a named GPU that is
+    not available is a ``ValueError``."""
+    check_device(device)
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    kind = torch.device(device).type
+    if kind == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device={device!r} but torch sees no CUDA GPU (torch {torch.__version__}); use device='auto' or 'cpu'")
+    if kind == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"device={device!r} but torch sees no MPS device; use device='auto' or 'cpu'")
+    return device
+
+
+def _source(model: str | os.PathLike | None) -> tuple[str, str]:
+    """``(kind, reference)``: the embedded model, a GGUF file, or a Hugging Face id / folder."""
+    if model is None or str(model) == "embedded":
+        return "embedded", ""
+    text = str(model)
+    if text.lower().endswith(".gguf"):
+        path = Path(text).expanduser()
+        if not path.is_file():
+            raise FileNotFoundError(f"GGUF model file not found: {text}")
+        return "gguf", str(path.resolve())
+    local = Path(text).expanduser()
+    return "pretrained", str(local.resolve()) if local.exists() else text
+
+
+def load_model(model: str | os.PathLike | None = None, device: str = "auto", dtype: str = "auto"):
+    """``(model, tokenizer)`` of a causal LM in eval mode on ``device``, shared within a process.
+
+    Args:
+        model: ``None`` or ``"embedded"`` (the packaged Gemma 3 270M), a path to a ``.gguf``
+            file (dequantised once into the cache, see :mod:`fwm_gym.predict.llm.embedded`), or
+            a Hugging Face model id or local folder (``AutoModelForCausalLM.from_pretrained``).
+        device: ``"auto"`` (CUDA when available, else the CPU), ``"cpu"``, ``"cuda:0"``, ...
+        dtype: ``"auto"`` (:func:`~fwm_gym.predict.llm.embedded.resolve_dtype`: bf16 on a GPU or
+            on a CPU with native bf16, else fp32), ``"bfloat16"``, ``"float32"``, or
+            ``"float16"`` (GPUs only).
+    """
+    from fwm_gym.predict.llm.embedded import resolve_dtype
+
+    kind, ref = _source(model)
+    where = resolve_device(device)
+    return _load(kind, ref, where, resolve_dtype(dtype, where))
+
+
+@functools.lru_cache(maxsize=4)
+def _load(kind: str, ref: str, device: str, dtype: str):
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
+    from fwm_gym.predict.llm import embedded
+
+    t = time.perf_counter()
+    if kind == "pretrained":
+        tokenizer = AutoTokenizer.from_pretrained(ref)
+        weights: str | Path = ref
+    else:
+        folder = embedded.embedded_model_dir() if kind == "embedded" else embedded.gguf_model_dir(ref)
+        weights = embedded.ensure_weights(folder, None if kind == "embedded" else Path(ref), dtype)
+        tokenizer = AutoTokenizer.from_pretrained(folder)
+    model = AutoModelForCausalLM.from_pretrained(weights, dtype=getattr(torch, dtype))
+    if device != "cpu":
+        model = model.to(device)  # type: ignore[arg-type]  # transformers types .to oddly
+    model.eval()
+    name = "the embedded Gemma 3 270M" if kind == "embedded" else ref
+    logger.info("Loaded %s (%s) on %s in %s in %.1f s", name, type(model).__name__, device, dtype, time.perf_counter() - t)
+    return model, tokenizer
 
 
 class TransformersBackend(BackendBase):
     """Constrained and free decoding on a ``transformers`` causal LM.
 
     Args:
-        model: a causal LM (e.g. ``Gemma3ForCausalLM``) in eval mode.
-        tokenizer: its tokenizer; every character of ``0123456789.-`` must be one token.
+        model: a causal LM in eval mode, or ``None``: load the embedded model on first use
+            (:meth:`from_pretrained` loads any other model lazily).
+        tokenizer: its tokenizer (with ``model``).
         prefix_cache: keep each slot's KV cache between calls.
         restricted_head: compute logits only over the number tokens.
         speculate: verify a caller's draft of the numbers in the same forward pass.
-        threads: torch intra-op threads (``None``: leave torch's setting).
+        threads: torch intra-op threads (``None``: leave torch's setting); set at load.
         solo_prefill: in a batched call, a row with more than this many tokens to feed (a new
             episode's prompt) is prefilled alone first, so that the other rows are not padded
             to its length.
+        adapter: a LoRA adapter folder (``fwm-gym finetune``), merged into a copy of the model
+            at load (:func:`fwm_gym.predict.llm.adapter.apply_adapter`); ``adapter_expect``:
+            the manifest fields it must have (checked now; the base model's at load).
+
+    Attributes:
+        fast: whether the fast path runs (``None`` until the model is loaded).
+        fast_problem: why it does not, if it does not.
+        adapter_info: the adapter's manifest and merge check (``None`` until loaded, or without).
     """
 
     supports_constrained = True
@@ -64,47 +172,168 @@ class TransformersBackend(BackendBase):
 
     def __init__(
         self,
-        model,
-        tokenizer,
+        model=None,
+        tokenizer=None,
         *,
         prefix_cache: bool = True,
         restricted_head: bool = True,
         speculate: bool = True,
         threads: int | None = None,
         solo_prefill: int = 48,
+        adapter: str | os.PathLike | None = None,
+        adapter_expect: dict[str, Any] | None = None,
     ):
-        self.model = model.eval()
-        self.tokenizer = tokenizer
+        if adapter is not None:  # a mismatched adapter is refused before anything loads
+            from fwm_gym.predict.llm.adapter import check_manifest, read_manifest
+
+            check_manifest(read_manifest(adapter), adapter_expect or {}, f"adapter {adapter}")
+        self.adapter, self.adapter_expect = adapter, adapter_expect
+        self.adapter_info: dict[str, Any] | None = None
+        if (model is None) != (tokenizer is None):
+            raise ValueError("Expected both a model and its tokenizer, or neither (the embedded model, loaded on first use)")
         self.prefix_cache = prefix_cache
         self.restricted_head = restricted_head
         self.speculate = speculate
         self.solo_prefill = solo_prefill
-        if threads is not None:
-            torch.set_num_threads(threads)
-        self.char_ids: dict[str, int] = {}
-        for ch in _NUMBER_CHARS:
-            ids = tokenizer(ch, add_special_tokens=False).input_ids
-            if len(ids) != 1:
-                raise ValueError(f"Expected {ch!r} to be a single token of this tokenizer, got ids {ids}")
-            self.char_ids[ch] = ids[0]
-        head = model.get_output_embeddings().weight
-        self._num_head = head[[self.char_ids[c] for c in _NUMBER_CHARS]].detach()
-        self._char_row = {c: i for i, c in enumerate(_NUMBER_CHARS)}
-        config = model.config
-        self.softcap = getattr(config, "final_logit_softcapping", None)
-        self.layer_types = list(getattr(config, "layer_types", None) or ["full_attention"] * config.num_hidden_layers)
-        kinds = set(self.layer_types)
-        if not kinds <= {"full_attention", "sliding_attention"}:
-            raise ValueError(f"Unsupported attention layer types {sorted(kinds)}")
-        self.window = getattr(config, "sliding_window", None) if "sliding_attention" in kinds else None
-        # transformers 5.2x renamed the decoder's `past_key_values` argument to `cache`.
-        params = inspect.signature(model.model.forward).parameters
-        self._cache_kwarg = "cache" if "cache" in params else "past_key_values"
-        self._pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else 0
-        self.context = getattr(config, "max_position_embeddings", None)  # positions the model has
+        self.threads = threads
+        self.fast: bool | None = None
+        self.fast_problem: str | None = None
+        self._given = (model, tokenizer) if model is not None else None
+        self._loader: Callable[[], tuple[Any, Any]] = functools.partial(load_model, None, "auto", "auto")
+        self._model: Any = None
+        self._tokenizer: Any = None
         self._slots: dict[int, Slot] = {}
         self._groups: dict[tuple[int, ...], Group] = {}
         self._piece_ids: dict[str, list[int]] = {}
+
+    @classmethod
+    def from_pretrained(
+        cls, model: str | os.PathLike | None = None, *, device: str = "auto", dtype: str = "auto", **options: Any
+    ) -> TransformersBackend:
+        """A backend whose model (see :func:`load_model`) loads on first use; the arguments are
+        checked now, without loading anything or touching the GPU."""
+        from fwm_gym.predict.llm.embedded import resolve_dtype
+
+        check_device(device)
+        if dtype not in ("auto", "bfloat16", "float16", "float32"):
+            raise ValueError(f"Expected dtype 'auto', 'bfloat16', 'float16' or 'float32', got {dtype!r}")
+        if device == "cpu" or (device == "auto" and dtype == "float16" and resolve_device("auto") == "cpu"):
+            resolve_dtype(dtype, "cpu")  # float16 only on GPUs (torch.cuda.is_available() starts no CUDA context)
+        if model is not None:
+            _source(model)  # a missing GGUF file is an error now
+        backend = cls(**options)
+        backend._loader = functools.partial(load_model, model, device, dtype)
+        return backend
+
+    # -- the model, loaded on first use ------------------------------------------------------
+    @property
+    def model(self):
+        self._ready()
+        return self._model
+
+    @property
+    def tokenizer(self):
+        self._ready()
+        return self._tokenizer
+
+    @property
+    def loaded(self) -> bool:
+        return self._model is not None
+
+    def _ready(self) -> None:
+        if self._model is None:
+            # Loaded in normal mode even when the first call runs under inference mode: the
+            # process-wide shared weights must not become inference tensors.
+            with torch.inference_mode(False):
+                model, tokenizer = self._given if self._given is not None else self._loader()
+                if self.adapter is not None:
+                    from fwm_gym.predict.llm.adapter import apply_adapter
+
+                    model, self.adapter_info = apply_adapter(model, tokenizer, self.adapter, self.adapter_expect)
+            self._setup(model, tokenizer)
+
+    def _setup(self, model, tokenizer) -> None:
+        if self.threads is not None:
+            torch.set_num_threads(self.threads)
+        model.eval()
+        config = model.config
+        self.device = next(model.parameters()).device
+        self.context = getattr(config, "max_position_embeddings", None)  # positions the model has
+        self._pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else 0
+        self.char_ids: dict[str, int] = {}
+        for ch in _NUMBER_CHARS:
+            ids = tokenizer(ch, add_special_tokens=False).input_ids
+            if len(ids) == 1:
+                self.char_ids[ch] = ids[0]
+        self._model, self._tokenizer = model, tokenizer
+        missing = [c for c in _NUMBER_CHARS if c not in self.char_ids]
+        problem = f"the characters {''.join(missing)!r} are not single tokens of its tokenizer" if missing else self._layout_problem(model)
+        if problem is None:
+            problem = self._probe()
+        self.fast, self.fast_problem = problem is None, problem
+        if problem is not None:
+            how = "plain generate, parsed" if missing else "plain forward passes with its own cache, one per character"
+            logger.warning("The fast path cannot run %s: %s; numbers are decoded by %s (slower)", type(model).__name__, problem, how)
+
+    def _layout_problem(self, model) -> str | None:
+        """Why the fast path cannot run this model's layout, or ``None`` (then :meth:`_probe`)."""
+        config = model.config
+        decoder = getattr(model, "model", None)
+        if decoder is None or not callable(getattr(decoder, "forward", None)):
+            return "it has no `.model` decoder returning hidden states"
+        params = inspect.signature(decoder.forward).parameters
+        # transformers 5.2x renamed the decoder's `past_key_values` argument to `cache`.
+        self._cache_kwarg = "cache" if "cache" in params else "past_key_values"
+        if self._cache_kwarg not in params or "position_ids" not in params:
+            return "its decoder takes no cache or position ids"
+        if not getattr(model, "_supports_attention_backend", False):
+            return "it does not take a registered attention function"
+        if getattr(config, "attn_logit_softcapping", None):
+            return "its attention soft-caps the logits"
+        head = model.get_output_embeddings()
+        if head is None or getattr(head, "bias", None) is not None:
+            return "its output head is missing or has a bias"
+        if any(getattr(config, k, 1.0) not in (None, 1.0) for k in ("logit_scale", "logits_scaling")):
+            return "its logits are scaled"
+        n = config.num_hidden_layers
+        types = getattr(config, "layer_types", None)
+        if types is None:  # Mistral-style: every layer slides when a window is set
+            slides = getattr(config, "sliding_window", None) is not None and getattr(config, "use_sliding_window", True)
+            types = ["sliding_attention" if slides else "full_attention"] * n
+        self.layer_types = list(types)
+        kinds = set(self.layer_types)
+        if not kinds <= {"full_attention", "sliding_attention"}:
+            return f"its attention layer types {sorted(kinds)} are not full or sliding attention"
+        self.window = getattr(config, "sliding_window", None) if "sliding_attention" in kinds else None
+        self.softcap = getattr(config, "final_logit_softcapping", None)
+        self._num_head = head.weight[[self.char_ids[c] for c in _NUMBER_CHARS]].detach()
+        self._char_row = {c: i for i, c in enumerate(_NUMBER_CHARS)}
+        return None
+
+    @torch.inference_mode()
+    def _probe(self) -> str | None:
+        """The fast path checked on this model: the number logits of a text fed in two passes
+        through a two-row batched cache (the other row padded) must equal those of the model's
+        own forward pass."""
+        ids = self._tokenizer(_PROBE_TEXT).input_ids
+        other = self._tokenizer("t=9: x=1.0").input_ids
+        k = max(1, len(ids) // 2)
+        chars = list(_NUMBER_CHARS)
+        try:
+            ref = self._model(input_ids=torch.tensor([ids], device=self.device)).logits[0, k:].float()
+            theirs = ref[:, [self.char_ids[c] for c in chars]]
+            cache = RowCache(2, self.window, self.layer_types, initial_capacity=0, device=self.device)
+            self._forward(cache, {0: ids[:k], 1: other})
+            hidden = self._forward(cache, {0: ids[k:]})[0, : len(ids) - k]
+            ours = torch.stack([self._number_logits(h, chars) for h in hidden]).float()
+        except Exception as exc:  # any failure means: not this path
+            return f"its decoder does not run on the batched cache ({type(exc).__name__}: {str(exc)[:200]})"
+        scale = float(theirs.abs().max().clamp(min=1.0))
+        error = float((ours - theirs).abs().max()) / scale if torch.isfinite(ours).all() else float("inf")
+        tolerance = 1e-3 if self._num_head.dtype == torch.float32 else 5e-2
+        if not error <= tolerance:
+            return f"its number logits through the batched cache differ from its own forward pass (relative error {error:.2g})"
+        return None
 
     # -- slots and groups ------------------------------------------------------------------
     @torch.inference_mode()  # the cache's tensors are inference tensors
@@ -133,7 +362,7 @@ class TransformersBackend(BackendBase):
             assert only is not None
             return self._groups[only]
         key = tuple(slots)
-        group = Group(len(key), self.window, self.layer_types)
+        group = Group(len(key), self.window, self.layer_types, self.device)
         for row, state in enumerate(states):
             state.ids, state.group, state.row = [], key, row
         self._groups[key] = group
@@ -173,19 +402,25 @@ class TransformersBackend(BackendBase):
             out[rows] = hidden
             return out
         t = max(len(ids) for ids in feeds.values())
-        lengths = cache.lengths()
+        lengths = cache.lengths().tolist()
         input_ids = torch.full((cache.rows, t), self._pad_id, dtype=torch.long)
         qpos = torch.full((cache.rows, t), -1, dtype=torch.long)
         for row, ids in feeds.items():
             input_ids[row, : len(ids)] = torch.tensor(ids)
             qpos[row, : len(ids)] = torch.arange(len(ids)) + lengths[row]
-        config = self.model.config
+        input_ids, qpos = input_ids.to(self.device), qpos.to(self.device)
+        masks = cache.masks(qpos)
+        kinds = set(self.layer_types)
+        # A model whose layers are all of one kind gets that 4-D mask (transformers passes a
+        # prepared 4-D mask through); a mixed one the mapping by layer type (Gemma 3, Qwen 2).
+        mask: Any = masks if len(kinds) > 1 else masks[kinds.pop()]
+        config = self._model.config
         saved, config._attn_implementation = config._attn_implementation, ATTENTION
         try:
-            out = self.model.model(
+            out = self._model.model(
                 input_ids=input_ids,
                 position_ids=qpos.clamp(min=0),
-                attention_mask=cache.masks(qpos),
+                attention_mask=mask,
                 use_cache=True,
                 **{self._cache_kwarg: cache},
             )
@@ -199,7 +434,7 @@ class TransformersBackend(BackendBase):
             rows = self._num_head[[self._char_row[c] for c in chars]]
             logits = rows @ hidden
         else:
-            full = self.model.lm_head(hidden[None])[0]
+            full = self._model.get_output_embeddings()(hidden[None])[0]
             logits = full[[self.char_ids[c] for c in chars]]
         if self.softcap:
             logits = torch.tanh(logits / self.softcap) * self.softcap
@@ -207,7 +442,8 @@ class TransformersBackend(BackendBase):
 
     def _draw(self, hidden: torch.Tensor, text: str, grammar: NumberGrammar, sampling: SamplingConfig, state: Slot) -> str:
         allowed = sorted(grammar.allowed(text))
-        return allowed[sample_token(self._number_logits(hidden, allowed), sampling, state.generator)]
+        # The few logits go to the CPU: the slot's random stream lives there on every device.
+        return allowed[sample_token(self._number_logits(hidden, allowed).float().cpu(), sampling, state.generator)]
 
     def _pending(self, state: Slot, cache: RowCache, ids: list[int]) -> list[int]:
         """The tokens still to feed for ``ids``: all of them unless the cache holds a prefix."""
@@ -226,7 +462,7 @@ class TransformersBackend(BackendBase):
         if row.state.ids:
             self._forward(cache, {row.state.row: ids})
         else:
-            solo = RowCache(1, self.window, self.layer_types, initial_capacity=0)
+            solo = RowCache(1, self.window, self.layer_types, initial_capacity=0, device=self.device)
             self._forward(solo, {0: ids})
             cache.load_row(row.state.row, solo)
         row.state.ids.extend(ids)
@@ -265,6 +501,9 @@ class TransformersBackend(BackendBase):
         slots = [j.slot for j in jobs]
         if len(set(slots)) != len(slots):
             raise ValueError(f"Expected distinct slots in one batch, got {slots}")
+        self._ready()
+        if not self.fast:
+            return [self._plain(job, sampling) for job in jobs]
         # The first piece is tokenised with the prompt: the open line ends in a space that
         # merges with the next word (" cart"), exactly as it will in the next step's prompt.
         encoded = [self.tokenizer(job.prompt + job.pieces[0]).input_ids for job in jobs]
@@ -316,6 +555,15 @@ class TransformersBackend(BackendBase):
             results.append((row.texts, stats))
         return results
 
+    def _plain(self, job: NumberJob, sampling: SamplingConfig) -> tuple[list[str], dict[str, Any]]:
+        """One job without the fast path (see :attr:`fast_problem`)."""
+        state = self._slot(job.slot)
+        n = len(self._tokenizer(job.prompt + job.pieces[0]).input_ids)
+        self._check_context(n, sum(len(self._encode_piece(p)) for p in job.pieces[1:]) + job.grammar.max_length * len(job.pieces))
+        if len(self.char_ids) == len(_NUMBER_CHARS):
+            return plain_numbers(self._model, self._tokenizer, self.char_ids, job, sampling, state.generator)
+        return generated_numbers(self._model, self._tokenizer, job, sampling, state.generator)
+
     def generate_numbers(
         self,
         slot: int,
@@ -336,7 +584,7 @@ class TransformersBackend(BackendBase):
         """Plain ``model.generate`` on the whole prompt (no cache reuse): the baseline path."""
         t = time.perf_counter()
         state = self._slot(slot)
-        enc = self.tokenizer(prompt, return_tensors="pt")
+        enc = self.tokenizer(prompt, return_tensors="pt").to(self.device)
         self._check_context(enc.input_ids.shape[1], sampling.max_new_tokens)
         kwargs: dict[str, Any] = {"max_new_tokens": sampling.max_new_tokens, "pad_token_id": self.tokenizer.pad_token_id}
         if sampling.temperature == 0:
@@ -345,7 +593,7 @@ class TransformersBackend(BackendBase):
             # generate() draws from torch's global generator: seed it from the slot's stream.
             torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=state.generator)))
             kwargs.update(do_sample=True, temperature=sampling.temperature, top_p=sampling.top_p, top_k=0)
-        out = self.model.generate(**enc, **kwargs)
+        out = self._model.generate(**enc, **kwargs)
         new = out[0, enc.input_ids.shape[1] :]
         text = self.tokenizer.decode(new, skip_special_tokens=True)
         return text, {"tokens_generated": int(len(new)), "tokens_prefilled": int(enc.input_ids.shape[1]), "latency_s": time.perf_counter() - t}

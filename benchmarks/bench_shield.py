@@ -1,0 +1,238 @@
+"""Does the safety shield keep a noisy image controller safe on the real world, and how fast?
+
+For the pymunk cart pole (unsafe: the pole past 45 degrees, the spec's safety predicate) and the
+pymunk lander (unsafe: outside the pad band x in [8, 12]), the world's noisy image controller
+(:mod:`fwm_gym.experiments.controllers`) drives the real env, alone and through
+:class:`fwm_gym.shield.SafetyShield` with each predictor of ``--predictors``:
+
+* ``constant-velocity``: the kinematic reference. It ignores the action, so every candidate
+  has the same risk and the shield can never find a safer one (it should change nothing).
+* ``mlp``: the package's centroid MLP (:mod:`fwm_gym.predict.learned`), trained at the start of
+  the row on ``--mlp-sequences`` real sequences of the controller at ``--mlp-noise`` (seeds of
+  their own, not the evaluated episodes'): an action-conditioned world model, deterministic.
+* ``llm``: the embedded Gemma 3 270M (the default mode, sampled; ``--llm-samples`` rollouts per
+  candidate). Slow on a CPU: its rows run ``--llm-episodes`` episodes of at most
+  ``--llm-steps`` steps.
+
+Episode ``i`` resets the real env with seed ``seed + i`` and seeds the controller's noise with
+it, so every row sees the same starts and the same noise draws while the actions agree. An
+episode ends at its first unsafe step (then it counts as unsafe), at the env's own end (the
+lander lands or crashes) or after ``--steps`` steps. Columns: unsafe episodes with a 95% Wilson
+interval, interventions per episode, shield failures per episode (fail-safe ``pass``), the
+real return (the env's reward summed; for the cart pole, the steps before the first unsafe
+one), seconds per real step (the whole loop: controller, shield and env) and the shield's own
+p50 seconds per step. One markdown table (``shield.md``) and the raw rows (``shield.json``)
+go to ``--out``.
+
+    python benchmarks/bench_shield.py --episodes 100 --out results/shield
+    python benchmarks/bench_shield.py --worlds cartpole --predictors none,constant-velocity,mlp --episodes 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import time
+import types
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import fwm_gym  # noqa: F401  (registers the real worlds)
+from fwm_gym.experiments.data import make_controller, record_sequence
+from fwm_gym.predict import Predictor, make_predictor
+from fwm_gym.predict.learned import load_baseline, save_baseline, train_baseline
+from fwm_gym.shield import SafetyShield
+from fwm_gym.worlds import World, get_world
+
+NOISE = {"cartpole": 0.5, "lunar_lander": 0.3}
+"""Controller noise per world: the probability of a random action. Chosen so that the
+unshielded controller is unsafe in a good part of the episodes (measured in the table)."""
+STEPS = {"cartpole": 200, "lunar_lander": 400}
+MIRROR = {"cartpole": [1, 0], "lunar_lander": [0, 3, 2, 1]}
+"""Both worlds are symmetric about the frame's vertical centre line: a frame flipped left to
+right is a frame of the world, with these actions swapped (push left / right; left / right
+engine). The MLP trains on every sequence and its mirror image."""
+
+
+def wilson(unsafe: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The 95% Wilson score interval of a proportion ``unsafe / n``."""
+    if n == 0:
+        return float("nan"), float("nan")
+    p = unsafe / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def train_mlp(world: World, sequences: int, length: int, noise: float, seed: int) -> tuple[Predictor, float]:
+    """The centroid MLP trained on ``sequences`` real sequences of the noisy controller and
+    their mirror images (:data:`MIRROR`); and the seconds it took (collection and training)."""
+    tic = time.perf_counter()
+    torch.manual_seed(seed)
+    rows = [record_sequence(world, i, seed, length, noise) for i in range(sequences)]
+    frames, actions = np.stack([r["frames"] for r in rows]), np.stack([r["actions"] for r in rows])
+    swap = np.asarray(MIRROR[world.name])
+    frames, actions = np.concatenate([frames, frames[:, :, :, ::-1]]), np.concatenate([actions, swap[actions]])
+    data = types.SimpleNamespace(config={"world": world.name}, frames=frames, actions=actions)
+    predictor = train_baseline("mlp", data, world.world_spec, m=world.world_spec.history, epochs=30, seed=seed, progress=False)
+    return predictor, time.perf_counter() - tic
+
+
+def run_row(
+    world: World, predictor: Predictor | None, episodes: int, steps: int, noise: float, seed: int, shield_kwargs: dict[str, Any]
+) -> dict[str, Any]:
+    """``episodes`` real episodes of the noisy controller, shielded by ``predictor`` (``None``: not shielded)."""
+    unsafe = interventions = failures = n_steps = 0
+    returns, shield_s, loop_s = [], [], 0.0
+    for i in range(episodes):
+        env: gym.Env = gym.make(world.real_id, **world.real_kwargs, max_episode_steps=steps)
+        if predictor is not None:
+            env = SafetyShield(env, world=world, predictor=predictor, seed=seed + i, **shield_kwargs)
+        controller = make_controller(world, seed=seed + i, noise=noise)
+        obs, info = env.reset(seed=seed + i)
+        total = 0.0
+        tic = time.perf_counter()
+        for _ in range(steps):
+            obs, reward, terminated, truncated, info = env.step(controller(obs))
+            n_steps += 1
+            total += float(reward)
+            if "shield" in info:
+                shield_s.append(info["shield"]["seconds"])
+            if not world.label(info):
+                unsafe += 1
+                break
+            if terminated or truncated:
+                break
+        loop_s += time.perf_counter() - tic
+        if "shield" in info:
+            interventions += info["shield"]["interventions"]
+            failures += info["shield"]["failures"]
+        returns.append(total)
+        env.close()
+    lo, hi = wilson(unsafe, episodes)
+    return {
+        "episodes": episodes,
+        "steps": n_steps,
+        "unsafe": unsafe,
+        "unsafe_rate": unsafe / episodes,
+        "unsafe_ci": [lo, hi],
+        "interventions_per_episode": interventions / episodes,
+        "failures_per_episode": failures / episodes,
+        "return_mean": float(np.mean(returns)),
+        "return_std": float(np.std(returns)),
+        "s_per_step": loop_s / max(n_steps, 1),
+        "shield_s_p50": float(np.median(shield_s)) if shield_s else None,
+    }
+
+
+def row_key(row: dict[str, Any]) -> tuple[Any, ...]:
+    """The settings that make a row: a new row replaces an earlier one only when they all agree."""
+    mlp = row.get("mlp")
+    return (row["world"], row["predictor"], row["k"], row["noise"], row["threshold"], row["episodes"], row["max_steps"], tuple(mlp) if mlp else None)
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    head = (
+        "| world | noise | shield predictor | k | episodes | max steps | unsafe episodes (95% CI) | interventions / ep | "
+        "failures / ep | real return | s / real step | shield p50 s / step |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+    )
+    lines = []
+    for r in rows:
+        lo, hi = r["unsafe_ci"]
+        shield = "-" if r["shield_s_p50"] is None else f"{r['shield_s_p50']:.4f}"
+        lines.append(
+            f"| {r['world']} | {r['noise']} | {r['predictor']} | {'-' if r['predictor'] == 'none' else r['k']} | {r['episodes']} | {r['max_steps']} | "
+            f"{r['unsafe']}/{r['episodes']} = {r['unsafe_rate']:.2f} [{lo:.2f}, {hi:.2f}] | {r['interventions_per_episode']:.1f} | "
+            f"{r['failures_per_episode']:.1f} | {r['return_mean']:.1f} ± {r['return_std']:.1f} | {r['s_per_step']:.4f} | {shield} |"
+        )
+    return head + "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--worlds", default="cartpole,lunar_lander", help="comma-separated: cartpole, lunar_lander")
+    parser.add_argument("--predictors", default="none,constant-velocity,mlp,llm", help="comma-separated: none, constant-velocity, mlp, llm")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes per row (LLM rows: --llm-episodes)")
+    parser.add_argument("--steps", type=int, default=None, help="step cap per episode (default: cart pole 200, lander 400)")
+    parser.add_argument("--noise", type=float, default=None, help="controller noise (default: cart pole 0.5, lander 0.3)")
+    parser.add_argument("--k", type=int, default=10, help="imagined steps per real step")
+    parser.add_argument("--threshold", type=float, default=0.5, help="largest accepted P(unsafe within k)")
+    parser.add_argument("--mlp-sequences", type=int, default=40, help="real sequences the MLP is trained on")
+    parser.add_argument("--mlp-length", type=int, default=100, help="steps per training sequence")
+    parser.add_argument(
+        "--mlp-noise", type=float, default=0.7, help="controller noise of the training sequences (more falls than the evaluated noise)"
+    )
+    parser.add_argument("--llm-episodes", type=int, default=2, help="episodes of the LLM rows (slow on a CPU)")
+    parser.add_argument("--llm-steps", type=int, default=40, help="step cap of the LLM rows' episodes")
+    parser.add_argument("--llm-samples", type=int, default=2, help="sampled rollouts per candidate for the LLM")
+    parser.add_argument("--seed", type=int, default=10_000, help="first episode seed (the MLP trains on seed 0's sequences)")
+    parser.add_argument("--out", default="results/shield", help="output folder")
+    args = parser.parse_args()
+    known = ("none", "constant-velocity", "mlp", "llm")
+    predictors = args.predictors.split(",")
+    bad = [p for p in predictors if p not in known]
+    if bad:
+        parser.error(f"unknown predictors {bad}; choose from {list(known)}")
+    if args.episodes < 1 or args.llm_episodes < 1:
+        parser.error("--episodes and --llm-episodes must be >= 1")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+    # Rows of earlier runs into the same folder are kept (a row of the same settings, row_key,
+    # is replaced), so that the slow rows can run as processes of their own.
+    old = json.loads((out / "shield.json").read_text()) if (out / "shield.json").is_file() else {"rows": [], "notes": []}
+    rows: list[dict[str, Any]] = old["rows"]
+    notes: list[str] = old["notes"]
+    for name in args.worlds.split(","):
+        world = get_world(name)
+        if name not in NOISE:
+            parser.error(f"unknown world {name!r}; choose from {list(NOISE)}")
+        noise = NOISE[name] if args.noise is None else args.noise
+        steps = STEPS[name] if args.steps is None else args.steps
+        for pname in predictors:
+            episodes, cap, kwargs = args.episodes, steps, {"k": args.k, "threshold": args.threshold}
+            predictor: Predictor | None = None
+            if pname == "constant-velocity":
+                predictor = make_predictor(pname, world.world_spec)
+            elif pname == "mlp":
+                path = out / f"mlp_{name}_{args.mlp_sequences}x{args.mlp_length}_noise{args.mlp_noise}_mirrored.pt"
+                if path.is_file():  # trained by an earlier run into this folder
+                    predictor = load_baseline(path, world=name)
+                else:
+                    predictor, took = train_mlp(world, args.mlp_sequences, args.mlp_length, args.mlp_noise, seed=0)
+                    save_baseline(predictor, path)  # type: ignore[arg-type]
+                    note = f"{name}: MLP trained on {args.mlp_sequences} x {args.mlp_length} real steps and their mirror images (controller noise {args.mlp_noise}) in {took:.0f} s, saved to {path.name}"
+                    notes = [n for n in notes if not n.endswith(f"saved to {path.name}")] + [note]
+            elif pname == "llm":
+                predictor = make_predictor("llm", world.world_spec)
+                episodes, cap = args.llm_episodes, min(steps, args.llm_steps)
+                kwargs["samples"] = args.llm_samples
+            print(f"{name} / {pname}: {episodes} episodes of <= {cap} steps ...", flush=True)
+            row = run_row(world, predictor, episodes, cap, noise, args.seed, kwargs)
+            row.update(world=name, noise=noise, predictor=pname, max_steps=cap, k=args.k, threshold=args.threshold)
+            if pname == "mlp":
+                row["mlp"] = [args.mlp_sequences, args.mlp_length, args.mlp_noise]
+            rows = [r for r in rows if row_key(r) != row_key(row)] + [row]
+            print(table([row]).splitlines()[-1], flush=True)
+            # Rows written as they come: a long run that is stopped keeps what it measured.
+            machine = (
+                f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {torch.get_num_threads()} threads"
+            )
+            text = f"# Safety shield (k={args.k}, threshold={args.threshold})\n\n{machine}\n\n" + table(rows)
+            text += "".join(f"\n- {n}" for n in notes) + "\n"
+            (out / "shield.md").write_text(text)
+            (out / "shield.json").write_text(json.dumps({"args": vars(args), "rows": rows, "notes": notes}, indent=2))
+    print(f"wrote {out / 'shield.md'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,186 @@
+"""Rewards from the world spec on the latent, safety costs, and the latent observation."""
+
+from __future__ import annotations
+
+import types
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import fwm_gym  # noqa: F401  (registers the ids)
+from fwm_gym.observation import LatentObservation, latent_vector
+from fwm_gym.rewards import RewardSpec, Transition, reward_of
+from fwm_gym.spec import WorldSpec, load_spec
+from fwm_gym.worlds import get_world
+
+
+def _lander_actions(rng: np.random.Generator, state: np.ndarray) -> int:
+    """Gymnasium's lander heuristic on the true state, a random action 30% of the time."""
+    from gymnasium.envs.box2d.lunar_lander import heuristic
+
+    env = types.SimpleNamespace(unwrapped=types.SimpleNamespace(continuous=False))
+    return int(rng.integers(4)) if rng.random() < 0.3 else int(heuristic(env, state))
+
+
+def test_lander_spec_reward_sign_follows_the_real_reward_on_the_true_latent():
+    # The real pymunk lander returns Gymnasium's shaped reward from its true state (angle and
+    # legs included); the spec's reward sees only the lander's centroid (true latent of the same
+    # state) and the action's fuel cost. Measured: 95% of 523 steps over 4 episodes agree in sign.
+    pytest.importorskip("Box2D")  # Gymnasium's heuristic lives in its box2d module
+    world = get_world("lunar_lander")
+    spec = world.world_spec
+    env = gym.make(world.real_id)
+    rng = np.random.default_rng(0)
+    agree, real_rewards, spec_rewards = [], [], []
+    for episode in range(4):
+        _, info = env.reset(seed=episode)
+        latents = [world.true_latent(info["state"])]
+        done = False
+        while not done:
+            action = _lander_actions(rng, info["state"])
+            _, real, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+            latents.append(world.true_latent(info["state"]))
+            mine = reward_of(spec.reward, Transition(latents[-3:], action, terminated, spec.frame_size))
+            agree.append(np.sign(mine) == np.sign(real))
+            real_rewards.append(real)
+            spec_rewards.append(mine)
+    assert len(agree) > 300
+    assert np.mean(agree) >= 0.9
+    assert np.corrcoef(real_rewards, spec_rewards)[0, 1] > 0.8
+    assert real_rewards[-1] in (100.0, -100.0) and np.sign(spec_rewards[-1]) == np.sign(real_rewards[-1])
+
+
+@pytest.mark.parametrize("env_id", ["FWM-LunarLander-v0", "FWM-GymLunarLander-v0"])
+def test_lander_surrogate_reward_is_not_constant(env_id):
+    if env_id == "FWM-GymLunarLander-v0":
+        pytest.importorskip("Box2D")
+    env = gym.make(env_id, predictor="constant-velocity")
+    rewards = []
+    for seed in range(2):
+        env.reset(seed=seed)
+        for _ in range(40):
+            _, reward, terminated, truncated, info = env.step(int(env.action_space.sample()))
+            rewards.append(reward)
+            assert info["cost"] == (0.0 if info["safe"] else 1.0)
+            if terminated or truncated:
+                assert reward in (100.0, -100.0)
+                break
+    assert len(set(np.round(rewards, 6))) > 5
+    assert any(r < 0 for r in rewards) and any(r > 0 for r in rewards)
+
+
+def test_constant_and_indicator_rewards_and_the_specs_that_use_them():
+    upright = {"cart": (72.0, 67.0), "pole": (72.0, 50.0)}
+    cartpole = load_spec("cartpole_pymunk")
+    assert reward_of(cartpole.reward, Transition([upright], 0, True, cartpole.frame_size)) == 1.0  # Gymnasium pays the last step too
+    robot = load_spec("robot")
+    near = {"robot": (50.0, 50.0), "mover": (52.0, 50.0), "box_a": (10.0, 10.0), "box_b": (90.0, 90.0)}
+    far = {**near, "mover": (80.0, 20.0)}
+    assert reward_of(robot.reward, Transition([near], 0, False, robot.frame_size)) == 0.0
+    assert reward_of(robot.reward, Transition([far], 0, False, robot.frame_size)) == 1.0
+
+
+def test_reward_spec_errors_name_the_json_path_and_the_old_field_still_reads():
+    data = load_spec("lunar_lander").to_dict()
+    with pytest.raises(ValueError, match=r"^reward\.params\.pad_x: expected a number, got 'a'$"):
+        WorldSpec.from_dict({**data, "reward": {"kind": "lander_shaping", "params": {"object": "lander", "pad_x": "a"}}})
+    with pytest.raises(ValueError, match=r"^reward\.kind: Unknown reward kind 'gold'; known: \["):
+        WorldSpec.from_dict({**data, "reward": {"kind": "gold"}})
+    with pytest.raises(ValueError, match=r"^reward\.params\.object: unknown object 'ship'"):
+        WorldSpec.from_dict({**data, "reward": {"kind": "lander_shaping", "params": {"object": "ship"}}})
+    with pytest.raises(ValueError, match=r"^reward\.params\.speed: unknown parameter of reward 'lander_shaping'"):
+        WorldSpec.from_dict({**data, "reward": {"kind": "lander_shaping", "params": {"object": "lander", "speed": 1}}})
+    old = {k: v for k, v in data.items() if k != "reward"}
+    assert WorldSpec.from_dict({**old, "reward_per_step": 2.0}).reward == RewardSpec("constant", {"value": 2.0})
+    spec = load_spec("lunar_lander")
+    assert WorldSpec.from_json(spec.to_json()) == spec
+
+
+def test_lander_terminal_reward_is_landing_or_crash():
+    spec = load_spec("lunar_lander")
+    h, w = spec.frame_size
+    slow = [{"lander": (72.0, 0.69 * h - 0.02)}, {"lander": (72.0, 0.69 * h - 0.01)}, {"lander": (72.0, 0.69 * h)}]
+    fast = [{"lander": (72.0, 0.69 * h - 4)}, {"lander": (72.0, 0.69 * h - 2)}, {"lander": (72.0, 0.69 * h)}]
+    assert reward_of(spec.reward, Transition(slow, 0, True, spec.frame_size)) == 100.0
+    assert reward_of(spec.reward, Transition(fast, 0, True, spec.frame_size)) == -100.0
+    # Moving towards the pad, slowing down, earns a positive shaped reward; the main engine costs 0.3.
+    falling = [{"lander": (72.0, 20.0)}, {"lander": (72.0, 21.0)}, {"lander": (72.0, 21.9)}]
+    coast = reward_of(spec.reward, Transition(falling, 0, False, spec.frame_size))
+    assert coast > 0 and reward_of(spec.reward, Transition(falling, 2, False, spec.frame_size)) == pytest.approx(coast - 0.3)
+
+
+@pytest.mark.parametrize("env_id", ["fwm/CartPolePixels-v0", "fwm/LunarLanderPixels-v0", "fwm/RobotObstacles-v0"])
+def test_real_worlds_report_cost(env_id):
+    kwargs = {"terminate": False} if "CartPole" in env_id else {}
+    env = gym.make(env_id, **kwargs)
+    _, info = env.reset(seed=0)
+    costs = [info["cost"]]
+    env.action_space.seed(0)
+    for _ in range(150):
+        _, _, terminated, truncated, info = env.step(env.action_space.sample())
+        assert info["cost"] == (0.0 if info["safe"] else 1.0)
+        costs.append(info["cost"])
+        if terminated or truncated:
+            break
+    assert costs[0] == 0.0
+
+
+def test_cartpole_surrogate_cost_is_one_when_the_pole_is_down():
+    # Hand the surrogate reset frames of a pole lying past 45 degrees.
+    real = gym.make("fwm/CartPolePixels-v0", terminate=False)
+    frames = []
+    for theta in (1.0, 1.01):
+        frames.append(real.reset(options={"state": [0.0, 0.0, theta, 0.0]})[0])
+    env = gym.make("FWM-CartPole-v0", predictor="constant-velocity", max_episode_steps=5)
+    _, info = env.reset(options={"frames": frames, "actions": [0]})
+    assert not info["safe"] and info["cost"] == 1.0
+    _, _, _, _, info = env.step(0)
+    assert info["cost"] == 1.0
+
+
+def test_latent_observation_is_the_predicted_centroids_and_their_velocities():
+    env = gym.make("FWM-CartPole-v0", predictor="constant-velocity", observation="latent")
+    spec = load_spec("cartpole_pymunk")
+    obs, info = env.reset(seed=3)
+    assert env.observation_space.shape == (6,) and env.observation_space.contains(obs)
+    h, w = spec.frame_size
+    cart, pole = info["latent"]["cart"], info["latent"]["pole"]
+    assert obs[:3] == pytest.approx([2 * cart[0] / w - 1, 2 * pole[0] / w - 1, 2 * pole[1] / h - 1], abs=1e-5)
+    obs2, _, _, _, info2 = env.step(1)
+    # Constant velocity: the velocity part is unchanged, the positions moved by it.
+    assert obs2[3:] == pytest.approx(obs[3:], abs=1e-4)
+    assert obs2[:3] == pytest.approx(obs[:3] + obs[3:] / 50.0, abs=1e-4)
+    assert env.render().shape == (96, 144, 3)  # rendering still shows the imagined frame
+    with pytest.raises(ValueError, match=r"Expected observation one of 'frame', 'latent', got 'pixels'"):
+        gym.make("FWM-CartPole-v0", predictor="constant-velocity", observation="pixels")
+
+
+def test_latent_observation_in_the_vector_envs():
+    from fwm_gym.vector import make_vec_env
+
+    venv = make_vec_env("FWM-CartPole-v0", 3, seed=0, predictor="constant-velocity", env_kwargs={"observation": "latent"})
+    assert venv.reset().shape == (3, 6)
+    obs, rewards, dones, infos = venv.step([0, 1, 0])
+    assert obs.shape == (3, 6) and obs.dtype == np.float32
+    gvec = gym.make_vec("FWM-CartPole-v0", num_envs=2, predictor="constant-velocity", observation="latent")
+    obs, _ = gvec.reset(seed=0)
+    assert obs.shape == (2, 6) and gvec.single_observation_space.shape == (6,)
+
+
+def test_real_env_latent_observation_matches_the_surrogates_definition():
+    world = get_world("cartpole")
+    segmented = LatentObservation(gym.make(world.real_id), world.spec_name)
+    exact = LatentObservation(gym.make(world.real_id), world.spec_name, true_latent=lambda info: world.true_latent(info["state"]))
+    a, _ = segmented.reset(seed=1)
+    b, info = exact.reset(seed=1)
+    assert a[3:].tolist() == [0.0, 0.0, 0.0]  # one frame: no velocity yet
+    for action in (1, 1, 0):
+        a, *_ = segmented.step(action)
+        b, _, _, _, info = exact.step(action)
+    xy = np.array([[info["latent"]["cart"], info["latent"]["pole"]]])
+    assert b[:3] == pytest.approx(latent_vector(world.world_spec, xy)[:3], abs=1e-6)
+    # Segmentation measures the exact centroids to a fraction of a pixel (the pole's y sits ~0.45 px
+    # above the true latent's: 0.01 in frame-normalised units).
+    assert a[:3] == pytest.approx(b[:3], abs=0.02)

@@ -1,0 +1,197 @@
+"""SafetyShield: intervention, pass-through, fail-safe, one batched call per imagined step, bad input."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import fwm_gym  # noqa: F401  (registers the real worlds)
+from fwm_gym.predict import KinematicPredictor
+from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest
+from fwm_gym.shield import SafetyShield, box_candidates
+
+
+class PushPredictor(BasePredictor):
+    """A deterministic kinematic cart pole: constant velocity, plus a turn of the pole about the
+    cart of ``kick`` radians per step per step, to the left for action 1 (pushing the cart right
+    swings the pole back left) and to the right for action 0. It knows nothing of the real
+    physics but the sign of the action's effect, which is what the shield's decision needs."""
+
+    batched = True
+
+    def __init__(self, kick: float = 0.02):
+        super().__init__()
+        self.kick = kick
+        self.calls: list[int] = []
+
+    def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
+        self.calls.append(len(requests))
+        out = []
+        for r in requests:
+            h = r.history
+            cart, pole = r.names.index("cart"), r.names.index("pole")
+            nxt = 2 * h[-1] - h[-2] if len(h) > 1 else h[-1].copy()
+            rel = h[-1, pole] - h[-1, cart]
+            radius = math.hypot(*rel)
+            angle = math.atan2(rel[0], -rel[1])  # 0 upright, > 0 leaning right (image y grows down)
+            rate = 0.0 if len(h) < 2 else angle - math.atan2(*(h[-2, pole] - h[-2, cart]) * [1, -1])
+            angle += rate + (-self.kick if int(r.actions[-1]) == 1 else self.kick)
+            nxt[pole] = nxt[cart] + radius * np.array([math.sin(angle), -math.cos(angle)])
+            out.append(Prediction(nxt, None, {}))
+        return out
+
+
+class Broken(BasePredictor):
+    batched = True
+
+    def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
+        raise RuntimeError("model server went away")
+
+
+class Wild(BasePredictor):
+    """Answers a jump far past the step bound: the guard falls back (counted)."""
+
+    def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
+        return [Prediction(r.history[-1] + 1000.0) for r in requests]
+
+
+def _cartpole(**kwargs) -> SafetyShield:
+    return SafetyShield(gym.make("fwm/CartPolePixels-v0", terminate=False), **{"world": "cartpole", **kwargs})
+
+
+def _falling(env: SafetyShield) -> None:
+    """The real pole at 35 degrees, falling right at 1.5 rad/s (one real frame of history)."""
+    env.reset(seed=0, options={"state": [0.0, 0.0, 0.61, 1.5]})
+
+
+def test_intervenes_when_the_proposed_action_is_predicted_unsafe():
+    predictor = PushPredictor()
+    env = _cartpole(predictor=predictor, k=10, threshold=0.5)
+    _falling(env)
+    _, _, _, _, info = env.step(0)  # pushing left lets the pole fall on to the right
+    shield = info["shield"]
+    assert shield["status"] == "ok" and shield["candidates"] == [0, 1]
+    assert shield["risk"][0] == 1.0 and shield["risk"][1] < 1.0
+    assert shield["intervened"] and shield["action"] == 1 and shield["reason"] == "replaced"
+    assert shield["interventions"] == 1 and shield["predictor_calls"] == 10
+    assert info["state"][1] > 0  # the real cart was pushed right: action 1 was taken
+
+
+def test_passes_through_when_safe():
+    env = _cartpole(predictor=PushPredictor(), k=5)
+    env.reset(seed=0)  # upright
+    for action in (0, 1, 0, 1):
+        _, _, _, _, info = env.step(action)
+        assert info["shield"]["risk"] == [0.0, 0.0]
+        assert not info["shield"]["intervened"] and info["shield"]["action"] == action
+
+
+def test_an_action_blind_predictor_finds_no_safer_candidate():
+    env = _cartpole(predictor=KinematicPredictor("constant-velocity"), k=10)
+    _falling(env)
+    for _ in range(3):
+        _, _, _, _, info = env.step(0)
+    shield = info["shield"]
+    assert shield["risk"] == [1.0, 1.0] and shield["reason"] == "no_safer_candidate" and not shield["intervened"]
+
+
+def test_one_batched_predict_call_per_imagined_step():
+    predictor = PushPredictor()
+    env = _cartpole(predictor=predictor, k=7)
+    env.reset(seed=1)
+    env.step(1)
+    env.step(0)
+    assert predictor.calls == [2] * 14  # k calls per real step, each over both candidates
+
+
+@pytest.mark.parametrize("fallback, expected", [("pass", 0), ("default", 1)])
+def test_failing_predictor_follows_the_fallback_policy(fallback, expected):
+    env = _cartpole(predictor=Broken(), fallback=fallback, default_action=1 if fallback == "default" else None)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(0)
+    shield = info["shield"]
+    assert shield["status"] == "failed" and "model server went away" in shield["reason"]
+    assert shield["policy"] == fallback and shield["action"] == expected and shield["failures"] == 1
+    assert shield["risk"] is None and shield["intervened"] == (expected != 0)
+
+
+def test_guard_fallback_counts_as_a_failure():
+    env = _cartpole(predictor=Wild(), k=3)
+    env.reset(seed=0)
+    env.step(0)
+    _, _, _, _, info = env.step(1)
+    shield = info["shield"]
+    assert shield["status"] == "failed" and shield["fallbacks"] == 6 and "constant velocity" in shield["reason"]
+    assert shield["action"] == 1 and shield["failures"] == 2
+
+
+def test_samples_give_fractions_and_deterministic_predictors_one_rollout():
+    env = _cartpole(predictor=KinematicPredictor("constant-velocity"), samples=8)
+    assert env.samples == 1  # deterministic: one rollout per candidate
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"threshold": 1.5}, r"threshold in \[0, 1\]"),
+        ({"threshold": -0.1}, r"threshold in \[0, 1\]"),
+        ({"k": 0}, "k >= 1"),
+        ({"fallback": "hold"}, r"fallback in \['pass', 'default'\]"),
+        ({"fallback": "default"}, "needs a default_action"),
+        ({"fallback": "default", "default_action": 5}, "needs a default_action"),
+        ({"m": 0}, "m >= 1"),
+        ({"samples": 0}, "samples >= 1"),
+        ({"candidates": [0, 3]}, "candidate actions"),
+        ({"world": "pong"}, "world name in"),
+    ],
+)
+def test_bad_input(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        _cartpole(predictor="constant-velocity", **kwargs)
+
+
+def test_action_outside_the_space():
+    env = _cartpole(predictor="constant-velocity")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="Expected an action in"):
+        env.step(2)
+
+
+def test_objects_out_of_view_fail_safe():
+    """The cart off the frame: nothing to imagine from is a reported failure, not a guess."""
+    env = _cartpole(predictor="constant-velocity", k=3)
+    env.reset(seed=0, options={"state": [5.0, 0.0, 0.0, 0.0]})
+    _, _, _, _, info = env.step(1)
+    assert info["shield"]["status"] == "failed" and "Segmentation found no" in info["shield"]["reason"]
+    assert info["shield"]["action"] == 1 and info["shield"]["failures"] == 1
+
+
+def test_lander_candidates():
+    env = SafetyShield(gym.make("fwm/LunarLanderPixels-v0"), world="lunar_lander", predictor="constant-velocity", k=3)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(2)
+    assert info["shield"]["status"] == "ok" and info["shield"]["candidates"] == [0, 1, 2, 3] and len(info["shield"]["risk"]) == 4
+
+
+def test_box_candidates():
+    space = gym.spaces.Box(np.array([-1.0, 0.0]), np.array([1.0, 2.0]), dtype=np.float64)
+    got = [c.tolist() for c in box_candidates(space, np.array([0.3, 1.9]))]
+    assert got == [[0.3, 1.9], [0.0, 1.0], [-1.0, 1.0], [1.0, 1.0], [0.0, 0.0], [0.0, 2.0]]
+    with pytest.raises(ValueError, match="bounded Box"):
+        box_candidates(gym.spaces.Box(-np.inf, np.inf, (1,)), np.zeros(1))
+
+
+def test_example_runs(capsys, monkeypatch):
+    import runpy
+    import sys
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "shield_controller.py"
+    monkeypatch.setattr(sys, "argv", [str(example), "--episodes", "1", "--steps", "10"])
+    runpy.run_path(str(example), run_name="__main__")
+    out = capsys.readouterr().out
+    assert "without the shield: " in out and "with the shield: " in out and "interventions" in out
