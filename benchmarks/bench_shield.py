@@ -160,7 +160,11 @@ def table(rows: list[dict[str, Any]]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--worlds", default="cartpole,lunar_lander", help="comma-separated: cartpole, lunar_lander")
-    parser.add_argument("--predictors", default="none,constant-velocity,mlp,llm", help="comma-separated: none, constant-velocity, mlp, llm")
+    parser.add_argument(
+        "--predictors",
+        default="none,constant-velocity,mlp,llm",
+        help="comma-separated: none, constant-velocity, mlp, llm, knn:DATA (an experience bank)",
+    )
     parser.add_argument("--episodes", type=int, default=100, help="episodes per row (LLM rows: --llm-episodes)")
     parser.add_argument("--steps", type=int, default=None, help="step cap per episode (default: cart pole 200, lander 400)")
     parser.add_argument("--noise", type=float, default=None, help="controller noise (default: cart pole 0.5, lander 0.3)")
@@ -179,7 +183,7 @@ def main() -> None:
     args = parser.parse_args()
     known = ("none", "constant-velocity", "mlp", "llm")
     predictors = args.predictors.split(",")
-    bad = [p for p in predictors if p not in known]
+    bad = [p for p in predictors if p not in known and not p.startswith("knn:")]
     if bad:
         parser.error(f"unknown predictors {bad}; choose from {list(known)}")
     if args.episodes < 1 or args.llm_episodes < 1:
@@ -201,7 +205,7 @@ def main() -> None:
         for pname in predictors:
             episodes, cap, kwargs = args.episodes, steps, {"k": args.k, "threshold": args.threshold}
             predictor: Predictor | None = None
-            if pname == "constant-velocity":
+            if pname == "constant-velocity" or pname.startswith("knn:"):
                 predictor = make_predictor(pname, world.world_spec)
             elif pname == "mlp":
                 path = out / f"mlp_{name}_{args.mlp_sequences}x{args.mlp_length}_noise{args.mlp_noise}_mirrored.pt"

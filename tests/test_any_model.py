@@ -113,7 +113,7 @@ def test_any_causal_lm_by_path_runs_the_fast_path_or_falls_back(tiny_folder, cap
 
 def test_the_predictor_takes_a_model_by_path_and_loads_it_on_first_predict(tiny_folder):
     family, folder = tiny_folder
-    predictor = make_predictor("llm", SPEC, model=str(folder), device="auto", dtype="float32", sampling={"temperature": 0.0})
+    predictor = make_predictor("llm-absolute", SPEC, model=str(folder), device="auto", dtype="float32", sampling={"temperature": 0.0})
     assert not predictor.backend.loaded
     names = SPEC.object_names
     xy = np.array([[h[o] for o in names] for h in _history(4)])
@@ -122,7 +122,7 @@ def test_the_predictor_takes_a_model_by_path_and_loads_it_on_first_predict(tiny_
         predictor.reset(s, s)
     predictions = predictor.predict(requests)
     assert predictor.backend.loaded and predictor.backend.fast is (family != "gpt2")
-    for p in predictions:  # parseable numbers each time (the guard may still refuse a far jump)
+    for p in predictions:  # parseable numbers in the paper's lines each time (the guard may still refuse a far jump)
         assert p.stats["answers"] and all(len(PromptFormat.from_spec(SPEC).parse(a)) == 3 for a in p.stats["answers"])
     expected = "cuda" if torch.cuda.is_available() else "cpu"
     assert predictor.backend.device.type == expected  # device="auto"

@@ -192,7 +192,7 @@ def _rollout(url, steps=3, **kwargs):
 
 def test_llama_cpp_server_gets_the_grammar_and_cache_prompt():
     with CompletionServer(owned_by="llamacpp") as server:
-        env, infos = _rollout(server.url)
+        env, infos = _rollout(server.url, mode="absolute")
         backend = env.get_wrapper_attr("predictor").backend
         assert backend.server == "llama.cpp" and backend.supports_constrained and backend.model == "test-model"
         assert env.get_wrapper_attr("predictor").decoding == "constrained"
@@ -208,7 +208,7 @@ def test_vllm_gets_a_structured_outputs_regex_and_identical_prompt_prefixes():
     import re
 
     with CompletionServer(owned_by="vllm") as server:
-        env, infos = _rollout(server.url)
+        env, infos = _rollout(server.url, mode="absolute")
         assert env.get_wrapper_attr("predictor").backend.server == "vllm"
         assert all(i["prediction"]["fallback"] is None for i in infos)
         for body in server.requests:

@@ -27,4 +27,4 @@ def test_llamacpp_rollout_gives_numbers_in_the_template():
     for a in (0, 1):
         _, _, _, _, info = env.step(a)
         assert info["prediction"]["fallback"] is None
-        assert info["predictor"]["answers"][0].startswith("cart x=")
+        assert info["predictor"]["answers"][0].startswith("cart dx=")  # the default mode writes motions
