@@ -59,9 +59,10 @@ class Mode:
             step to the next that an answer may make, in pixels per frame (``None``: unbounded).
             An answer beyond it is clipped to it and the clip is counted
             (``stats["motion_clipped"]``): one wrong leading digit of a motion is otherwise
-            copied ever after. No shipped world changes an object's per-frame motion by more
-            than 0.4 px in one step (true states, docs/fidelity.md); segmented centroids add a
-            few tenths.
+            copied ever after. In the true states of the cart poles an object's per-frame
+            motion never changed by more than 0.4 px in one step; in the lander's 99% of steps
+            by less than 0.05 px, at most 1.3 px at touchdown (docs/fidelity.md). Segmented
+            centroids add a few tenths.
     """
 
     name: str
