@@ -51,6 +51,7 @@ __all__ = [
     "Predicate",
     "PredicateSpec",
     "check_objects",
+    "check_params",
     "holds",
     "parse_value",
     "pole_angle",
@@ -177,16 +178,21 @@ def _entry(kind: Any, where: str) -> Predicate:
 
 def _parse_params(kind: Any, params: Any, path: str) -> Mapping[str, Any]:
     entry = _entry(kind, _at(path, "kind"))
-    where = _at(path, "params")
+    return check_params(params, entry.hints, entry.required, f"predicate {kind!r}", _at(path, "params"))
+
+
+def check_params(params: Any, hints: Mapping[str, Any], required: Sequence[str], what: str, where: str) -> Mapping[str, Any]:
+    """The parameters of a registered kind (a predicate, a reward: ``what`` names it in errors),
+    checked against its ``hints`` and frozen; errors name the JSON path ``where``."""
     if not isinstance(params, Mapping):
         raise ValueError(f"{where}: expected an object of parameters, got {params!r}")
     for name in params:
-        if name not in entry.hints:
-            raise ValueError(f"{where}.{name}: unknown parameter of predicate {kind!r}; expected one of {', '.join(entry.hints)}")
-    for name in entry.required:
+        if name not in hints:
+            raise ValueError(f"{where}.{name}: unknown parameter of {what}; expected one of {', '.join(hints)}")
+    for name in required:
         if name not in params:
-            raise ValueError(f"{where}.{name}: missing required parameter of predicate {kind!r}")
-    return types.MappingProxyType({name: parse_value(value, entry.hints[name], f"{where}.{name}") for name, value in params.items()})
+            raise ValueError(f"{where}.{name}: missing required parameter of {what}")
+    return types.MappingProxyType({name: parse_value(value, hints[name], f"{where}.{name}") for name, value in params.items()})
 
 
 def parse_value(value: Any, hint: Any, path: str = "") -> Any:

@@ -34,7 +34,7 @@ from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, get_type_hints
 
-from fwm_gym.predicates import Latent, ObjectName, PredicateSpec, check_objects, holds, parse_value
+from fwm_gym.predicates import Latent, ObjectName, PredicateSpec, _at, _plain, check_objects, check_params, holds
 
 __all__ = ["REWARDS", "RewardSpec", "Transition", "check_reward_objects", "lander_shaping", "reward_kind", "reward_of"]
 
@@ -85,10 +85,6 @@ def reward_kind(name: str) -> Callable[[Callable[..., float]], Callable[..., flo
     return register
 
 
-def _at(path: str, key: str) -> str:
-    return f"{path}.{key}" if path else key
-
-
 @dataclass(frozen=True)
 class RewardSpec:
     """A registered reward kind with its parameters, validated on construction.
@@ -131,28 +127,11 @@ class RewardSpec:
         return spec
 
 
-def _plain(value: Any) -> Any:
-    if isinstance(value, PredicateSpec):
-        return value.to_dict()
-    if isinstance(value, tuple):
-        return [_plain(v) for v in value]
-    return value
-
-
 def _parse_params(kind: Any, params: Any, path: str) -> Mapping[str, Any]:
     entry = REWARDS.get(kind) if isinstance(kind, str) else None
     if entry is None:
         raise ValueError(f"{_at(path, 'kind')}: Unknown reward kind {kind!r}; known: {sorted(REWARDS)}")
-    where = _at(path, "params")
-    if not isinstance(params, Mapping):
-        raise ValueError(f"{where}: expected an object of parameters, got {params!r}")
-    for name in params:
-        if name not in entry.hints:
-            raise ValueError(f"{where}.{name}: unknown parameter of reward {kind!r}; expected one of {', '.join(entry.hints)}")
-    for name in entry.required:
-        if name not in params:
-            raise ValueError(f"{where}.{name}: missing required parameter of reward {kind!r}")
-    return types.MappingProxyType({name: parse_value(value, entry.hints[name], f"{where}.{name}") for name, value in params.items()})
+    return check_params(params, entry.hints, entry.required, f"reward {kind!r}", _at(path, "params"))
 
 
 def check_reward_objects(spec: RewardSpec, object_names: Collection[str], path: str = "reward") -> None:
