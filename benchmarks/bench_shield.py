@@ -57,6 +57,13 @@ NOISE = {"cartpole": 0.5, "lunar_lander": 0.3}
 """Controller noise per world: the probability of a random action. Chosen so that the
 unshielded controller is unsafe in a good part of the episodes (measured in the table)."""
 STEPS = {"cartpole": 200, "lunar_lander": 400}
+K = {"cartpole": 15, "lunar_lander": 10}
+"""Imagined steps per real step, per world. The cart pole's 15 was chosen on 20 episodes of
+tuning seeds (50000-50019, never the reported 10000-10099): unshielded, 14 of them were unsafe;
+shielded by the MLP of ``bench_imagination`` (trained on exact latents), each candidate held,
+k = 6, 10, 15, 20 left 13, 9, 0 and 3; shielded by this bench's MLP, k = 10 and 15 left 11 and 1.
+Random continuations (k = 20, 8 of them) left 13-14. Shorter looks see a fall too late, longer ones
+find every held action unsafe. The lander's 10 was not tuned."""
 MIRROR = {"cartpole": [1, 0], "lunar_lander": [0, 3, 2, 1]}
 """Both worlds are symmetric about the frame's vertical centre line: a frame flipped left to
 right is a frame of the world, with these actions swapped (push left / right; left / right
@@ -83,7 +90,7 @@ def train_mlp(world: World, sequences: int, length: int, noise: float, seed: int
     swap = np.asarray(MIRROR[world.name])
     frames, actions = np.concatenate([frames, frames[:, :, :, ::-1]]), np.concatenate([actions, swap[actions]])
     data = types.SimpleNamespace(config={"world": world.name}, frames=frames, actions=actions)
-    predictor = train_baseline("mlp", data, world.world_spec, m=world.world_spec.history, epochs=30, seed=seed, progress=False)
+    predictor = train_baseline("mlp", data, world.world_spec, m=world.world_spec.history, epochs=150, seed=seed, progress=False)
     return predictor, time.perf_counter() - tic
 
 
@@ -137,20 +144,25 @@ def run_row(
 def row_key(row: dict[str, Any]) -> tuple[Any, ...]:
     """The settings that make a row: a new row replaces an earlier one only when they all agree."""
     mlp = row.get("mlp")
-    return (row["world"], row["predictor"], row["k"], row["noise"], row["threshold"], row["episodes"], row["max_steps"], tuple(mlp) if mlp else None)
+    shielded = row["predictor"] != "none"  # the unshielded row does not depend on the shield's settings
+    return (
+        row["world"], row["predictor"], row["k"] if shielded else None, row.get("continuations", 0) if shielded else None,
+        row["noise"], row["threshold"], row["episodes"], row["max_steps"], tuple(mlp) if mlp else None,
+    )  # fmt: skip
 
 
 def table(rows: list[dict[str, Any]]) -> str:
     head = (
-        "| world | noise | shield predictor | k | episodes | max steps | unsafe episodes (95% CI) | interventions / ep | "
-        "failures / ep | real return | s / real step | shield p50 s / step |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "| world | noise | shield predictor | k | continuations | episodes | max steps | unsafe episodes (95% CI) | interventions / ep | "
+        "failures / ep | real return | s / real step | shield p50 s / step |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = []
     for r in rows:
         lo, hi = r["unsafe_ci"]
         shield = "-" if r["shield_s_p50"] is None else f"{r['shield_s_p50']:.4f}"
         lines.append(
-            f"| {r['world']} | {r['noise']} | {r['predictor']} | {'-' if r['predictor'] == 'none' else r['k']} | {r['episodes']} | {r['max_steps']} | "
+            f"| {r['world']} | {r['noise']} | {r['predictor']} | {'-' if r['predictor'] == 'none' else r['k']} | "
+            f"{'-' if r['predictor'] == 'none' else r.get('continuations', 0)} | {r['episodes']} | {r['max_steps']} | "
             f"{r['unsafe']}/{r['episodes']} = {r['unsafe_rate']:.2f} [{lo:.2f}, {hi:.2f}] | {r['interventions_per_episode']:.1f} | "
             f"{r['failures_per_episode']:.1f} | {r['return_mean']:.1f} ± {r['return_std']:.1f} | {r['s_per_step']:.4f} | {shield} |"
         )
@@ -168,7 +180,10 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100, help="episodes per row (LLM rows: --llm-episodes)")
     parser.add_argument("--steps", type=int, default=None, help="step cap per episode (default: cart pole 200, lander 400)")
     parser.add_argument("--noise", type=float, default=None, help="controller noise (default: cart pole 0.5, lander 0.3)")
-    parser.add_argument("--k", type=int, default=10, help="imagined steps per real step")
+    parser.add_argument("--k", type=int, default=None, help="imagined steps per real step (default: cart pole 15, lander 10)")
+    parser.add_argument(
+        "--continuations", type=int, default=0, help="random continuations after each candidate (0: hold it; SafetyShield's continuations)"
+    )
     parser.add_argument("--threshold", type=float, default=0.5, help="largest accepted P(unsafe within k)")
     parser.add_argument("--mlp-sequences", type=int, default=40, help="real sequences the MLP is trained on")
     parser.add_argument("--mlp-length", type=int, default=100, help="steps per training sequence")
@@ -203,7 +218,9 @@ def main() -> None:
         noise = NOISE[name] if args.noise is None else args.noise
         steps = STEPS[name] if args.steps is None else args.steps
         for pname in predictors:
-            episodes, cap, kwargs = args.episodes, steps, {"k": args.k, "threshold": args.threshold}
+            k = K[name] if args.k is None else args.k
+            episodes, cap = args.episodes, steps
+            kwargs: dict[str, Any] = {"k": k, "threshold": args.threshold, "continuations": args.continuations}
             predictor: Predictor | None = None
             if pname == "constant-velocity" or pname.startswith("knn:"):
                 predictor = make_predictor(pname, world.world_spec)
@@ -222,7 +239,7 @@ def main() -> None:
                 kwargs["samples"] = args.llm_samples
             print(f"{name} / {pname}: {episodes} episodes of <= {cap} steps ...", flush=True)
             row = run_row(world, predictor, episodes, cap, noise, args.seed, kwargs)
-            row.update(world=name, noise=noise, predictor=pname, max_steps=cap, k=args.k, threshold=args.threshold)
+            row.update(world=name, noise=noise, predictor=pname, max_steps=cap, k=k, threshold=args.threshold, continuations=args.continuations)
             if pname == "mlp":
                 row["mlp"] = [args.mlp_sequences, args.mlp_length, args.mlp_noise]
             rows = [r for r in rows if row_key(r) != row_key(row)] + [row]
@@ -231,7 +248,7 @@ def main() -> None:
             machine = (
                 f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {torch.get_num_threads()} threads"
             )
-            text = f"# Safety shield (k={args.k}, threshold={args.threshold})\n\n{machine}\n\n" + table(rows)
+            text = f"# Safety shield (threshold={args.threshold}, continuations={args.continuations})\n\n{machine}\n\n" + table(rows)
             text += "".join(f"\n- {n}" for n in notes) + "\n"
             (out / "shield.md").write_text(text)
             (out / "shield.json").write_text(json.dumps({"args": vars(args), "rows": rows, "notes": notes}, indent=2))

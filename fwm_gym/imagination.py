@@ -2,7 +2,8 @@
 
 An :class:`Imagination` starts from the real reset frames (their segmentations and centroids)
 and then advances one imagined step at a time: it writes the request for the predictor
-(:meth:`Imagination.request`), takes the answer through the guard, appends it to the track,
+(:meth:`Imagination.request`), takes the answer through the guard and the world's constraints
+(:mod:`fwm_gym.constraints`: the pole's rigid link to the cart), appends it to the track,
 rebuilds the frame (Algorithm 2) and judges reward (:mod:`fwm_gym.rewards`), termination and
 safety on the new latent with the world spec's predicates. Nothing here knows Gymnasium.
 """
@@ -15,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from fwm_gym.constraints import apply_all, measure_all
 from fwm_gym.latent import LatentTrack, static_labels
 from fwm_gym.predict.base import Prediction, PredictionRequest
 from fwm_gym.predict.guard import guarded
@@ -30,7 +32,9 @@ __all__ = ["Imagination", "ImaginedStep"]
 @dataclass
 class ImaginedStep:
     """The outcome of one imagined step (``truncated``: the episode's step budget is spent;
-    ``reward``: the spec's reward on the step's latents)."""
+    ``reward``: the spec's reward on the step's latents; ``constrained``: how far the world's
+    constraints moved each constrained object off the predictor's answer, px: ``latent`` is
+    the constrained latent, ``prediction`` the guarded answer before the constraints)."""
 
     frame: np.ndarray
     latent: dict[str, tuple[float, float]]
@@ -43,6 +47,7 @@ class ImaginedStep:
     fallbacks: dict[str, int]
     step: int
     reward: float = 0.0
+    constrained: dict[str, float] | None = None
 
     def info(self, latency: bool = False) -> dict[str, Any]:
         """The Gymnasium ``info`` of the step (the predictor's latency only when asked: timings
@@ -58,6 +63,7 @@ class ImaginedStep:
             "predictor": stats,
             "fallbacks": dict(self.fallbacks),
             "pixels_clipped": self.clipped,
+            "constrained_px": dict(self.constrained or {}),
             "step": self.step,
         }
 
@@ -94,6 +100,9 @@ class Imagination:
         self.track = LatentTrack(names, np.asarray(xy, float), [*actions, None])
         self.reference = self.track.xy[-1].copy()
         self.observed = len(self.track.xy)
+        # The constrained lengths (the pole's) as the reset frames show them; a held body stays held.
+        self.constraints = [c for c in world_spec.constraints if c.body not in self.held]
+        self.lengths = measure_all(self.constraints, names, self.track.xy, world_spec.frame_size)
         plate = background_plate(frames, [s.extents for s in segs], world_spec.background)
         self.rebuilder = FrameRebuilder(frames[-1], segs[-1].extents, plate)
         self.slot = slot
@@ -138,9 +147,10 @@ class Imagination:
         if used.fallback is not None:
             self.fallbacks[used.fallback] = self.fallbacks.get(used.fallback, 0) + 1
         self.track.actions[-1] = action
-        self.track.append(used.xy)
+        xy, constrained = apply_all(self.constraints, self.lengths, self.track.names, used.xy, self.world_spec.frame_size, self.track.xy[-1])
+        self.track.append(xy)
         self.steps += 1
-        frame, clipped = self.rebuilder.render(np.rint(used.xy - self.reference).astype(int))
+        frame, clipped = self.rebuilder.render(np.rint(xy - self.reference).astype(int))
         latent = self.track.latest()
         terminated = is_terminal(self.world_spec, latent)
         recent = [dict(zip(self.track.names, map(tuple, z.tolist()))) for z in self.track.xy[-3:]]
@@ -157,4 +167,5 @@ class Imagination:
             self.fallbacks,
             self.steps,
             reward,
+            constrained,
         )

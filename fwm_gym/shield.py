@@ -11,17 +11,30 @@ predicted P(unsafe within k) exceeds ``threshold`` by the safest alternative.
   ``candidates``. All candidates are imagined every step, in the same batch as the proposed
   action: a batched predictor pays about the same for them, and ``info["shield"]`` can report
   every risk. Only the proposed action's risk decides whether to intervene.
-* **The k - 1 steps after the first** repeat the candidate action: a candidate is "hold this
-  action for k steps". (An image-based user policy cannot run here: the shield imagines
-  latents, not frames.)
+* **The k - 1 steps after the first** repeat the candidate action by default
+  (``continuations=0``): a candidate is "hold this action for k steps". (An image-based user
+  policy cannot run here: the shield imagines latents, not frames.) Holding one action is
+  itself unsafe over a long horizon (a cart pole pushed one way for 0.6 s falls whatever the
+  first action was), so ``continuations=n`` asks instead whether the world can be kept safe
+  *after* the candidate: each candidate is followed by every hold sequence and by ``n`` random
+  action sequences (drawn from the discrete candidates, or uniformly from a ``Box``, per real
+  step from the shield's seed; the same for every candidate),
+  and a candidate's risk is that of its best continuation. This is a shooting estimate of
+  whether the candidate leaves a safe way on; it is optimistic where the real policy would
+  not find that way.
 * **Samples.** ``samples`` rollouts per candidate, each in a slot of its own (its own random
   stream, seeded per real step from the shield's seed): P(unsafe within k) is the fraction of
   rollouts in which the world's safety predicate fails at some imagined step. A deterministic
   predictor (kinematic, learned, greedy LLM) gives one rollout per candidate (``samples`` is
-  then 1), so its risks are 0 or 1.
+  then 1), so its risks are 0 or 1. With ``keep_in_view`` (default) a rollout in which an
+  object's centroid leaves the frame counts as unsafe too: beyond it the shield (and an image
+  controller) can no longer see the object. On the pymunk cart pole with the noisy controller
+  (``terminate=False``), the cart driving off the frame before the pole falls was the cause of
+  5 of 7 unsafe episodes in a probe of 10.
 * **Batching.** Every imagined step is one ``predictor.predict`` call over all
-  candidates x samples rows: exactly ``k`` calls per real step. Every answer goes through the
-  package's guard (:func:`fwm_gym.predict.guard.guarded`).
+  candidates x continuations x samples rows: exactly ``k`` calls per real step. Every answer goes through the
+  package's guard (:func:`fwm_gym.predict.guard.guarded`) and the world's constraints (the
+  pole's rigid link to the cart, :mod:`fwm_gym.constraints`), as in the imagined envs.
 * **Decision.** When the proposed action's risk is above ``threshold`` and some other candidate
   has a strictly lower risk, the lowest-risk candidate is taken (ties: the first in candidate
   order); otherwise the proposed action is kept (``reason="no_safer_candidate"``).
@@ -34,7 +47,8 @@ predicted P(unsafe within k) exceeds ``threshold`` by the safest alternative.
 ``info["shield"]`` of each step: ``proposed``, ``action`` (the one the real env took),
 ``intervened``, ``status`` (``"ok"`` or ``"failed"``), ``reason``, ``candidates``, ``risk`` (one
 P(unsafe within k) per candidate; ``None`` where the prediction failed), ``risk_proposed``,
-``samples``, ``frames`` (real frames the rollouts started from), ``predictor_calls``,
+``samples``, ``continuations`` (rollout continuations per candidate), ``frames`` (real frames
+the rollouts started from), ``predictor_calls``,
 ``fallbacks`` (guard fallbacks this step), ``seconds`` (the shield's time this step), and the
 episode's running ``interventions`` and ``failures``.
 
@@ -56,6 +70,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from fwm_gym.constraints import apply_all, measure_all
 from fwm_gym.perception import Perception
 from fwm_gym.predict import Predictor, make_predictor
 from fwm_gym.predict.base import Prediction, PredictionRequest
@@ -124,6 +139,11 @@ class SafetyShield(gym.Wrapper):
         segmenter: ``"color"`` (default), ``"sam"``, or a :class:`~fwm_gym.segment.Segmenter`.
         segmenter_kwargs: keyword arguments of the segmenter factory.
         seed: seeds the rollouts' random streams (``reset(seed=...)`` reseeds them).
+        keep_in_view: an imagined object whose centroid leaves the frame makes its rollout
+            unsafe (see the module docstring).
+        continuations: ``0`` (default): each candidate is held for the ``k`` steps; ``n > 0``:
+            each candidate is followed by every hold sequence and ``n`` random action sequences,
+            and its risk is its best continuation's (see the module docstring).
     """
 
     def __init__(
@@ -142,6 +162,8 @@ class SafetyShield(gym.Wrapper):
         segmenter: str | Segmenter = "color",
         segmenter_kwargs: dict[str, Any] | None = None,
         seed: int | None = None,
+        keep_in_view: bool = True,
+        continuations: int = 0,
     ):
         super().__init__(env)
         self.world = get_world(world)
@@ -157,10 +179,16 @@ class SafetyShield(gym.Wrapper):
             raise ValueError(f"Expected m >= 1 real frames, got {m!r}")
         if int(samples) < 1:
             raise ValueError(f"Expected samples >= 1, got {samples!r}")
+        if not (isinstance(continuations, (int, np.integer)) and continuations >= 0):
+            raise ValueError(f"Expected continuations >= 0 (0: hold each candidate), got {continuations!r}")
+        space = env.action_space
+        if continuations and isinstance(space, gym.spaces.Box) and not space.is_bounded():
+            raise ValueError(f"Random continuations draw from the action space, which must be bounded; got {space}")
         if fallback == "default" and (default_action is None or not env.action_space.contains(default_action)):
             raise ValueError(f"fallback='default' needs a default_action in {env.action_space}, got {default_action!r}")
         Perception.check_pixels(env)
         self.k, self.threshold, self.fallback, self.default_action = int(k), float(threshold), fallback, default_action
+        self.keep_in_view, self.continuations = bool(keep_in_view), int(continuations)
         self.predictor = make_predictor(predictor, spec, **(predictor_kwargs or {})) if isinstance(predictor, str) else predictor
         stochastic = not getattr(self.predictor, "deterministic", True) or _samples_llm(self.predictor)
         self.samples = int(samples) if stochastic else 1
@@ -171,7 +199,9 @@ class SafetyShield(gym.Wrapper):
         n_candidates = len(self._fixed) + 1 if isinstance(space, gym.spaces.Box) else len(self._fixed)  # the proposed one first
         if isinstance(space, gym.spaces.Box) and not self._fixed:
             n_candidates = 2 * int(np.prod(space.shape)) + 2
-        self._slots = [self.predictor.open_slot() for _ in range(n_candidates * self.samples)]
+        # Continuations per candidate: the hold sequences of every candidate, then the random ones.
+        n_follow = 1 if self.continuations == 0 else n_candidates + self.continuations
+        self._slots = [self.predictor.open_slot() for _ in range(n_candidates * n_follow * self.samples)]
         self._rng = np.random.default_rng(seed)
         self._frames: deque[Segmentation] = deque(maxlen=self.m)
         self._actions: deque[Any] = deque(maxlen=self.m - 1) if self.m > 1 else deque(maxlen=0)
@@ -215,31 +245,61 @@ class SafetyShield(gym.Wrapper):
         frame = self.perception.real_frame(self.env, obs)
         self._frames.append(self.perception.segment([frame])[0])
 
+    def _follow(self, candidates: list[Any]) -> list[list[Any]] | None:
+        """The continuations of the first imagined step: ``None`` (hold the candidate), or the
+        hold sequence of every candidate and ``continuations`` random sequences of ``k - 1``
+        actions."""
+        if self.continuations == 0:
+            return None
+        space, n = self.env.action_space, self.k - 1
+        random: list[list[Any]] = []
+        for _ in range(self.continuations):
+            if isinstance(space, gym.spaces.Box):
+                low, high = np.broadcast_to(space.low, space.shape), np.broadcast_to(space.high, space.shape)
+                if np.issubdtype(space.dtype, np.integer):
+                    random.append([self._rng.integers(low, high, endpoint=True).astype(space.dtype) for _ in range(n)])
+                else:
+                    random.append([self._rng.uniform(low, high).astype(space.dtype) for _ in range(n)])
+            else:
+                random.append([self._fixed[int(self._rng.integers(len(self._fixed)))] for _ in range(n)])
+        return [[c] * n for c in candidates] + random
+
     def risks(self, candidates: list[Any]) -> tuple[list[float], int]:
-        """P(unsafe within k) of each candidate held for ``k`` steps from the last real frames,
-        and the guard's fallbacks; ``k`` batched predictor calls. Raises whatever the
-        predictor or the segmentation raises (an object not in view: ``ValueError``)."""
+        """P(unsafe within k) of each candidate from the last real frames (held for ``k`` steps,
+        or its best continuation's), and the guard's fallbacks; ``k`` batched predictor calls.
+        Raises whatever the predictor or the segmentation raises (an object not in view:
+        ``ValueError``)."""
         spec = self.world.world_spec
         xy, _ = self.perception.latents(list(self._frames))
         past = list(self._actions)  # the len(xy) - 1 real actions between the frames
-        rows = [(c, j) for c in range(len(candidates)) for j in range(self.samples)]
+        follow = self._follow(candidates)
+        n_follow = 1 if follow is None else len(follow)
+        rows = [(c, q, j) for c in range(len(candidates)) for q in range(n_follow) for j in range(self.samples)]
         slots = self._slots[: len(rows)]
         for slot in slots:
             self.predictor.reset(slot, int(self._rng.integers(2**31)))
         histories = [xy.copy() for _ in rows]
-        acts = [[*past, candidates[c]] for c, _ in rows]
+        acts = [[*past, candidates[c]] for c, _, _ in rows]
+        # The action of imagined step t + 1 of each row (its candidate's, or its continuation's).
+        nexts = [[candidates[c]] * self.k if follow is None else [candidates[c], *follow[q]] for c, q, _ in rows]
         unsafe = np.zeros(len(rows), bool)
         fallbacks = 0
-        for _ in range(self.k):
+        lengths = measure_all(spec.constraints, spec.object_names, xy, spec.frame_size)
+        height, width = spec.frame_size
+        for t in range(self.k):
             requests = [PredictionRequest.for_world(spec, h, a, slot=s, observed=len(xy)) for h, a, s in zip(histories, acts, slots)]
             answers: list[Prediction] = self.predictor.predict(requests)
             for i, (req, answer) in enumerate(zip(requests, answers)):
                 used = guarded(req, answer)
                 fallbacks += used.fallback == "constant_velocity"
-                histories[i] = np.concatenate([histories[i], used.xy[None]])
-                acts[i].append(candidates[rows[i][0]])
-                unsafe[i] |= not is_safe(spec, dict(zip(spec.object_names, map(tuple, used.xy))))
-        per = unsafe.reshape(len(candidates), self.samples).mean(axis=1)
+                nxt, _ = apply_all(spec.constraints, lengths, spec.object_names, used.xy, spec.frame_size, histories[i][-1])
+                histories[i] = np.concatenate([histories[i], nxt[None]])
+                if t + 1 < self.k:
+                    acts[i].append(nexts[i][t + 1])
+                unsafe[i] |= not is_safe(spec, dict(zip(spec.object_names, map(tuple, nxt))))
+                if self.keep_in_view:
+                    unsafe[i] |= bool(((nxt < 0) | (nxt >= [width, height])).any())
+        per = unsafe.reshape(len(candidates), n_follow, self.samples).mean(axis=2).min(axis=1)
         return [float(r) for r in per], fallbacks
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
@@ -252,6 +312,7 @@ class SafetyShield(gym.Wrapper):
             "proposed": _plain(action),
             "candidates": [_plain(c) for c in candidates],
             "samples": self.samples,
+            "continuations": 1 if self.continuations == 0 else len(candidates) + self.continuations,
             "frames": len(self._frames),
             "predictor_calls": 0,
             "fallbacks": 0,

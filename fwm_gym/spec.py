@@ -28,6 +28,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from fwm_gym.constraints import RigidLink, check_constraint
 from fwm_gym.predicates import Axis, PredicateSpec, check_objects, parse_value
 from fwm_gym.rewards import RewardSpec, check_reward_objects
 
@@ -36,6 +37,7 @@ __all__ = [
     "PredicateSpec",
     "PromptSpec",
     "RewardSpec",
+    "RigidLink",
     "WorldSpec",
     "builtin_specs",
     "load_spec",
@@ -142,6 +144,10 @@ class WorldSpec:
         max_episode_steps: imagined steps before truncation.
         max_step_fraction: a predicted displacement larger than this fraction of the frame's
             larger side in one step is treated as unusable (the fallback is used and counted).
+        constraints: what the world's geometry keeps fixed, applied to every imagined step
+            whichever predictor answered (:mod:`fwm_gym.constraints`: the pole's rigid link to
+            the cart's pivot). A spec derived from a shipped cart pole with other objects must
+            drop them (``constraints=[]``): they name the cart and the pole.
     """
 
     name: str
@@ -156,6 +162,7 @@ class WorldSpec:
     horizon: int = 10
     max_episode_steps: int = 200
     max_step_fraction: float = 0.25
+    constraints: tuple[RigidLink, ...] = ()
 
     def __post_init__(self) -> None:
         h, w = (int(v) for v in self.frame_size)
@@ -180,6 +187,9 @@ class WorldSpec:
         if self.termination is not None:
             check_objects(self.termination, names, "termination")
         check_reward_objects(self.reward, names, "reward")
+        object.__setattr__(self, "constraints", tuple(self.constraints))
+        for i, c in enumerate(self.constraints):
+            check_constraint(c, {o.name: o.coords for o in objects}, f"constraints[{i}]")
 
     @property
     def object_names(self) -> tuple[str, ...]:

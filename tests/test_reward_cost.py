@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import types
 
 import gymnasium as gym
@@ -149,9 +150,14 @@ def test_latent_observation_is_the_predicted_centroids_and_their_velocities():
     cart, pole = info["latent"]["cart"], info["latent"]["pole"]
     assert obs[:3] == pytest.approx([2 * cart[0] / w - 1, 2 * pole[0] / w - 1, 2 * pole[1] / h - 1], abs=1e-5)
     obs2, _, _, _, info2 = env.step(1)
-    # Constant velocity: the velocity part is unchanged, the positions moved by it.
-    assert obs2[3:] == pytest.approx(obs[3:], abs=1e-4)
-    assert obs2[:3] == pytest.approx(obs[:3] + obs[3:] / 50.0, abs=1e-4)
+    # Constant velocity moves the cart by its velocity; the pole is then kept at its length
+    # from the pivot (the spec's rigid link; the cart's centroid here, pivot_dy = 0), and the
+    # velocities are the positions' change.
+    assert obs2[0] == pytest.approx(obs[0] + obs[3] / 50.0, abs=1e-5)
+    cart2, pole2 = info2["latent"]["cart"], info2["latent"]["pole"]
+    assert obs2[:3] == pytest.approx([2 * cart2[0] / w - 1, 2 * pole2[0] / w - 1, 2 * pole2[1] / h - 1], abs=1e-5)
+    assert obs2[3:] == pytest.approx((obs2[:3] - obs[:3]) * 50.0, abs=1e-3)
+    assert math.dist(pole2, cart2) == pytest.approx(math.dist(pole, cart), abs=1e-6)
     assert env.render().shape == (96, 144, 3)  # rendering still shows the imagined frame
     with pytest.raises(ValueError, match=r"Expected observation one of 'frame', 'latent', got 'pixels'"):
         gym.make("FWM-CartPole-v0", predictor="constant-velocity", observation="pixels")

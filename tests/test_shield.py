@@ -195,3 +195,69 @@ def test_example_runs(capsys, monkeypatch):
     runpy.run_path(str(example), run_name="__main__")
     out = capsys.readouterr().out
     assert "without the shield: " in out and "with the shield: " in out and "interventions" in out
+
+
+class Shrinking(BasePredictor):
+    """Pulls the pole's centroid to 5% of its distance from the cart and 0.025 px right each
+    step: alone, the pole reads as past 45 degrees at the third step (86 degrees); kept at its
+    length from the cart (the spec's rigid link), it leans about 2 degrees more per step."""
+
+    batched = True
+
+    def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
+        out = []
+        for r in requests:
+            nxt = r.history[-1].copy()
+            cart, pole = r.names.index("cart"), r.names.index("pole")
+            nxt[pole] = nxt[cart] + 0.05 * (nxt[pole] - nxt[cart]) + [0.025, 0.0]
+            out.append(Prediction(nxt, None, {}))
+        return out
+
+
+def test_imagined_rollouts_keep_the_pole_length():
+    env = _cartpole(predictor=Shrinking(), k=5)
+    env.reset(seed=0)  # upright
+    _, _, _, _, info = env.step(0)
+    assert info["shield"]["risk"] == [0.0, 0.0]
+
+
+class Runaway(BasePredictor):
+    """Moves everything 20 px right per step: the pole stays upright, the cart leaves the frame."""
+
+    batched = True
+
+    def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
+        return [Prediction(r.history[-1] + [20.0, 0.0], None, {}) for r in requests]
+
+
+@pytest.mark.parametrize("keep_in_view, risk", [(True, [1.0, 1.0]), (False, [0.0, 0.0])])
+def test_leaving_the_frame_is_unsafe_unless_asked_otherwise(keep_in_view, risk):
+    env = _cartpole(predictor=Runaway(), k=5, keep_in_view=keep_in_view)
+    env.reset(seed=0)  # upright, mid-track: 72 px from the edge, out of view after 4 steps
+    _, _, _, _, info = env.step(0)
+    assert info["shield"]["risk"] == risk
+
+
+def test_continuations_find_a_safe_way_on_where_holding_falls():
+    # Held for 12 steps, either push turns the upright pole past 45 degrees (0.02 rad/step^2:
+    # 1.56 rad); followed by random pushes, some way on keeps it up.
+    held = _cartpole(predictor=PushPredictor(), k=12, seed=3)
+    held.reset(seed=0)
+    _, _, _, _, info = held.step(0)
+    assert info["shield"]["risk"] == [1.0, 1.0] and info["shield"]["continuations"] == 1
+    predictor = PushPredictor()
+    env = _cartpole(predictor=predictor, k=12, continuations=16, seed=3)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(0)
+    assert info["shield"]["continuations"] == 2 + 16
+    assert min(info["shield"]["risk"]) == 0.0
+    assert predictor.calls == [2 * 18] * 12  # still one batched call per imagined step
+    with pytest.raises(ValueError, match=r"Expected continuations >= 0"):
+        _cartpole(predictor=predictor, continuations=-1)
+
+
+def test_random_continuations_need_a_bounded_box():
+    env = gym.make("fwm/CartPolePixels-v0", terminate=False)
+    env.action_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
+    with pytest.raises(ValueError, match=r"Random continuations draw from the action space, which must be bounded"):
+        SafetyShield(env, world="cartpole", predictor=PushPredictor(), continuations=4, candidates=[np.array([0.0], np.float32)])

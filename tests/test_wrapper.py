@@ -167,6 +167,7 @@ def test_float_grayscale_frames_are_converted():
         objects=[{"name": "box", "colors": [[0, 0, 0]]}],
         safety={"kind": "coord_range", "params": {"object": "box", "low": 0.1, "high": 0.9}},
         termination=None,
+        constraints=[],
     )
     env = FoundationWorldEnv(_GrayFloatEnv(), spec, predictor="constant-velocity", history=3, warmup=lambda f: 1)
     frame, info = env.reset(seed=0)
@@ -288,6 +289,7 @@ def _ball_spec():
         objects=[{"name": "ball", "colors": [[200, 30, 30]]}],
         safety={"kind": "coord_range", "params": {"object": "ball", "axis": "y", "low": 0.0, "high": 0.9}},
         termination=None,
+        constraints=[],
         history=3,
     )
     return spec
