@@ -6,7 +6,7 @@ along the one direction the real world forbids: the imagined pole *shortens*, it
 drifting towards the cart, until :func:`~fwm_gym.predicates.pole_angle` reads a lean that the
 predicted motion never had (measured on the pymunk cart pole: a least-squares world model that
 balances under a simple controller for 300 real steps lets the imagined pole shrink from 15.6 px
-to 1.5 px and fall after 58 steps; with the link kept it balances 247-300 steps).
+to 1.2-1.7 px and fall after 58-59 steps; with the link kept it balances 247-300 steps).
 
 A world spec lists its constraints as data (``"constraints"`` in the JSON), and
 :class:`~fwm_gym.imagination.Imagination` applies them after the guard to every imagined step,
