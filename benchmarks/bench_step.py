@@ -3,7 +3,8 @@
 Both run in this process on the same model, the same reset frames and the same action sequence;
 the ratio is the headline. Usage: ``python benchmarks/bench_step.py [--steps 12] [--envs 16] [--dtype auto]``;
 ``--compare-dtypes`` times only the fast path in bf16 against fp32; ``--modes`` the fast path in
-each prompt mode (with how far objects move per step) and 8 samples a step.
+each prompt mode (with how far objects move per step) and 8 samples a step; ``--adapter PATH``
+the fast path with a LoRA adapter (``fwm-gym finetune``) against the same path zero-shot.
 
 * baseline: ``decoding="free"`` — ``model.generate`` on the whole prompt every step, greedy,
   then the answer is parsed (the paper's way of asking an LLM);
@@ -149,6 +150,40 @@ def compare_modes(steps: int, n: int) -> None:
     print(f"{DEFAULT_MODE}, 8 samples a step (temperature 0.7): {n} batched {sampled['steps_per_s']:.1f} env-steps/s")
 
 
+def compare_adapter(adapter: str, steps: int, n: int, rounds: int = 2) -> None:
+    """The fast path (1 env and ``n`` batched envs, m=4, greedy) zero-shot and with the LoRA
+    ``adapter``, alternating, so that both see the same machine load; how far the imagined
+    objects move per step says whether the draft can still match."""
+    print(f"CPU: {cpu_name()}; {torch.get_num_threads()} torch threads; dtype {resolve_dtype(DTYPE)}; adapter {adapter}")
+    variants = {"zero-shot": {}, "adapter": {"adapter": adapter}}
+    timings: dict[str, dict[str, list[float]]] = {v: {"1": [], "p50": [], "moved": [], "passes": [], "n": []} for v in variants}
+    for _ in range(rounds):
+        for label, kwargs in variants.items():
+            one = run(4, steps, decoding="constrained", **kwargs)
+            many = run_vec(4, steps, n, batched=True, **kwargs)
+            got = timings[label]
+            got["1"].append(one["steps_per_s"])
+            got["p50"].append(one["step_s_p50"])
+            got["moved"].append(one["moved_px"])
+            got["passes"].append(one["passes_per_step"])
+            got["n"].append(many["steps_per_s"])
+            print(
+                f"{label:>9}: 1 env {one['steps_per_s']:6.2f} steps/s (p50 {one['step_s_p50']:.3f} s, {one['passes_per_step']:.1f} passes, "
+                f"moved {one['moved_px']:.2f} px/step), {n} batched {many['steps_per_s']:6.2f} env-steps/s",
+                flush=True,
+            )
+    med = {v: {k: float(np.median(x)) for k, x in t.items()} for v, t in timings.items()}
+    for key, label in (
+        ("1", "1 env steps/s"),
+        ("p50", "1 env p50 s/step"),
+        ("passes", "1 env forward passes/step"),
+        ("moved", "1 env moved px/step"),
+        ("n", f"{n} batched env-steps/s"),
+    ):
+        a, z = med["adapter"][key], med["zero-shot"][key]
+        print(f"{label}: adapter {a:.3f}, zero-shot {z:.3f} (medians of {rounds}); adapter / zero-shot = {a / z:.2f}x")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=12)
@@ -158,11 +193,20 @@ def main() -> None:
     parser.add_argument("--dtype", default="auto", choices=["auto", "bfloat16", "float32"], help="the embedded model's dtype")
     parser.add_argument("--compare-dtypes", action="store_true", help="only time the fast path in bf16 and fp32, alternating, m=4")
     parser.add_argument("--modes", action="store_true", help="only time the fast path in each prompt mode, and 8 samples a step")
+    parser.add_argument("--adapter", metavar="PATH", help="only time the fast path with this LoRA adapter against zero-shot, m=4")
+    parser.add_argument("--rounds", type=int, default=2, help="--compare-dtypes / --adapter: alternating rounds")
     args = parser.parse_args()
+    if args.rounds < 1:
+        parser.error(f"--rounds must be >= 1, got {args.rounds}")
+    if args.adapter and (args.compare_dtypes or args.modes):
+        parser.error("--adapter runs on its own (not with --compare-dtypes or --modes)")
     global DTYPE
     DTYPE = args.dtype
     if args.compare_dtypes:
-        compare_dtypes(args.steps, args.envs)
+        compare_dtypes(args.steps, args.envs, args.rounds)
+        return
+    if args.adapter:
+        compare_adapter(args.adapter, args.steps, args.envs, args.rounds)
         return
     if args.modes:
         compare_modes(args.steps, args.envs)

@@ -304,6 +304,7 @@ def _add_eval(sub: Any) -> argparse.ArgumentParser:
     e.add_argument("--sequences", type=_int_at_least(1), default=200, help="test sequences per world, predictor and m")
     e.add_argument("--batch", type=_int_at_least(1), default=None, help="sequences stepped together (default 16 for the LLM, 64 otherwise)")
     e.add_argument("--fresh", action="store_true", help="recompute finished cells found in OUT/cells (default: resume)")
+    e.add_argument("--jobs", type=_int_at_least(1), default=1, help="worker processes running cells in parallel, the LLM's first")
     e.add_argument("--seed", type=int, default=10_000, help="base seed of the test sequences (collect uses 0, fidelity 20000)")
     _add_predictor_kwargs(e, "the LLM predictors (llm*, llamacpp, http)")
     e.add_argument("--out", type=Path, default=Path("results"), help="output folder")
@@ -325,6 +326,7 @@ def _run_eval(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         out=args.out,
         batch=args.batch,
         fresh=args.fresh,
+        jobs=args.jobs,
     )
     print(f"eval took {time.perf_counter() - tic:.1f} s (finished cells in {args.out / 'cells'} are reused; --fresh recomputes)")
     for path in write_tables(rows, strips, args.out):

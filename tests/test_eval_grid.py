@@ -79,6 +79,24 @@ def test_finished_cells_are_not_recomputed(tmp_path, monkeypatch):
         run_grid(["cartpole"], ["constant-velocity"], [2], [2, 3], 3, progress=False, out=tmp_path, fresh=True)
 
 
+@pytest.mark.slow
+def test_cells_run_in_parallel_processes_equal_serial_ones(tmp_path):
+    args = (["cartpole", "lunar_lander"], ["constant-velocity"], [1, 2], [2, 3], 3)
+    serial, _ = run_grid(*args, progress=False, out=tmp_path / "serial")
+    parallel, _ = run_grid(*args, progress=False, out=tmp_path / "parallel", jobs=2)
+    assert len(list((tmp_path / "parallel" / "cells").glob("*.npz"))) == 4
+    untimed = [[{k: v for k, v in r.items() if k != "seconds_per_sequence"} for r in rows] for rows in (serial, parallel)]
+    assert _same(*untimed)
+    with pytest.raises(ValueError, match="an out folder when jobs > 1"):
+        run_grid(*args, progress=False, jobs=2)
+    # Refused before any worker starts: a bad predictor, one cell listed twice.
+    with pytest.raises(ValueError, match="Unknown predictor 'oracle'"):
+        run_grid(["cartpole"], ["constant-velocity", "oracle"], [1, 2], [2], 2, progress=False, out=tmp_path / "bad", jobs=2)
+    with pytest.raises(ValueError, match="would both be kept in"):
+        run_grid(["cartpole"], ["constant-velocity"], [1, 1], [2], 2, progress=False, out=tmp_path / "bad", jobs=2)
+    assert not list((tmp_path / "bad").glob("cells/*.npz"))
+
+
 def test_cell_round_trip(tmp_path):
     spec = get_world("lunar_lander").world_spec
     cell = run_cell("lunar_lander", make_predictor("constant-velocity", spec), "constant-velocity", 1, 4, 2, scored=(4,))
@@ -174,6 +192,7 @@ def test_f1_fpr_ci_brackets_the_point_estimate():
         ({"sequences": 0}, "a grid with no sequences"),
         ({"ms": []}, "at least one world, predictor and m"),
         ({"ks": [0]}, "k >= 1"),
+        ({"jobs": 0}, "jobs >= 1"),
     ],
 )
 def test_bad_grids_are_one_line_value_errors(kwargs, match):

@@ -102,6 +102,20 @@ def test_collect_train_eval_end_to_end(tmp_path, capsys):
     assert all(float(r["f1_lo"]) <= float(r["f1"]) <= float(r["f1_hi"]) for r in cv)
 
 
+@pytest.mark.slow
+def test_the_vae_reconstructs_the_objects(tmp_path):
+    """The VAE baseline learns the cart and the pole from a few hundred frames: held-out
+    reconstructions show both, near where the frames have them. (Trained with squared error
+    through the decoder's sigmoid, as before, it drew a blank frame: 0% found.)"""
+    from fwm_gym.experiments.world_model import train_world_model
+
+    ds = load_dataset(collect("cartpole", 24, 2, 14, tmp_path / "cp", progress=False), frames=True)
+    model = train_world_model(ds, (96, 144), epochs=3, batch_size=16, progress=False)
+    objects = model.report["objects"]
+    assert set(objects) == {"cart", "pole"}
+    assert all(c["found"] >= 0.9 and c["centroid_error_px"] < 5.0 for c in objects.values()), objects
+
+
 def test_eval_of_an_untrained_baseline_says_how_to_train_it(tmp_path):
     from fwm_gym.experiments.evaluate import run_grid
 

@@ -497,6 +497,102 @@ def _finished(path: Path, want: dict[str, Any]) -> Cell | None:
     return cell if cell.meta == want else None
 
 
+def _cell_cost(pname: str, horizon: int, sequences: int) -> float:
+    """A rough cost of a cell (seq-steps; an LLM step costs about 10 of the others' here)."""
+    return sequences * horizon * (10.0 if _is_llm(pname) else 1.0)
+
+
+def _grid_worker(
+    world: str,
+    pname: str,
+    m: int,
+    ks: tuple[int, ...],
+    sequences: int,
+    out: str,
+    batch: int | None,
+    kwargs: dict[str, Any],
+    seed: int,
+    threads: int,
+    fresh: bool,
+) -> float:
+    """One cell in a worker process (:func:`run_grid` with ``jobs``): run and saved to ``out``."""
+    import torch
+
+    torch.set_num_threads(threads)
+    tic = time.perf_counter()
+    run_grid([world], [pname], [m], ks, sequences, progress=False, out=out, batch=batch, fresh=fresh, predictor_kwargs=kwargs, seed=seed)
+    return time.perf_counter() - tic
+
+
+def _check_parallel(pending: list[tuple[World, str, int, tuple[int, ...]]], out: str | Path) -> None:
+    """Refuse what workers cannot run as asked: a world that is not the registry's (a worker
+    gets a world by name) and two cells kept in one file (a name listed twice, or two names
+    with the same slug)."""
+    seen: dict[Path, tuple[str, str, int]] = {}
+    for w, p, m, _ in pending:
+        if get_world(w.name) is not w:
+            raise ValueError(f"jobs > 1 runs registered worlds only (a worker looks {w.name!r} up by name); run this World with jobs=1")
+        path = cell_path(out, w.name, p, m)
+        if path in seen:
+            raise ValueError(f"Cells {seen[path]} and {(w.name, p, m)} would both be kept in {path}; list each predictor and m once")
+        seen[path] = (w.name, p, m)
+
+
+def _run_parallel(
+    pending: list[tuple[World, str, int, tuple[int, ...]]],
+    jobs: int,
+    sequences: int,
+    out: str | Path,
+    batch: int | None,
+    predictor_kwargs: Mapping[str, Any] | None,
+    seed: int,
+    progress: bool,
+    fresh: bool,
+) -> None:
+    """Run the ``pending`` cells in ``jobs`` spawned processes, the costliest first; each
+    worker saves its cell under ``out`` (as a serial run would)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm.auto import tqdm
+
+    order = sorted(pending, key=lambda c: -_cell_cost(c[1], max(c[3]), sequences))
+    workers = min(jobs, len(order))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    threads = max(1, cores // workers)
+    bar = tqdm(total=len(order), desc=f"eval ({jobs} processes)", unit="cell", disable=not progress)
+    # spawn: a fresh interpreter per worker (no forked torch / pymunk state)
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {
+            pool.submit(
+                _grid_worker,
+                w.name,
+                p,
+                m,
+                ks,
+                sequences,
+                str(out),
+                batch,
+                dict(predictor_kwargs or {}) if _is_llm(p) else {},
+                seed,
+                threads,
+                fresh,
+            ): (w.name, p, m)
+            for w, p, m, ks in order
+        }
+        try:
+            for future in as_completed(futures):
+                future.result()  # a worker's error is raised here
+                w_name, p, m = futures[future]
+                bar.set_postfix_str(f"done {w_name} {p} m={m}")
+                bar.update(1)
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)  # the queued cells do not run on
+            raise
+        finally:
+            bar.close()
+
+
 def run_grid(
     worlds: Sequence[str | World],
     predictors: Sequence[str],
@@ -509,6 +605,7 @@ def run_grid(
     fresh: bool = False,
     predictor_kwargs: Mapping[str, Any] | None = None,
     seed: int = TEST_SEED,
+    jobs: int = 1,
 ) -> tuple[list[dict[str, Any]], dict[tuple[str, str], np.ndarray]]:
     """Run the grid for predictor names (see :func:`resolve_predictor`).
 
@@ -526,6 +623,11 @@ def run_grid(
         fresh: recompute every cell even when a finished one is found.
         predictor_kwargs: keyword arguments of the LLM predictors (``llm*``, ``llamacpp``, ``http``).
         seed: base seed of the test sequences (sequence ``i`` depends on ``(seed, i)`` alone).
+        jobs: worker processes running the unfinished cells in parallel (needs ``out``), each
+            on its share of the cores' torch threads, the costliest cells first. A sequence
+            depends on its seed alone, so the cells are those of one process (exactly for the
+            numpy predictors; for torch ones up to float rounding, which depends on the thread
+            count). Registered worlds only; each cell listed once.
 
     Returns:
         The table rows (per cell, split and ``k``) and, per (world name, predictor), the frame
@@ -545,10 +647,13 @@ def run_grid(
         raise ValueError(f"Expected m >= 1 and k >= 1, got m={list(ms)}, k={None if ks is None else list(ks)}")
     if batch is not None and batch < 1:
         raise ValueError(f"Expected batch >= 1, got {batch}")
+    if jobs < 1 or (jobs > 1 and out is None):
+        raise ValueError(f"Expected jobs >= 1 (and an out folder when jobs > 1: the workers hand their cells over there), got jobs={jobs}, out={out}")
     chosen = [get_world(w) for w in worlds]
     # What each cell needs, the finished ones loaded, every predictor built before any rollout.
     plan: list[tuple[World, str, int, tuple[int, ...], Cell | None]] = []
     prints: dict[tuple[str, int], str] = {}  # predictor_fingerprint per (predictor, m)
+    wants: dict[tuple[str, str, int], dict[str, Any]] = {}  # what each cell's file must say
     for world in chosen:
         world_ks = tuple(sorted(set(world.horizons if ks is None else ks)))
         for pname in predictors:
@@ -565,15 +670,31 @@ def run_grid(
                     "seed": seed,
                     "fingerprint": prints.setdefault((pname, m), predictor_fingerprint(pname, m, kwargs)),
                 }
+                wants[(world.name, pname, m)] = want
                 done = None if (out is None or fresh) else _finished(cell_path(out, world.name, pname, m), want)
                 plan.append((world, pname, m, world_ks, done))
+    pending = [(w, p, m, w_ks) for w, p, m, w_ks, done in plan if done is None]
+    parallel = jobs > 1 and len(pending) > 1
     built: dict[tuple[str, str, int], Any] = {}
     for world, pname, m, _, done in plan:
-        if done is None:
+        if done is None:  # built here even when workers run the cells: bad names, files and kwargs fail before any rollout
             key = (world.name, pname, m if _per_m(pname) else 0)
             if key not in built:
                 kwargs = dict(predictor_kwargs or {}) if _is_llm(pname) else {}
                 built[key] = resolve_predictor(pname, world, m, **kwargs)
+    if parallel:
+        assert out is not None  # checked above
+        _check_parallel(pending, out)
+        built.clear()  # the workers build their own (an LLM loads its weights on first use)
+        _run_parallel(pending, jobs, sequences, out, batch, predictor_kwargs, seed, progress, fresh)
+        reloaded: list[tuple[World, str, int, tuple[int, ...], Cell | None]] = []
+        for w, p, m, w_ks, done in plan:
+            if done is None:
+                done = _finished(cell_path(out, w.name, p, m), wants[(w.name, p, m)])
+                if done is None:
+                    raise RuntimeError(f"A worker did not leave the finished cell {cell_path(out, w.name, p, m)}")
+            reloaded.append((w, p, m, w_ks, done))
+        plan = reloaded
     # One set of slots per built predictor, reused by all its cells (reset per sequence).
     slots: dict[tuple[str, str, int], list[int]] = {key: [] for key in built}
     total = sum(sequences * max(w_ks) for _, _, _, w_ks, done in plan if done is None)

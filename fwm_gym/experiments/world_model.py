@@ -34,7 +34,7 @@ __all__ = [
     "SafetyCNN",
     "VAEReconstructionError",
     "load_world_model",
-    "object_mask",
+    "object_pixels",
     "reconstruction_check",
     "save_world_model",
     "train_world_model",
@@ -77,6 +77,10 @@ class VAE(nn.Module):
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """Frames (B, 3, 64, 64) in [0, 1] of codes ``z``."""
         return self.dec(self.fc(z)[:, :, None, None])
+
+    def decode_logits(self, z: torch.Tensor) -> torch.Tensor:
+        """The decoder's pre-sigmoid output (B, 3, 64, 64) of codes ``z`` (what training's loss reads)."""
+        return self.dec[:-1](self.fc(z)[:, :, None, None])
 
 
 class MDNLSTM(nn.Module):
@@ -195,11 +199,19 @@ class VAEReconstructionError(ValueError):
     """A trained VAE whose reconstructions lose an object (not saved)."""
 
 
-def object_mask(x: torch.Tensor, background: Sequence[int], threshold: float = 0.12) -> torch.Tensor:
-    """``(B, 1, 64, 64)`` float: pixels of frames ``x`` (B, 3, 64, 64 in [0, 1]) that differ from
-    the background colour by more than ``threshold`` (RGB distance, in [0, 1] units): the objects."""
-    bg = torch.tensor(background, dtype=x.dtype).view(1, 3, 1, 1) / 255.0
-    return (((x - bg) ** 2).sum(1, keepdim=True).sqrt() > threshold).to(x.dtype)
+def object_pixels(frames: np.ndarray, world_spec: Any) -> torch.Tensor:
+    """``(N, 1, 64, 64)`` bool: where the world's objects are in native ``frames`` (N, H, W, 3),
+    by the world's colour segmenter (each object's extent, blended edge pixels included), at the
+    VAE's size: the pixels the reconstruction loss weighs up."""
+    from fwm_gym.segment import ColorSegmenter
+    from fwm_gym.segment.color import ColorSegmenterConfig
+
+    seg = ColorSegmenter.from_spec(world_spec, ColorSegmenterConfig(soft=False))  # extents only: no coverage weights
+    out = np.zeros((len(frames), 1, SIZE, SIZE), bool)
+    for i, frame in enumerate(frames):
+        extent = np.asarray(seg.segment_frame(frame).extents.any(0), np.float32)
+        out[i, 0] = cv2.resize(extent, (SIZE, SIZE), interpolation=cv2.INTER_AREA) > 0
+    return torch.from_numpy(out)
 
 
 def reconstruction_check(vae: VAE, frames: np.ndarray, world_spec: Any) -> dict[str, Any]:
@@ -270,14 +282,19 @@ def train_world_model(
 ) -> FrameWorldModel:
     """Train the VAE, then the MDN-LSTM on its latents, then the CNN evaluator on real frames.
 
-    The VAE's reconstruction loss weighs the object pixels (those off the background colour, in
-    the frame or in its reconstruction) ``1 + object_weight`` times: unweighted, a VAE of these
-    frames learns the background and drops the small objects. After training, the held-out
-    sequences' frames are checked (:func:`reconstruction_check`).
+    The VAE's reconstruction loss is the binary cross-entropy of the decoder's logits against
+    the frame's pixel values, with the object pixels (:func:`object_pixels`) weighed
+    ``1 + object_weight`` times. Both matter here, measured on the cart pole: unweighted, a VAE
+    of these frames learns the background and drops the small objects; and World Models' squared
+    error through the decoder's sigmoid (the loss before) collapses to a blank white frame within
+    an epoch, where the saturated sigmoid passes no gradient to the objects (3,000 frames, 6
+    epochs: 0% of held-out carts and poles found with squared error, 100% and 92% with
+    cross-entropy). After training, the held-out sequences' frames are checked
+    (:func:`reconstruction_check`).
 
     Args:
-        world_spec: the world's spec (background colour, segmenter for the check); default the
-            dataset's world's.
+        world_spec: the world's spec (its segmenter finds the object pixels and does the
+            check); default the dataset's world's.
         latent: the VAE's code size.
         max_frames: at most this many frames (evenly drawn) train the VAE and the CNN.
         held_out: the fraction of sequences (at least one) kept out of training for the check.
@@ -301,6 +318,7 @@ def train_world_model(
     flat = dataset.frames[train_seqs].reshape(-1, *dataset.frames.shape[2:])
     pick = np.linspace(0, len(flat) - 1, min(max_frames, len(flat))).round().astype(int)
     x8 = (_to64(flat[pick]) * 255).round().to(torch.uint8)  # the training frames, compact
+    objects = object_pixels(flat[pick], spec)
     test_frames = dataset.frames[n - n_test :].reshape(-1, *dataset.frames.shape[2:]) if n_test else flat[pick]
     test_frames = test_frames[np.linspace(0, len(test_frames) - 1, min(200, len(test_frames))).round().astype(int)]
     vae = VAE(latent)
@@ -312,13 +330,14 @@ def train_world_model(
         vae.train()
         perm = torch.randperm(len(x8))
         for i in range(0, len(x8), batch_size):
-            b = x8[perm[i : i + batch_size]].float() / 255.0
+            idx = perm[i : i + batch_size]
+            b = x8[idx].float() / 255.0
             mu, logvar = vae.encode(b)
             z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
-            recon = vae.decode(z)
-            weight = 1.0 + object_weight * torch.maximum(object_mask(b, spec.background), object_mask(recon.detach(), spec.background))
+            weight = 1.0 + object_weight * objects[idx].float()
             kl = -0.5 * (1 + logvar - mu**2 - logvar.exp()).sum(1).mean()
-            loss = (weight * (recon - b) ** 2).sum() / len(b) + torch.clamp(kl, min=0.5 * latent)
+            bce = F.binary_cross_entropy_with_logits(vae.decode_logits(z), b, reduction="none")
+            loss = (weight * bce).sum() / len(b) + torch.clamp(kl, min=0.5 * latent)
             opt.zero_grad()
             loss.backward()
             opt.step()
