@@ -514,14 +514,12 @@ def _grid_worker(
     seed: int,
     threads: int,
     fresh: bool,
-) -> float:
+) -> None:
     """One cell in a worker process (:func:`run_grid` with ``jobs``): run and saved to ``out``."""
     import torch
 
     torch.set_num_threads(threads)
-    tic = time.perf_counter()
     run_grid([world], [pname], [m], ks, sequences, progress=False, out=out, batch=batch, fresh=fresh, predictor_kwargs=kwargs, seed=seed)
-    return time.perf_counter() - tic
 
 
 def _check_parallel(pending: list[tuple[World, str, int, tuple[int, ...]]], out: str | Path) -> None:
@@ -560,7 +558,7 @@ def _run_parallel(
     workers = min(jobs, len(order))
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     threads = max(1, cores // workers)
-    bar = tqdm(total=len(order), desc=f"eval ({jobs} processes)", unit="cell", disable=not progress)
+    bar = tqdm(total=len(order), desc=f"eval ({workers} processes)", unit="cell", disable=not progress)
     # spawn: a fresh interpreter per worker (no forked torch / pymunk state)
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = {
