@@ -116,7 +116,7 @@ def test_batched_decoding_equals_each_slot_alone(tiny, sampling, solo_prefill):
 
 def test_row_cache_bookkeeping_keeps_every_rows_stream():
     torch.manual_seed(1)
-    cache = RowCache(3, window=4, layer_types=["sliding_attention"], initial_capacity=0)
+    cache = RowCache(3, window=4, layer_types=["sliding_attention"], initial_capacity=0, margin=0)
 
     def feed(qpos):
         cache.masks(qpos)
@@ -165,6 +165,53 @@ def test_row_cache_bookkeeping_keeps_every_rows_stream():
     assert cache.lengths().tolist() == [9, 5, 4]
     cache.compact(slack=0.0, minimum=0)
     assert min(p for p in cache.slide.pos[0].tolist() if p >= 0) == 5
+    # Row 0 (9 tokens, positions 5.. held) can be cut back to 8 (a query at 8 sees 5..8), not 7.
+    assert cache.reusable(0, 8) and cache.reusable(0, 9)
+    assert not cache.reusable(0, 7) and not cache.reusable(0, 10) and not cache.reusable(0, 0)
+
+
+def test_a_row_cache_margin_keeps_keys_for_cutting_back():
+    cache = RowCache(1, window=4, layer_types=["sliding_attention"], initial_capacity=0, margin=3)
+    for start in range(0, 12, 3):
+        qpos = torch.arange(start, start + 3)[None]
+        cache.masks(qpos)
+        cache.update(torch.zeros(1, 1, 3, 2), torch.zeros(1, 1, 3, 2), 0)
+        cache.commit(qpos)
+    cache.compact(slack=0.0, minimum=0)
+    assert min(p for p in cache.slide.pos[0].tolist() if p >= 0) == 12 - 4 - 3
+    assert cache.reusable(0, 8) and not cache.reusable(0, 7)  # a query at 8 sees 5..8
+
+
+@pytest.mark.parametrize("margin", [None, 0])  # 0: no key is kept to cut back with, all is fed again
+def test_a_prompt_that_differs_in_its_last_line_feeds_that_line_only(tiny, monkeypatch, margin):
+    """What the imagined world writes back can differ from what the model wrote (a clipped
+    motion, an object moved by a constraint): the cache is cut back to the common prefix."""
+    import fwm_gym.predict.llm.row_cache as row_cache
+
+    if margin is not None:
+        monkeypatch.setattr(row_cache, "REUSE_MARGIN", margin)
+    model, tok = tiny
+    fmt = PromptFormat.from_spec(load_spec("cartpole"))
+    n = 3
+    histories = [_history(i, 4) for i in range(n)]
+    actions = [[t % 2 for t in range(4)] for _ in range(n)]
+    backend = TransformersBackend(model, tok)
+    for i in range(n):
+        backend.reset(i, i)
+    for step in range(4):
+        jobs = [NumberJob(i, fmt.build(histories[i], actions[i]), fmt.pieces(), fmt.grammar, None) for i in range(n)]
+        out = backend.generate_numbers_batch(jobs, GREEDY)
+        for j, (texts, stats) in zip(jobs, out):
+            assert texts == reference_numbers(model, tok, j.prompt, j.pieces, j.grammar)
+            prompt_tokens = len(tok(j.prompt + j.pieces[0]).input_ids)
+            if step > 0 and margin is None:  # the edited line and the new one, not the history
+                assert stats["tokens_prefilled"] < 60 < prompt_tokens
+            if step > 0 and margin == 0:
+                assert stats["tokens_prefilled"] >= prompt_tokens - 1
+        for i, (texts, _) in enumerate(out):
+            v = [float(x) for x in texts]
+            histories[i].append({"cart": (v[0], 75.6), "pole": (v[1] + 0.3 * (i + 1), v[2])})  # the pole moved after it
+            actions[i].append(step % 2)
 
 
 def test_a_shared_predictor_is_named_in_env_specs_never_copied():

@@ -15,9 +15,11 @@ would see alone: holes are invisible. Holes are squeezed out (:meth:`compact`) w
 to a large share of the storage.
 
 The sliding-window layers (15 of Gemma 3 270M's 18) keep their own storage, from which tokens
-that have fallen behind every future query's window are evicted: their memory and attention
-cost stay bounded by the window however long an episode's history grows; only the full
-layers keep the whole history.
+that have fallen behind every future query's window (and a margin of :data:`REUSE_MARGIN`
+tokens more) are evicted: their memory and attention cost stay bounded by the window however
+long an episode's history grows; only the full layers keep the whole history. The margin lets
+a row be cut back a little and go on (:meth:`RowCache.reusable`): the next prompt may differ
+from the cached tokens in its last line.
 
 The model calls :meth:`update` from each attention layer (the ``transformers`` cache protocol's
 one method that Gemma 3's attention uses); the prepared masks are handed to the model as its
@@ -41,7 +43,12 @@ from typing import Any
 
 import torch
 
-__all__ = ["RowCache"]
+__all__ = ["RowCache", "REUSE_MARGIN"]
+
+# Tokens kept in the sliding layers' storage beyond what future queries can see, so that a row
+# may be cut back by up to this many tokens and go on (a prompt that differs from the cached
+# one in its last line: see :meth:`RowCache.reusable`).
+REUSE_MARGIN = 128
 
 
 class _Store:
@@ -167,6 +174,8 @@ class RowCache:
             only as columns fill).
         device: where the positions live (the model's device: the keys and values are
             allocated where the model computes them, and masks are built next to them).
+        margin: tokens the sliding layers keep beyond every future query's window, so that
+            a row can be cut back by that many and go on (``None``: :data:`REUSE_MARGIN`).
     """
 
     def __init__(
@@ -176,14 +185,17 @@ class RowCache:
         layer_types: Sequence[str] = (),
         initial_capacity: int = 4096,
         device: torch.device | str | None = None,
+        margin: int | None = None,
     ):
         self.rows = rows
         self.window = window
+        self.margin = REUSE_MARGIN if margin is None else margin
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.sliding = {i for i, kind in enumerate(layer_types) if kind == "sliding_attention"} if window is not None else set()
         self.full = _Store(rows, initial_capacity, self.device)
         # The sliding layers' storage stays near the window: reserve that, not the whole history.
-        self.slide = _Store(rows, min(initial_capacity, 2 * window + 256), self.device) if window is not None and self.sliding else None
+        reserve = 2 * window + 256 + self.margin if window is not None else 0
+        self.slide = _Store(rows, min(initial_capacity, reserve), self.device) if window is not None and self.sliding else None
         self._slide_from = 0  # sliding layers of this pass see their storage from this column
 
     # -- the protocol transformers' attention layers call -----------------------------------
@@ -259,6 +271,17 @@ class RowCache:
         for store in self._stores():
             store.keep(row, length)
 
+    def reusable(self, row: int, length: int) -> bool:
+        """Whether row ``row`` can be cut back to its first ``length`` tokens and fed on: it
+        holds them, and the sliding layers still hold every key a query at ``length`` sees
+        (eviction leaves :attr:`margin` tokens more than the window)."""
+        if not 0 < length <= int(self.lengths()[row]):
+            return False
+        if self.slide is None or self.window is None:
+            return True
+        held = self.slide.pos[row][self.slide.pos[row] >= 0]
+        return len(held) > 0 and int(held.min()) <= max(0, length - self.window + 1)
+
     def trim(self) -> None:
         """Drop the storage columns at the end that are holes in every row (no copy)."""
         for store in self._stores():
@@ -266,11 +289,12 @@ class RowCache:
 
     def compact(self, slack: float = 0.5, minimum: int = 256) -> bool:
         """Evict from the sliding layers' storage what no future query can see (a row of
-        length n will only ask from position n on), then squeeze holes out of each storage
+        length n will only ask from position n on; :attr:`margin` tokens more are kept, for
+        a row cut back), then squeeze holes out of each storage
         where they are more than ``slack`` of it (and it is over ``minimum`` columns).
         Returns whether the full layers' storage was compacted."""
         if self.slide is not None and self.window is not None:
-            horizon = self.lengths()[:, None] - self.window
+            horizon = self.lengths()[:, None] - self.window - self.margin
             self.slide.pos[self.slide.pos < horizon] = -1
             self.slide.trim()
             self.slide.compact(slack, minimum)
@@ -282,6 +306,7 @@ class RowCache:
         idx = torch.as_tensor(list(rows), dtype=torch.long, device=self.device)
         sub = RowCache.__new__(RowCache)
         sub.rows, sub.window, sub.sliding, sub._slide_from, sub.device = len(idx), self.window, self.sliding, 0, self.device
+        sub.margin = self.margin
         sub.full = self.full.select(idx)
         sub.slide = self.slide.select(idx) if self.slide is not None else None
         return sub

@@ -46,6 +46,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from fwm_gym.predict.llm.backend import BackendBase, BackendError, NumberJob, SamplingConfig
@@ -141,6 +142,15 @@ def _load(kind: str, ref: str, device: str, dtype: str):
     name = "the embedded Gemma 3 270M" if kind == "embedded" else ref
     logger.info("Loaded %s (%s) on %s in %s in %.1f s", name, type(model).__name__, device, dtype, time.perf_counter() - t)
     return model, tokenizer
+
+
+def _common_prefix(a: list[int], b: list[int]) -> int:
+    """The length of the longest common prefix of two token lists."""
+    n = min(len(a), len(b))
+    if a[:n] == b[:n]:
+        return n
+    differ = np.flatnonzero(np.asarray(a[:n]) != np.asarray(b[:n]))
+    return int(differ[0])
 
 
 class TransformersBackend(BackendBase):
@@ -446,9 +456,18 @@ class TransformersBackend(BackendBase):
         return allowed[sample_token(self._number_logits(hidden, allowed).float().cpu(), sampling, state.generator)]
 
     def _pending(self, state: Slot, cache: RowCache, ids: list[int]) -> list[int]:
-        """The tokens still to feed for ``ids``: all of them unless the cache holds a prefix."""
-        n = len(state.ids)
-        if self.prefix_cache and 0 < n < len(ids) and ids[:n] == state.ids:
+        """The tokens still to feed for ``ids``: those after the longest prefix it shares with
+        the slot's cached tokens (at least the last one is fed), or all of them.
+
+        The cached tokens are cut back to that prefix, so a prompt whose last line differs from
+        what the model wrote (a clipped motion, a constraint that moved an object) costs that
+        line, not a new prefill of the whole history.
+        """
+        n = min(_common_prefix(ids, state.ids), len(ids) - 1)
+        if self.prefix_cache and n > 0 and cache.reusable(state.row, n):
+            if n < len(state.ids):
+                cache.keep(state.row, n)
+                del state.ids[n:]
             return ids[n:]
         cache.keep(state.row, 0)
         state.ids = []
