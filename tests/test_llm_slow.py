@@ -69,7 +69,7 @@ def test_fast_path_past_the_sliding_window():
     assert len(tokenizer(prompt).input_ids) > 600
     backend = TransformersBackend(model, tokenizer)
     backend.reset(0, 0)
-    backend.generate_numbers(0, prompt[: len(prompt) // 2], fmt.pieces(), fmt.grammar, GREEDY)  # a cache to discard
+    backend.generate_numbers(0, prompt[: len(prompt) // 2], fmt.pieces(), fmt.grammar, GREEDY)  # a cache cut back to the common prefix
     fast, _ = backend.generate_numbers(0, prompt, fmt.pieces(), fmt.grammar, GREEDY, ["1.0", "2.0", "3.0"])
     assert fast == reference_numbers(model, tokenizer, prompt, fmt.pieces(), fmt.grammar)
     history.append({"cart": (float(fast[0]), 75.6), "pole": (float(fast[1]), float(fast[2]))})

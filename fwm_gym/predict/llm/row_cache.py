@@ -279,6 +279,8 @@ class RowCache:
             return False
         if self.slide is None or self.window is None:
             return True
+        # A row's held positions are one unbroken run (appended in order, cut from the top by
+        # `keep`, evicted from the bottom), so its smallest one says what is left.
         held = self.slide.pos[row][self.slide.pos[row] >= 0]
         return len(held) > 0 and int(held.min()) <= max(0, length - self.window + 1)
 

@@ -8,8 +8,10 @@ Constrained decoding (``generate_numbers``) runs its own token loop instead of `
   the output embedding) instead of the whole vocabulary (262k rows for Gemma 3, most of a
   small model's per-token work); the softmax over that slice is exactly the full distribution
   renormalised to the allowed tokens;
-* **prefix cache** — each slot keeps the KV cache of the tokens it has seen; when the next
-  prompt extends them (the imagined history only grows), only the new tokens are fed;
+* **prefix cache** — each slot keeps the KV cache of the tokens it has seen; the next prompt
+  feeds only what follows the longest prefix it shares with them (the imagined history
+  grows, and its last line may differ from what the model wrote: a clipped motion, an
+  object moved by a constraint);
 * **draft verification** — a small model mostly repeats the motion it has seen, so the caller
   may pass a draft of the numbers (a constant-velocity guess, say); its tokens are fed in the
   same forward pass, each number position is still drawn from the model's own distribution,
@@ -465,9 +467,8 @@ class TransformersBackend(BackendBase):
         """
         n = min(_common_prefix(ids, state.ids), len(ids) - 1)
         if self.prefix_cache and n > 0 and cache.reusable(state.row, n):
-            if n < len(state.ids):
-                cache.keep(state.row, n)
-                del state.ids[n:]
+            cache.keep(state.row, n)  # always: the cache never holds more than ``state.ids``
+            del state.ids[n:]
             return ids[n:]
         cache.keep(state.row, 0)
         state.ids = []
