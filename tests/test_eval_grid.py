@@ -79,12 +79,29 @@ def test_finished_cells_are_not_recomputed(tmp_path, monkeypatch):
         run_grid(["cartpole"], ["constant-velocity"], [2], [2, 3], 3, progress=False, out=tmp_path, fresh=True)
 
 
+def test_reference_splits_are_kept_beside_the_cells(tmp_path, monkeypatch):
+    run_grid(["cartpole"], ["constant-velocity"], [2], [3], 3, progress=False, out=tmp_path)
+    (kept,) = (tmp_path / "splits").glob("*.npy")
+    assert np.array_equal(np.load(kept), reference_splits("cartpole", 2, 3, range(3)))
+
+    def boom(*args, **kwargs):
+        raise AssertionError("splits recomputed")
+
+    monkeypatch.setattr(evaluate, "reference_splits", boom)
+    run_grid(["cartpole"], ["frozen"], [2], [3], 3, progress=False, out=tmp_path)  # another predictor, the same m
+    with pytest.raises(AssertionError, match="splits recomputed"):
+        run_grid(["cartpole"], ["frozen"], [1], [3], 3, progress=False, out=tmp_path)  # another m
+    with pytest.raises(AssertionError, match="splits recomputed"):
+        run_grid(["cartpole"], ["frozen"], [2], [3], 3, progress=False, out=tmp_path, fresh=True)
+
+
 @pytest.mark.slow
 def test_cells_run_in_parallel_processes_equal_serial_ones(tmp_path):
     args = (["cartpole", "lunar_lander"], ["constant-velocity"], [1, 2], [2, 3], 3)
     serial, _ = run_grid(*args, progress=False, out=tmp_path / "serial")
     parallel, _ = run_grid(*args, progress=False, out=tmp_path / "parallel", jobs=2)
     assert len(list((tmp_path / "parallel" / "cells").glob("*.npz"))) == 4
+    assert len(list((tmp_path / "parallel" / "splits").glob("*.npy"))) == 2  # the cart pole's m = 1, 2 (the lander has none)
     untimed = [[{k: v for k, v in r.items() if k != "seconds_per_sequence"} for r in rows] for rows in (serial, parallel)]
     assert _same(*untimed)
     with pytest.raises(ValueError, match="an out folder when jobs > 1"):

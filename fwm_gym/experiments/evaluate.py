@@ -502,6 +502,30 @@ def _cell_cost(pname: str, horizon: int, sequences: int) -> float:
     return sequences * horizon * (10.0 if _is_llm(pname) else 1.0)
 
 
+def splits_path(out: str | Path, world: str, m: int, horizon: int, sequences: int, seed: int) -> Path:
+    """Where a grid keeps the reference splits of (world, m, horizon, sequences, seed)."""
+    return Path(out) / "splits" / f"{world}__m{m}__h{horizon}__n{sequences}__s{seed}__f{CELL_FORMAT}.npy"
+
+
+def cached_splits(world: World, m: int, horizon: int, sequences: int, seed: int, out: str | Path | None, fresh: bool = False) -> np.ndarray:
+    """:func:`reference_splits` of sequences ``0 .. sequences-1``, kept under ``out/splits``
+    (when ``out`` is given) so that the cells of one ``m`` compute them once, in any process.
+    ``fresh`` recomputes them."""
+    if out is None or not world.has_split:
+        return reference_splits(world, m, horizon, range(sequences), seed)
+    path = splits_path(out, world.name, m, horizon, sequences, seed)
+    if not fresh and path.exists():
+        split = np.load(path, allow_pickle=False)
+        if len(split) == sequences:
+            return split
+    split = reference_splits(world, m, horizon, range(sequences), seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npy")  # atomic: another worker may write it too
+    np.save(tmp, split)
+    os.replace(tmp, path)
+    return split
+
+
 def _grid_worker(
     world: str,
     pname: str,
@@ -513,13 +537,21 @@ def _grid_worker(
     kwargs: dict[str, Any],
     seed: int,
     threads: int,
-    fresh: bool,
 ) -> None:
-    """One cell in a worker process (:func:`run_grid` with ``jobs``): run and saved to ``out``."""
+    """One cell in a worker process (:func:`run_grid` with ``jobs``): run and saved to ``out``
+    (the parent scores it). Its splits come from ``out/splits`` when another cell of the same
+    ``m`` has computed them."""
     import torch
 
     torch.set_num_threads(threads)
-    run_grid([world], [pname], [m], ks, sequences, progress=False, out=out, batch=batch, fresh=fresh, predictor_kwargs=kwargs, seed=seed)
+    w = get_world(world)
+    predictor = resolve_predictor(pname, w, m, **kwargs)
+    horizon = max(ks)
+    splits = cached_splits(w, m, horizon, sequences, seed, out)
+    rows_per_call = batch or (_LLM_BATCH if _is_llm(pname) else _BATCH)
+    cell = run_cell(w, predictor, pname, m, horizon, sequences, ks, rows_per_call, splits, None, seed)
+    cell.fingerprint = predictor_fingerprint(pname, m, kwargs)
+    cell.save(cell_path(out, w.name, pname, m))
 
 
 def _check_parallel(pending: list[tuple[World, str, int, tuple[int, ...]]], out: str | Path) -> None:
@@ -548,12 +580,16 @@ def _run_parallel(
     fresh: bool,
 ) -> None:
     """Run the ``pending`` cells in ``jobs`` spawned processes, the costliest first; each
-    worker saves its cell under ``out`` (as a serial run would)."""
+    worker saves its cell under ``out`` (as a serial run would). ``fresh``: the kept splits of
+    these cells are computed again."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from tqdm.auto import tqdm
 
+    if fresh:
+        for w, _, m, ks in pending:
+            splits_path(out, w.name, m, max(ks), sequences, seed).unlink(missing_ok=True)
     order = sorted(pending, key=lambda c: -_cell_cost(c[1], max(c[3]), sequences))
     workers = min(jobs, len(order))
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
@@ -574,7 +610,6 @@ def _run_parallel(
                 dict(predictor_kwargs or {}) if _is_llm(p) else {},
                 seed,
                 threads,
-                fresh,
             ): (w.name, p, m)
             for w, p, m, ks in order
         }
@@ -615,7 +650,8 @@ def run_grid(
         sequences: test sequences per world, predictor and ``m``.
         progress: show a progress bar (with the ETA).
         out: folder of finished cells (``out/cells``); a cell found there with the same
-            settings is loaded, not recomputed. ``None``: nothing is kept.
+            settings is loaded, not recomputed. The reference splits are kept there too
+            (``out/splits``, one file per world, ``m`` and horizon). ``None``: nothing is kept.
         batch: sequences stepped together (default 16 for the LLM backends, ``llm*``, ``llamacpp`` and
             ``http``, whose KV cache grows with the rows; 64 otherwise).
         fresh: recompute every cell even when a finished one is found.
@@ -706,7 +742,7 @@ def run_grid(
             horizon = max(world_ks)
             if (world.name, m, horizon) not in splits:
                 bar.set_postfix_str(f"{world.name} m={m}: reference splits")
-                splits[(world.name, m, horizon)] = reference_splits(world, m, horizon, range(sequences), seed)
+                splits[(world.name, m, horizon)] = cached_splits(world, m, horizon, sequences, seed, out, fresh)
             bar.set_postfix_str(f"{world.name} {pname} m={m}")
             key = (world.name, pname, m if _per_m(pname) else 0)
             rows_per_call = batch or (_LLM_BATCH if _is_llm(pname) else _BATCH)
