@@ -497,6 +497,16 @@ def _finished(path: Path, want: dict[str, Any]) -> Cell | None:
     return cell if cell.meta == want else None
 
 
+def _llm_kwargs(pname: str, predictor_kwargs: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The keyword arguments a predictor gets: ``predictor_kwargs`` for the LLM backends only."""
+    return dict(predictor_kwargs or {}) if _is_llm(pname) else {}
+
+
+def _rows_per_call(pname: str, batch: int | None) -> int:
+    """Sequences stepped together: ``batch``, or the LLM's or the others' default."""
+    return batch or (_LLM_BATCH if _is_llm(pname) else _BATCH)
+
+
 def _cell_cost(pname: str, horizon: int, sequences: int) -> float:
     """A rough cost of a cell (seq-steps; an LLM step costs about 10 of the others' here)."""
     return sequences * horizon * (10.0 if _is_llm(pname) else 1.0)
@@ -537,10 +547,11 @@ def _grid_worker(
     kwargs: dict[str, Any],
     seed: int,
     threads: int,
+    fingerprint: str,
 ) -> None:
     """One cell in a worker process (:func:`run_grid` with ``jobs``): run and saved to ``out``
-    (the parent scores it). Its splits come from ``out/splits`` when another cell of the same
-    ``m`` has computed them."""
+    with the parent's ``fingerprint`` (the parent scores it). Its splits come from
+    ``out/splits`` when another cell of the same ``m`` has computed them."""
     import torch
 
     torch.set_num_threads(threads)
@@ -548,9 +559,8 @@ def _grid_worker(
     predictor = resolve_predictor(pname, w, m, **kwargs)
     horizon = max(ks)
     splits = cached_splits(w, m, horizon, sequences, seed, out)
-    rows_per_call = batch or (_LLM_BATCH if _is_llm(pname) else _BATCH)
-    cell = run_cell(w, predictor, pname, m, horizon, sequences, ks, rows_per_call, splits, None, seed)
-    cell.fingerprint = predictor_fingerprint(pname, m, kwargs)
+    cell = run_cell(w, predictor, pname, m, horizon, sequences, ks, _rows_per_call(pname, batch), splits, None, seed)
+    cell.fingerprint = fingerprint
     cell.save(cell_path(out, w.name, pname, m))
 
 
@@ -578,10 +588,11 @@ def _run_parallel(
     seed: int,
     progress: bool,
     fresh: bool,
+    fingerprints: Mapping[tuple[str, int], str],
 ) -> None:
     """Run the ``pending`` cells in ``jobs`` spawned processes, the costliest first; each
-    worker saves its cell under ``out`` (as a serial run would). ``fresh``: the kept splits of
-    these cells are computed again."""
+    worker saves its cell under ``out`` (as a serial run would) with its predictor's entry of
+    ``fingerprints``. ``fresh``: the kept splits of these cells are computed again."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -607,9 +618,10 @@ def _run_parallel(
                 sequences,
                 str(out),
                 batch,
-                dict(predictor_kwargs or {}) if _is_llm(p) else {},
+                _llm_kwargs(p, predictor_kwargs),
                 seed,
                 threads,
+                fingerprints[(p, m)],
             ): (w.name, p, m)
             for w, p, m, ks in order
         }
@@ -691,7 +703,7 @@ def run_grid(
     for world in chosen:
         world_ks = tuple(sorted(set(world.horizons if ks is None else ks)))
         for pname in predictors:
-            kwargs = dict(predictor_kwargs or {}) if _is_llm(pname) else {}
+            kwargs = _llm_kwargs(pname, predictor_kwargs)
             for m in ms:
                 want = {
                     "format": CELL_FORMAT,
@@ -714,13 +726,13 @@ def run_grid(
         if done is None:  # built here even when workers run the cells: bad names, files and kwargs fail before any rollout
             key = (world.name, pname, m if _per_m(pname) else 0)
             if key not in built:
-                kwargs = dict(predictor_kwargs or {}) if _is_llm(pname) else {}
+                kwargs = _llm_kwargs(pname, predictor_kwargs)
                 built[key] = resolve_predictor(pname, world, m, **kwargs)
     if parallel:
         assert out is not None  # checked above
         _check_parallel(pending, out)
         built.clear()  # the workers build their own (an LLM loads its weights on first use)
-        _run_parallel(pending, jobs, sequences, out, batch, predictor_kwargs, seed, progress, fresh)
+        _run_parallel(pending, jobs, sequences, out, batch, predictor_kwargs, seed, progress, fresh, prints)
         reloaded: list[tuple[World, str, int, tuple[int, ...], Cell | None]] = []
         for w, p, m, w_ks, done in plan:
             if done is None:
@@ -745,7 +757,7 @@ def run_grid(
                 splits[(world.name, m, horizon)] = cached_splits(world, m, horizon, sequences, seed, out, fresh)
             bar.set_postfix_str(f"{world.name} {pname} m={m}")
             key = (world.name, pname, m if _per_m(pname) else 0)
-            rows_per_call = batch or (_LLM_BATCH if _is_llm(pname) else _BATCH)
+            rows_per_call = _rows_per_call(pname, batch)
             cell = run_cell(
                 world,
                 built[key],
