@@ -359,6 +359,7 @@ def _add_fidelity(sub: Any) -> argparse.ArgumentParser:
     f.add_argument("--seed", type=int, default=20_000, help="seed of the starts (eval uses 10000, collect 0)")
     f.add_argument("--threshold", type=float, default=0.5, help="predicted safe when P(safe) >= threshold")
     f.add_argument("--cache", type=Path, default=None, help="folder caching the recorded starts (.npz)")
+    f.add_argument("--jobs", type=int, default=1, help="processes (the starts, then the rollouts in pieces of --batch rows)")
     f.add_argument("--out", type=Path, default=Path("results/fidelity"), help="output folder")
     f.add_argument("--quick", action="store_true", help="gym_cartpole,cartpole, 20 starts, k=10 (explicit flags win)")
     return f
@@ -385,7 +386,7 @@ def _fidelity(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         parser.error(f"--predictors: {problems[0]}")
     if not 0.0 <= args.threshold <= 1.0:
         parser.error(f"--threshold must be in [0, 1], got {args.threshold}")
-    for key in ("starts", "m", "k", "batch", "samples"):
+    for key in ("starts", "m", "k", "batch", "samples", "jobs"):
         if getattr(args, key) < 1:
             parser.error(f"--{key} must be >= 1, got {getattr(args, key)}")
     name, amx = cpu_info()
@@ -404,6 +405,7 @@ def _fidelity(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         args.cache,
         progress=True,
         llm_kwargs=args.predictor_kwargs,
+        jobs=args.jobs,
     )
     print(markdown(fid))
     for path in write_report(fid, args.out):

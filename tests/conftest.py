@@ -22,6 +22,13 @@ def draw_scene(h: int = 100, w: int = 150, cart_x: float = 75.0, pole_dx: float 
     return cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _sb3_logs(tmp_path_factory):
+    """stable-baselines3 makes a log folder per ``learn`` (``/tmp/SB3-<date>`` unless
+    ``SB3_LOGDIR`` is set): the tests' go under pytest's own temporary folder."""
+    os.environ.setdefault("SB3_LOGDIR", str(tmp_path_factory.mktemp("sb3")))
+
+
 @pytest.fixture
 def scene():
     return draw_scene

@@ -100,6 +100,37 @@ def test_cache_round_trip(tmp_path):
     assert [r["l2"] for r in a.rows] == [r["l2"] for r in b.rows]
 
 
+def test_jobs_give_the_serial_run(tmp_path, monkeypatch):
+    import fwm_gym.experiments.fidelity as fidelity
+
+    monkeypatch.setattr(fidelity, "_RECORD_PIECE", 2)  # the starts in two pieces per cell, as the rollouts (batch 2)
+    kwargs = dict(n_starts=3, m=3, k=3, batch=2, resamples=20)
+    worlds, policies, predictors = ["cartpole"], ["random", "controller"], ["frozen", "linear-fit"]
+    serial = run_fidelity(worlds, policies, predictors, **kwargs)
+    parallel = run_fidelity(worlds, policies, predictors, cache=tmp_path, jobs=2, **kwargs)
+    assert len(list(tmp_path.glob("*.npz"))) == 2  # each cell's starts, recorded by a worker
+
+    def same(a, b):  # NaN (an AUROC with one class) equals NaN
+        return a == b or (isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b))
+
+    assert len(parallel.rows) == len(serial.rows)
+    for a, b in zip(parallel.rows, serial.rows):
+        assert a.keys() == b.keys()
+        assert all(same(a[key], b[key]) for key in a if not key.startswith("s_per_step")), (a, b)
+    assert parallel.settings["jobs"] == 2 and set(parallel.starts) == set(serial.starts)
+    with pytest.raises(ValueError, match="jobs"):
+        run_fidelity(worlds, policies, predictors, jobs=0, **kwargs)
+
+
+@pytest.mark.parametrize("batch, samples", [(32, 1), (32, 8), (32, 5), (4, 8), (3, 3)])
+def test_a_rollout_piece_is_whole_serial_batches(batch, samples):
+    from fwm_gym.experiments.fidelity import _piece
+
+    per = _piece("llm", batch, samples)
+    assert 1 <= per <= batch and (per * samples) % batch == 0  # whole batches of rows
+    assert _piece("constant-velocity", batch, samples) == batch  # one row per start
+
+
 @pytest.mark.parametrize(
     "argv",
     [
@@ -109,6 +140,7 @@ def test_cache_round_trip(tmp_path):
         ["--policies", "greedy"],
         ["--starts", "0"],
         ["--threshold", "1.5"],
+        ["--jobs", "0"],
     ],
 )
 def test_cli_bad_input_exits_2(argv, capsys):

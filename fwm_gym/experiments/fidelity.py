@@ -24,13 +24,23 @@ import logging
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from fwm_gym.experiments.fidelity_starts import FIDELITY_SEED, POLICIES, Starts, record_starts, start_rng
+from fwm_gym.experiments.fidelity_starts import (
+    FIDELITY_SEED,
+    POLICIES,
+    Start,
+    Starts,
+    cached_starts,
+    record_range,
+    record_starts,
+    save_starts,
+    start_rng,
+)
 from fwm_gym.experiments.metrics import safety_f1_fpr
 from fwm_gym.experiments.stats import RESAMPLES, auroc, bootstrap_ci, brier, paired_ratio_ci
 from fwm_gym.imagination import Imagination
@@ -250,36 +260,241 @@ def run_fidelity(
     keep_frames: bool = False,
     progress: bool = False,
     llm_kwargs: dict[str, Any] | None = None,
+    jobs: int = 1,
 ) -> Fidelity:
     """Run the benchmark; predictor names as :func:`fwm_gym.experiments.evaluate.resolve_predictor`
     takes them (the :data:`TRIVIAL` ones are added when missing); ``llm_kwargs`` go to every
-    ``llm*`` predictor (``{"sampling": {"temperature": 0}}``, say)."""
-    from fwm_gym.experiments.evaluate import resolve_predictor
+    ``llm*`` predictor (``{"sampling": {"temperature": 0}}``, say).
 
+    ``jobs > 1`` runs the work in that many spawned processes (:func:`_run_parallel`): first
+    the starts not in ``cache`` yet, in pieces of 25 (kept in ``cache``, a temporary folder when
+    ``None``), then every predictor's rollouts in pieces of ``batch`` rows, the LLM's first.
+    The rows of a piece are those a serial run batches together, so the results are a serial
+    run's. Spawned processes import the caller's main module: a script calling this with
+    ``jobs > 1`` needs an ``if __name__ == "__main__":`` guard.
+    """
     for p in policies:
         if p not in POLICIES:
             raise ValueError(f"Expected policies among {list(POLICIES)}, got {p!r}")
+    if jobs < 1:
+        raise ValueError(f"Expected jobs >= 1, got {jobs}")
+    if jobs > 1 and keep_frames:
+        raise ValueError("keep_frames keeps the real frames in memory of one process: run it with jobs=1")
     names = [*dict.fromkeys([*predictors, *TRIVIAL])]
     settings = {"worlds": list(worlds), "policies": list(policies), "predictors": names, "starts": n_starts, "m": m, "k": k}
-    settings.update(batch=batch, samples=samples, seed=seed, threshold=threshold, llm_kwargs=llm_kwargs or {})
+    settings.update(batch=batch, samples=samples, seed=seed, threshold=threshold, llm_kwargs=llm_kwargs or {}, jobs=jobs)
     t0 = time.perf_counter()
+    cells = [(w, p) for w in worlds for p in policies]
+    if jobs > 1:
+        results_of = _run_parallel(cells, names, n_starts, m, k, batch, samples, seed, cache, llm_kwargs or {}, jobs, progress)
+    else:
+        results_of = _run_serial(cells, names, n_starts, m, k, batch, samples, seed, cache, keep_frames, llm_kwargs or {}, progress)
     rows, curves, all_starts = [], {}, {}
-    for world in worlds:
-        resolved = {name: resolve_predictor(name, world, m, **(llm_kwargs or {}) if name.startswith("llm") else {}) for name in names}
-        slots: dict[str, list[int]] = {name: [] for name in names}
-        for policy in policies:
-            starts = record_starts(world, policy, n_starts, m, k, seed, cache, keep_frames, progress)
-            log.info("%s/%s: %d starts, %d skipped", world, policy, len(starts.starts), starts.skipped)
-            if not starts.starts:
-                log.warning("%s/%s: no start recorded, nothing scored", world, policy)
-                continue
-            results = {}
-            for name, predictor in resolved.items():
-                n = samples if is_stochastic(name, predictor) else 1
-                tic = time.perf_counter()
-                results[name] = open_loop(starts, predictor, n, batch, slots[name], progress)
-                log.info("%s/%s/%s: %.1f s", world, policy, name, time.perf_counter() - tic)
-            got, curves[(world, policy)] = score(starts, results, threshold, resamples, seed)
-            rows += got
-            all_starts[(world, policy)] = starts
+    for cell, (starts, results) in results_of.items():
+        all_starts[cell] = starts
+        if not starts.starts:
+            log.warning("%s/%s: no start recorded, nothing scored", *cell)
+            continue
+        got, curves[cell] = score(starts, results, threshold, resamples, seed)
+        rows += got
     return Fidelity(rows, curves, all_starts, settings, time.perf_counter() - t0)
+
+
+Cell = tuple[str, str]  # (world, policy)
+
+
+def _predictor_kwargs(name: str, llm_kwargs: dict[str, Any]) -> dict[str, Any]:
+    return dict(llm_kwargs) if name.startswith("llm") else {}
+
+
+def _run_serial(
+    cells: list[Cell],
+    names: list[str],
+    n_starts: int,
+    m: int,
+    k: int,
+    batch: int,
+    samples: int,
+    seed: int,
+    cache: str | Path | None,
+    keep_frames: bool,
+    llm_kwargs: dict[str, Any],
+    progress: bool,
+) -> dict[Cell, tuple[Starts, dict[str, OpenLoop]]]:
+    """Every cell's starts and each predictor's rollouts of them, in this process."""
+    from fwm_gym.experiments.evaluate import resolve_predictor
+
+    out: dict[Cell, tuple[Starts, dict[str, OpenLoop]]] = {}
+    resolved: dict[str, Any] = {}
+    world_of_resolved = None
+    for world, policy in cells:
+        if world != world_of_resolved:  # one predictor per world, its slots reused by the policies
+            resolved = {name: (resolve_predictor(name, world, m, **_predictor_kwargs(name, llm_kwargs)), []) for name in names}
+            world_of_resolved = world
+        starts = record_starts(world, policy, n_starts, m, k, seed, cache, keep_frames, progress)
+        log.info("%s/%s: %d starts, %d skipped", world, policy, len(starts.starts), starts.skipped)
+        results = {}
+        if starts.starts:
+            for name, (predictor, slots) in resolved.items():
+                tic = time.perf_counter()
+                results[name] = open_loop(starts, predictor, samples if is_stochastic(name, predictor) else 1, batch, slots, progress)
+                log.info("%s/%s/%s: %.1f s", world, policy, name, time.perf_counter() - tic)
+        out[(world, policy)] = (starts, results)
+    return out
+
+
+_RECORD_PIECE = 25  # starts a worker records in one task
+
+# A worker process's predictors (with their slots) and starts, kept between its tasks.
+_WORKER_PREDICTORS: dict[tuple[str, str, int, str], tuple[Any, list[int]]] = {}
+_WORKER_STARTS: dict[tuple[str, str, int, int, int, int, str], Starts] = {}
+
+
+def _worker_init(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def _worker_starts(world: str, policy: str, n: int, m: int, k: int, seed: int, cache: str) -> Starts:
+    key = (world, policy, n, m, k, seed, cache)
+    if key not in _WORKER_STARTS:
+        _WORKER_STARTS.clear()  # one cell's starts held at a time (the tasks come cell by cell)
+        _WORKER_STARTS[key] = record_starts(world, policy, n, m, k, seed, cache)
+    return _WORKER_STARTS[key]
+
+
+def _piece(name: str, batch: int, samples: int) -> int:
+    """Starts per rollout task of predictor ``name``: a whole number of a serial run's batches
+    of ``batch`` rows, so that each row is batched with the same rows as in a serial run. A
+    stochastic predictor (an LLM, a remote server) has ``samples`` rows per start."""
+    if not name.startswith(("llm", "http")):
+        return batch
+    return batch // math.gcd(batch, samples)
+
+
+def _open_loop_worker(
+    world: str,
+    policy: str,
+    n: int,
+    m: int,
+    k: int,
+    seed: int,
+    cache: str,
+    name: str,
+    kwargs: dict[str, Any],
+    lo: int,
+    hi: int,
+    samples: int,
+    batch: int,
+) -> OpenLoop:
+    """One predictor's rollouts of starts ``lo:hi`` of a cell (a worker task)."""
+    import json
+
+    from fwm_gym.experiments.evaluate import resolve_predictor
+
+    starts = _worker_starts(world, policy, n, m, k, seed, cache)
+    key = (name, world, m, json.dumps(kwargs, sort_keys=True, default=str))
+    if key not in _WORKER_PREDICTORS:
+        _WORKER_PREDICTORS[key] = (resolve_predictor(name, world, m, **kwargs), [])
+    predictor, slots = _WORKER_PREDICTORS[key]
+    part = replace(starts, starts=starts.starts[lo:hi])
+    return open_loop(part, predictor, samples if is_stochastic(name, predictor) else 1, batch, slots)
+
+
+def _concat(parts: list[OpenLoop]) -> OpenLoop:
+    """The rollouts of consecutive pieces of starts, as one."""
+    return OpenLoop(
+        np.concatenate([p.xy for p in parts]),
+        np.concatenate([p.first_unsafe for p in parts]),
+        np.concatenate([p.fallbacks for p in parts]),
+        [s for p in parts for s in p.step_s],
+    )
+
+
+def _run_parallel(
+    cells: list[Cell],
+    names: list[str],
+    n_starts: int,
+    m: int,
+    k: int,
+    batch: int,
+    samples: int,
+    seed: int,
+    cache: str | Path | None,
+    llm_kwargs: dict[str, Any],
+    jobs: int,
+    progress: bool,
+) -> dict[Cell, tuple[Starts, dict[str, OpenLoop]]]:
+    """:func:`_run_serial` in ``jobs`` spawned processes: the cells' starts (kept in
+    ``cache``), then the rollouts in pieces, the LLM's (the costliest) first."""
+    import multiprocessing
+    import os
+    import tempfile
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm.auto import tqdm
+
+    from fwm_gym.predict import PREDICTORS
+
+    bad = [n for n in names if n.partition(":")[0] not in (*PREDICTORS, "mlp", "lstm", "knn") and not n.startswith("llm-")]
+    if bad:
+        raise ValueError(f"jobs > 1 runs the predictor names of the CLI (a worker builds each by name; no 'vae:'), got {bad}")
+    from fwm_gym.experiments.evaluate import resolve_predictor
+
+    for world in dict.fromkeys(w for w, _ in cells):  # an unknown world, missing weights: an error before any start
+        for name in names:
+            if not name.startswith(("llm", "http", "llamacpp")):  # the models are loaded in the workers only
+                resolve_predictor(name, world, m)
+    with tempfile.TemporaryDirectory(prefix="fwm_fidelity_") as tmp:
+        folder = str(cache if cache is not None else tmp)
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        workers, threads = jobs, max(1, cores // jobs)
+        ctx = multiprocessing.get_context("spawn")  # a fresh interpreter per worker (no forked torch / pymunk state)
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=(threads,)) as pool:
+            try:
+                kept = {cell: cached_starts(*cell, n_starts, m, k, seed, folder) for cell in cells}
+                starts = {cell: got for cell, got in kept.items() if got is not None}
+                # The starts not kept yet, in pieces (some cells' take far longer: CartPole-v1's
+                # random starts often end early and are tried again); each cell kept when done.
+                record = {
+                    pool.submit(record_range, *cell, lo, min(lo + _RECORD_PIECE, n_starts), m, k, seed): (cell, lo)
+                    for cell in cells
+                    if cell not in starts
+                    for lo in range(0, n_starts, _RECORD_PIECE)
+                }
+                pieces: dict[Cell, dict[int, list[Start]]] = {}
+                for future in tqdm(as_completed(record), total=len(record), desc=f"starts ({workers} processes)", unit="piece", disable=not progress):
+                    cell, lo = record[future]
+                    pieces.setdefault(cell, {})[lo] = future.result()
+                    if len(pieces[cell]) == -(-n_starts // _RECORD_PIECE):
+                        recorded = [st for _, part in sorted(pieces[cell].items()) for st in part]
+                        starts[cell] = Starts(*cell, m, k, seed, recorded, n_starts)
+                        save_starts(folder, starts[cell])
+                tasks = []
+                for name in sorted(names, key=lambda n: not n.startswith("llm")):  # the costliest first
+                    per = _piece(name, batch, samples)
+                    for cell in cells:
+                        count = len(starts[cell].starts)
+                        tasks += [(cell, name, lo, min(lo + per, count)) for lo in range(0, count, per)]
+                futures = {
+                    pool.submit(
+                        _open_loop_worker, *cell, n_starts, m, k, seed, folder, name, _predictor_kwargs(name, llm_kwargs), lo, hi, samples, batch
+                    ): (cell, name, lo)
+                    for cell, name, lo, hi in tasks
+                }
+                parts: dict[tuple[Cell, str], dict[int, OpenLoop]] = {}
+                bar = tqdm(total=len(futures), desc=f"open loop ({workers} processes)", unit="piece", disable=not progress)
+                for future in as_completed(futures):
+                    cell, name, lo = futures[future]
+                    parts.setdefault((cell, name), {})[lo] = future.result()  # a worker's error is raised here
+                    bar.update(1)
+                bar.close()
+            except BaseException:
+                pool.shutdown(wait=True, cancel_futures=True)  # the queued tasks do not run on
+                raise
+    out: dict[Cell, tuple[Starts, dict[str, OpenLoop]]] = {}
+    for cell in cells:
+        joined = {name: _concat([p for _, p in sorted(parts[(cell, name)].items())]) for name in names if (cell, name) in parts}
+        out[cell] = (starts[cell], joined)
+    return out

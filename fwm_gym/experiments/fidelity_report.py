@@ -14,6 +14,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from fwm_gym.experiments.fidelity import Fidelity, cpu_info
 
 __all__ = ["cpu_line", "markdown", "write_report"]
@@ -102,11 +104,23 @@ def _plot(fid: Fidelity, path: Path) -> bool:
     keys = list(fid.curves)
     if not keys:
         return False
-    fig, axes = plt.subplots(1, len(keys), figsize=(4.5 * len(keys), 3.5), squeeze=False)
-    for ax, key in zip(axes[0], keys):
+    cols = min(4, len(keys))
+    rows = -(-len(keys) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.5 * cols, 3.5 * rows), squeeze=False)
+    for ax in axes.flat[len(keys) :]:
+        ax.set_visible(False)
+    for ax, key in zip(axes.flat, keys):
+        tops = []
         for name, curve in fid.curves[key].items():
             ax.plot(range(1, len(curve) + 1), curve, marker=".", label=name)
-        ax.set_title(f"{key[0]} / {key[1]}")
+            tops.append(np.nanmax(curve) if np.isfinite(curve).any() else np.nan)
+        # One runaway curve (constant acceleration) would flatten the others: the axis stops at
+        # 1.5 x the median curve's top, and the title says so when a curve goes beyond it.
+        top = 1.5 * float(np.nanmedian(tops)) if np.isfinite(tops).any() else math.nan
+        cut = math.isfinite(top) and top > 0 and np.nanmax(tops) > top
+        if cut:
+            ax.set_ylim(0, top)
+        ax.set_title(f"{key[0]} / {key[1]}" + (" (curves cut at the top)" if cut else ""), fontsize=9)
         ax.set_xlabel("k (open-loop steps)")
         ax.set_ylabel("mean L2 error (px)")
     axes[0][0].legend(fontsize=7)

@@ -34,8 +34,11 @@ __all__ = [
     "POLICIES",
     "Start",
     "Starts",
+    "cached_starts",
+    "record_range",
     "record_start",
     "record_starts",
+    "save_starts",
 ]
 
 log = logging.getLogger(__name__)
@@ -269,21 +272,48 @@ def record_starts(
     world = get_world(world)
     if n < 1 or m < 1 or k < 1:
         raise ValueError(f"Expected starts, m, k >= 1, got {n}, {m}, {k}")
-    path = None if cache is None else _cache_path(Path(cache), world.name, policy, m, k, seed)
-    if path is not None and not keep_frames and (cached := _load_cache(path, n)) is not None:
-        log.info("%s/%s: %d starts from %s", world.name, policy, len(cached), path)
-        return Starts(world.name, policy, m, k, seed, cached, n)
+    if cache is not None and not keep_frames and (cached := cached_starts(world, policy, n, m, k, seed, cache)) is not None:
+        return cached
+    got = record_range(world, policy, 0, n, m, k, seed, keep_frames, progress)
+    if cache is not None:
+        save_starts(cache, Starts(world.name, policy, m, k, seed, got, n))
+    return Starts(world.name, policy, m, k, seed, got, n)
+
+
+def record_range(
+    world: str | World, policy: str, lo: int, hi: int, m: int, k: int, seed: int = FIDELITY_SEED, keep_frames: bool = False, progress: bool = False
+) -> list[Start]:
+    """Starts ``lo..hi-1`` (:func:`record_start` on one env), without those that failed."""
     from tqdm.auto import tqdm
 
+    world = get_world(world)
     env = make_real_world(world)
     got = []
-    for i in tqdm(range(n), desc=f"starts {world.name}/{policy}", disable=not progress):
-        start = record_start(world, policy, i, m, k, seed, env, keep_frames)
-        if start is None:
-            log.warning("%s/%s: start %d skipped (episode ended early or objects out of view in every try)", world.name, policy, i)
-        else:
-            got.append(start)
-    env.close()
-    if path is not None:
-        _save_cache(path, got, n)
-    return Starts(world.name, policy, m, k, seed, got, n)
+    try:
+        for i in tqdm(range(lo, hi), desc=f"starts {world.name}/{policy}", disable=not progress):
+            start = record_start(world, policy, i, m, k, seed, env, keep_frames)
+            if start is None:
+                log.warning("%s/%s: start %d skipped (episode ended early or objects out of view in every try)", world.name, policy, i)
+            else:
+                got.append(start)
+    finally:
+        env.close()
+    return got
+
+
+def cached_starts(world: str | World, policy: str, n: int, m: int, k: int, seed: int, cache: str | Path) -> Starts | None:
+    """Starts ``0..n-1`` from ``cache`` (kept by :func:`save_starts` for at least ``n``), or ``None``."""
+    name = get_world(world).name
+    path = _cache_path(Path(cache), name, policy, m, k, seed)
+    got = _load_cache(path, n)
+    if got is None:
+        return None
+    log.info("%s/%s: %d starts from %s", name, policy, len(got), path)
+    return Starts(name, policy, m, k, seed, got, n)
+
+
+def save_starts(cache: str | Path, starts: Starts) -> Path:
+    """Keep ``starts`` in ``cache`` (``.npz``, keyed by world, policy, m, k and seed)."""
+    path = _cache_path(Path(cache), starts.world, starts.policy, starts.m, starts.k, starts.seed)
+    _save_cache(path, starts.starts, starts.attempted)
+    return path
