@@ -77,9 +77,14 @@ def test_tiny_run_rows_and_ratio(tiny, tmp_path):
         assert r["ratio"] >= 1.0 - 1e-12 and "l2_true" in r  # no trivial one beats the best; a true latent
         assert r["f1"] == 1.0 or math.isnan(r["f1"]) or r["unsafe"] >= 0
     paths = write_report(tiny, tmp_path)
-    assert {p.name for p in paths} >= {"fidelity.csv", "fidelity.md"}
+    assert {p.name for p in paths} >= {"fidelity.csv", "fidelity_curves.csv", "fidelity.md"}
     with (tmp_path / "fidelity.csv").open() as f:
         assert len(list(csv.DictReader(f))) == len(tiny.rows)
+    with (tmp_path / "fidelity_curves.csv").open() as f:
+        curves = list(csv.DictReader(f))
+    assert len(curves) == len(TRIVIAL) * 3  # every step 1..k of every predictor
+    frozen_k1 = next(r for r in tiny.rows if r["predictor"] == "frozen" and r["k"] == 1)["l2"]
+    assert float(next(c["l2"] for c in curves if c["predictor"] == "frozen" and c["k"] == "1")) == pytest.approx(frozen_k1)
     md = (tmp_path / "fidelity.md").read_text()
     assert "## cartpole / random (2 starts, 0 skipped)" in md and "CPU:" in md and "| frozen | 1 | 2 |" in md
 

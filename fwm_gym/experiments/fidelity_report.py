@@ -131,8 +131,9 @@ def _plot(fid: Fidelity, path: Path) -> bool:
 
 
 def write_report(fid: Fidelity, out: str | Path) -> list[Path]:
-    """Write ``fidelity.csv``, ``fidelity.md`` and (with matplotlib) ``fidelity_error_vs_k.png``
-    into ``out``; the paths written."""
+    """Write ``fidelity.csv`` (the report rows), ``fidelity_curves.csv`` (each predictor's mean
+    L2 at every step), ``fidelity.md`` and (with matplotlib) ``fidelity_error_vs_k.png`` into
+    ``out``; the paths written."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -144,6 +145,14 @@ def write_report(fid: Fidelity, out: str | Path) -> list[Path]:
         writer = csv.DictWriter(f, fieldnames=keys, restval="")
         writer.writeheader()
         writer.writerows(fid.rows)
+    written.append(path)
+    path = out / "fidelity_curves.csv"  # the plot's data: mean L2 at every step 1..k
+    with path.open("w", newline="") as f:
+        table = csv.writer(f)
+        table.writerow(["world", "policy", "predictor", "k", "l2"])
+        for (world, policy), curves in fid.curves.items():
+            for name, curve in curves.items():
+                table.writerows([world, policy, name, step, value] for step, value in enumerate(curve, 1))
     written.append(path)
     path = out / "fidelity.md"
     path.write_text(markdown(fid))
