@@ -578,6 +578,11 @@ def _check_parallel(pending: list[tuple[World, str, int, tuple[int, ...]]], out:
         seen[path] = (w.name, p, m)
 
 
+def cpu_cores() -> int:
+    """The cores this process may run on (its affinity where the OS tells it)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def _run_parallel(
     pending: list[tuple[World, str, int, tuple[int, ...]]],
     jobs: int,
@@ -603,8 +608,7 @@ def _run_parallel(
             splits_path(out, w.name, m, max(ks), sequences, seed).unlink(missing_ok=True)
     order = sorted(pending, key=lambda c: -_cell_cost(c[1], max(c[3]), sequences))
     workers = min(jobs, len(order))
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    threads = max(1, cores // workers)
+    threads = max(1, cpu_cores() // workers)
     bar = tqdm(total=len(order), desc=f"eval ({workers} processes)", unit="cell", disable=not progress)
     # spawn: a fresh interpreter per worker (no forked torch / pymunk state)
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:

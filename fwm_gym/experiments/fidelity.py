@@ -285,10 +285,8 @@ def run_fidelity(
     settings.update(batch=batch, samples=samples, seed=seed, threshold=threshold, llm_kwargs=llm_kwargs or {}, jobs=jobs)
     t0 = time.perf_counter()
     cells = [(w, p) for w in worlds for p in policies]
-    if jobs > 1:
-        results_of = _run_parallel(cells, names, n_starts, m, k, batch, samples, seed, cache, llm_kwargs or {}, jobs, progress)
-    else:
-        results_of = _run_serial(cells, names, n_starts, m, k, batch, samples, seed, cache, keep_frames, llm_kwargs or {}, progress)
+    plan = _Plan(cells, names, n_starts, m, k, batch, samples, seed, cache, llm_kwargs or {}, progress)
+    results_of = _run_parallel(plan, jobs) if jobs > 1 else _run_serial(plan, keep_frames)
     rows, curves, all_starts = [], {}, {}
     for cell, (starts, results) in results_of.items():
         all_starts[cell] = starts
@@ -303,35 +301,40 @@ def run_fidelity(
 Cell = tuple[str, str]  # (world, policy)
 
 
-def _predictor_kwargs(name: str, llm_kwargs: dict[str, Any]) -> dict[str, Any]:
-    return dict(llm_kwargs) if name.startswith("llm") else {}
+@dataclass(frozen=True)
+class _Plan:
+    """What :func:`run_fidelity` runs: its cells, predictor names and settings."""
+
+    cells: list[Cell]
+    names: list[str]
+    n_starts: int
+    m: int
+    k: int
+    batch: int
+    samples: int
+    seed: int
+    cache: str | Path | None
+    llm_kwargs: dict[str, Any]
+    progress: bool
+
+    def kwargs(self, name: str) -> dict[str, Any]:
+        """The keyword arguments predictor ``name`` is built with: ``llm_kwargs`` for the ``llm*`` ones."""
+        return dict(self.llm_kwargs) if name.startswith("llm") else {}
 
 
-def _run_serial(
-    cells: list[Cell],
-    names: list[str],
-    n_starts: int,
-    m: int,
-    k: int,
-    batch: int,
-    samples: int,
-    seed: int,
-    cache: str | Path | None,
-    keep_frames: bool,
-    llm_kwargs: dict[str, Any],
-    progress: bool,
-) -> dict[Cell, tuple[Starts, dict[str, OpenLoop]]]:
+def _run_serial(plan: _Plan, keep_frames: bool) -> dict[Cell, tuple[Starts, dict[str, OpenLoop]]]:
     """Every cell's starts and each predictor's rollouts of them, in this process."""
     from fwm_gym.experiments.evaluate import resolve_predictor
 
+    m, batch, samples, progress = plan.m, plan.batch, plan.samples, plan.progress
     out: dict[Cell, tuple[Starts, dict[str, OpenLoop]]] = {}
     resolved: dict[str, Any] = {}
     world_of_resolved = None
-    for world, policy in cells:
+    for world, policy in plan.cells:
         if world != world_of_resolved:  # one predictor per world, its slots reused by the policies
-            resolved = {name: (resolve_predictor(name, world, m, **_predictor_kwargs(name, llm_kwargs)), []) for name in names}
+            resolved = {name: (resolve_predictor(name, world, m, **plan.kwargs(name)), []) for name in plan.names}
             world_of_resolved = world
-        starts = record_starts(world, policy, n_starts, m, k, seed, cache, keep_frames, progress)
+        starts = record_starts(world, policy, plan.n_starts, m, plan.k, plan.seed, plan.cache, keep_frames, progress)
         log.info("%s/%s: %d starts, %d skipped", world, policy, len(starts.starts), starts.skipped)
         results = {}
         if starts.starts:
@@ -412,44 +415,29 @@ def _concat(parts: list[OpenLoop]) -> OpenLoop:
     )
 
 
-def _run_parallel(
-    cells: list[Cell],
-    names: list[str],
-    n_starts: int,
-    m: int,
-    k: int,
-    batch: int,
-    samples: int,
-    seed: int,
-    cache: str | Path | None,
-    llm_kwargs: dict[str, Any],
-    jobs: int,
-    progress: bool,
-) -> dict[Cell, tuple[Starts, dict[str, OpenLoop]]]:
+def _run_parallel(plan: _Plan, jobs: int) -> dict[Cell, tuple[Starts, dict[str, OpenLoop]]]:
     """:func:`_run_serial` in ``jobs`` spawned processes: the cells' starts (kept in
     ``cache``), then the rollouts in pieces, the LLM's (the costliest) first."""
     import multiprocessing
-    import os
     import tempfile
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from tqdm.auto import tqdm
 
+    from fwm_gym.experiments.evaluate import _is_llm, cpu_cores, resolve_predictor
     from fwm_gym.predict import PREDICTORS
 
+    cells, names, n_starts, m, k, seed = plan.cells, plan.names, plan.n_starts, plan.m, plan.k, plan.seed
     bad = [n for n in names if n.partition(":")[0] not in (*PREDICTORS, "mlp", "lstm", "knn") and not n.startswith("llm-")]
     if bad:
         raise ValueError(f"jobs > 1 runs the predictor names of the CLI (a worker builds each by name; no 'vae:'), got {bad}")
-    from fwm_gym.experiments.evaluate import resolve_predictor
-
     for world in dict.fromkeys(w for w, _ in cells):  # an unknown world, missing weights: an error before any start
         for name in names:
-            if not name.startswith(("llm", "http", "llamacpp")):  # the models are loaded in the workers only
+            if not _is_llm(name):  # the models are loaded in the workers only
                 resolve_predictor(name, world, m)
     with tempfile.TemporaryDirectory(prefix="fwm_fidelity_") as tmp:
-        folder = str(cache if cache is not None else tmp)
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        workers, threads = jobs, max(1, cores // jobs)
+        folder = str(plan.cache if plan.cache is not None else tmp)
+        workers, threads = jobs, max(1, cpu_cores() // jobs)
         ctx = multiprocessing.get_context("spawn")  # a fresh interpreter per worker (no forked torch / pymunk state)
         with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=(threads,)) as pool:
             try:
@@ -464,7 +452,9 @@ def _run_parallel(
                     for lo in range(0, n_starts, _RECORD_PIECE)
                 }
                 pieces: dict[Cell, dict[int, list[Start]]] = {}
-                for future in tqdm(as_completed(record), total=len(record), desc=f"starts ({workers} processes)", unit="piece", disable=not progress):
+                for future in tqdm(
+                    as_completed(record), total=len(record), desc=f"starts ({workers} processes)", unit="piece", disable=not plan.progress
+                ):
                     cell, lo = record[future]
                     pieces.setdefault(cell, {})[lo] = future.result()
                     if len(pieces[cell]) == -(-n_starts // _RECORD_PIECE):
@@ -473,18 +463,20 @@ def _run_parallel(
                         save_starts(folder, starts[cell])
                 tasks = []
                 for name in sorted(names, key=lambda n: not n.startswith("llm")):  # the costliest first
-                    per = _piece(name, batch, samples)
+                    per = _piece(name, plan.batch, plan.samples)
                     for cell in cells:
                         count = len(starts[cell].starts)
                         tasks += [(cell, name, lo, min(lo + per, count)) for lo in range(0, count, per)]
                 futures = {
-                    pool.submit(
-                        _open_loop_worker, *cell, n_starts, m, k, seed, folder, name, _predictor_kwargs(name, llm_kwargs), lo, hi, samples, batch
-                    ): (cell, name, lo)
+                    pool.submit(_open_loop_worker, *cell, n_starts, m, k, seed, folder, name, plan.kwargs(name), lo, hi, plan.samples, plan.batch): (
+                        cell,
+                        name,
+                        lo,
+                    )
                     for cell, name, lo, hi in tasks
                 }
                 parts: dict[tuple[Cell, str], dict[int, OpenLoop]] = {}
-                bar = tqdm(total=len(futures), desc=f"open loop ({workers} processes)", unit="piece", disable=not progress)
+                bar = tqdm(total=len(futures), desc=f"open loop ({workers} processes)", unit="piece", disable=not plan.progress)
                 for future in as_completed(futures):
                     cell, name, lo = futures[future]
                     parts.setdefault((cell, name), {})[lo] = future.result()  # a worker's error is raised here
