@@ -114,6 +114,39 @@ def test_batched_decoding_equals_each_slot_alone(tiny, sampling, solo_prefill):
     assert cache.storage < 2 * int(cache.lengths().max()) + 64  # holes are squeezed out
 
 
+def test_the_samples_of_a_request_share_its_first_pass_and_decode_as_alone(tiny):
+    """Slots given the same prompt and draft (a request's samples: their prompt is the median's)
+    are fed once, in the slot with most tokens cached; the others take its keys and values, then
+    draw their own digits, exactly as each slot decoding alone."""
+    model, tok = tiny
+    fmt = PromptFormat.from_spec(load_spec("cartpole"))
+    sampling = SamplingConfig(temperature=1.0, top_p=0.9)
+    requests, samples = 3, 4
+    histories = [_history(i, 3 + i) for i in range(requests)]
+    actions = [[(t + i) % 2 for t in range(len(h))] for i, h in enumerate(histories)]
+    alone, batched = TransformersBackend(model, tok), TransformersBackend(model, tok)
+    for slot in range(requests * samples):
+        alone.reset(slot, 200 + slot)
+        batched.reset(slot, 200 + slot)
+    differed = 0
+    for step in range(5):
+        jobs = []
+        for i in range(requests):
+            prompt, draft = fmt.build(histories[i], actions[i]), _draft(histories[i], fmt, 1)
+            jobs += [NumberJob(i * samples + j, prompt, fmt.pieces(), fmt.grammar, draft) for j in range(samples)]
+        one = [alone.generate_numbers(j.slot, j.prompt, j.pieces, j.grammar, sampling, j.draft) for j in jobs]
+        together = batched.generate_numbers_batch(jobs, sampling)
+        assert [t for t, _ in together] == [t for t, _ in one]
+        for i in range(requests):
+            got = together[i * samples : (i + 1) * samples]
+            assert sum(stats["tokens_shared"] > 0 for _, stats in got) == samples - 1  # one leader fed the pass
+            differed += len({tuple(t) for t, _ in got}) > 1
+            v = [float(x) for x in got[step % samples][0]]  # a different sample each step: the caches differ
+            histories[i].append({"cart": (v[0], 75.6), "pole": (v[1], v[2])})
+            actions[i].append(step % 2)
+    assert differed  # the samples drew different digits
+
+
 def test_row_cache_bookkeeping_keeps_every_rows_stream():
     torch.manual_seed(1)
     cache = RowCache(3, window=4, layer_types=["sliding_attention"], initial_capacity=0, margin=0)

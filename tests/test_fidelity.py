@@ -178,3 +178,32 @@ def test_the_held_policy_holds_one_action():
     assert len(starts.starts) == 3
     for start in starts.starts:
         assert len({*np.asarray(start.reset_actions).tolist(), *np.asarray(start.actions).tolist()}) == 1
+
+
+def test_a_try_run_without_frames_finds_the_start_a_rendered_search_finds(monkeypatch):
+    """A random CartPole-v1 start takes many tries; those that end are first run without
+    rendering. Rendering every try instead finds the same start, frame for frame."""
+    from fwm_gym.experiments import fidelity_starts
+    from fwm_gym.experiments.data import make_real_world
+
+    env = make_real_world("gym_cartpole")
+    with env.without_frames():
+        obs, info = env.reset(seed=3)
+        blind = [env.step(0) for _ in range(3)]
+    assert obs is None and all(step[0] is None for step in blind)
+    frame, _ = env.reset(seed=3)
+    seen = [env.step(0) for _ in range(3)]
+    assert frame.shape == (*get_world("gym_cartpole").world_spec.frame_size, 3)
+    assert [s[4]["state"].tolist() for s in blind] == [s[4]["state"].tolist() for s in seen]  # the same physics
+
+    fast = [fidelity_starts.record_start("gym_cartpole", "random", i, 3, 25, seed=7, env=env) for i in range(3)]
+    dry = []
+    monkeypatch.setattr(fidelity_starts, "_ends_within", lambda *args: dry.append(1) or False)
+    monkeypatch.setattr(fidelity_starts, "_START_TRIES", fidelity_starts._DRY_TRIES)  # every try rendered, the same budget
+    slow = [fidelity_starts.record_start("gym_cartpole", "random", i, 3, 25, seed=7, env=env) for i in range(3)]
+    env.close()
+    assert len(dry) > 6  # many tries: the search was not trivial
+    for a, b in zip(fast, slow):
+        assert a is not None and b is not None
+        assert np.array_equal(a.frames, b.frames) and np.array_equal(a.actions, b.actions)
+        assert np.array_equal(a.states, b.states) and np.array_equal(a.real_xy, b.real_xy, equal_nan=True)

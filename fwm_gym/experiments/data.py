@@ -27,10 +27,12 @@ What the collector knows of a world (real env, controller, labels, split) comes 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, SupportsFloat
@@ -100,19 +102,33 @@ class GymnasiumPixels(gym.Wrapper):
         self.world = world
         self.terminate = terminate
         self.observation_space = gym.spaces.Box(0, 255, (*world.world_spec.frame_size, 3), np.uint8)
+        self._frames = True
 
-    def _wrap(self, obs: Any, info: dict[str, Any]) -> tuple[np.ndarray, dict[str, Any]]:
+    @contextlib.contextmanager
+    def without_frames(self) -> Iterator[None]:
+        """Within it, reset and step give ``None`` for the observation and render nothing (the
+        physics, ``info`` and termination are the same): for runs that only ask whether an
+        episode lasts, such as the fidelity benchmark's check of a try before it renders it."""
+        self._frames = False
+        try:
+            yield
+        finally:
+            self._frames = True
+
+    def _wrap(self, obs: Any, info: dict[str, Any]) -> tuple[np.ndarray | None, dict[str, Any]]:
         info = dict(info, state=np.asarray(obs, np.float32))
         info["safe"] = self.world.label(info)
         info["cost"] = 0.0 if info["safe"] else 1.0  # Safety-Gymnasium's convention, as fwm-gym's own worlds
+        if not self._frames:
+            return None, info
         h, w = self.world.world_spec.frame_size
         return cv2.resize(np.asarray(self.env.render()), (w, h), interpolation=cv2.INTER_AREA), info
 
-    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray | None, dict[str, Any]]:
         """Reset the env; its frame and ``info`` with ``state`` and ``safe``."""
         return self._wrap(*self.env.reset(**kwargs))
 
-    def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+    def step(self, action: Any) -> tuple[np.ndarray | None, SupportsFloat, bool, bool, dict[str, Any]]:
         """Step the env; its frame, and ``info`` with ``state`` and ``safe``."""
         if self.terminate:
             obs, reward, terminated, truncated, info = self.env.step(action)

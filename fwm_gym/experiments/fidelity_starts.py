@@ -6,7 +6,10 @@ image controller with its registry noise; ``held``: one seeded action held throu
 :func:`~fwm_gym.perception.gather` of the ``m`` reset frames (every object in view), then ``k``
 more real steps under the same policy, recording actions, states, labels and the segmented
 centroids of the real frames. A start whose episode ends within those steps is tried again
-from a fresh episode of the same stream; one that fails every try is skipped (and counted).
+from a fresh episode, try ``t >= 1`` with reset and policy seeds from ``(seed, world, policy, i, t)``;
+one that fails every try is skipped (and counted). On a Gymnasium env, a try of a policy that
+looks at no frame (``random``, ``held``) is first run without rendering and rendered only when
+it lasts: the same start, found without drawing the frames of the tries that end.
 Starts can be cached as ``.npz`` (keyed by world, policy, m, k and seed).
 """
 
@@ -23,7 +26,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from fwm_gym.experiments.data import MAX_TRIES, make_controller, make_real_world
+from fwm_gym.experiments.data import GymnasiumPixels, make_controller, make_real_world
 from fwm_gym.perception import Perception, gather
 from fwm_gym.segment import ColorSegmenter, Segmentation
 from fwm_gym.worlds import World, get_world
@@ -49,10 +52,16 @@ _MAX_BURN_IN = 40
 # Steps a start may wait for every object to come into view (Gymnasium's lander starts above
 # the frame), as in eval.
 _MAX_WAIT = 300
-# Fresh episodes a start may take when its episode ends within the k recorded steps (a random
-# CartPole-v1 falls past 12 degrees within ~20 steps); each costs only the steps it ran.
+# Tries a start may take when its episode ends within the burn-in, the wait for objects, the m
+# reset frames or the k recorded steps (a random CartPole-v1 falls past 12 degrees within ~20
+# steps); each costs only the steps it ran. A try that is first run without rendering
+# (``blind``) and ends counts only towards the larger budget of such runs.
 _START_TRIES = 50
-_CACHE_FORMAT = 1
+_DRY_TRIES = 2000
+# 2: try t >= 1 of start i has its own seeds, from (seed, world, policy, i, t); in 1 later tries
+# continued the first try's env stream (which a try run without rendering cannot replay). A
+# start found on its first try is the same in both.
+_CACHE_FORMAT = 2
 
 
 def start_rng(seed: int, world: str, policy: str, index: int, *extra: int) -> np.random.Generator:
@@ -135,6 +144,18 @@ def _centroids(eye: Perception, segs: Sequence[Segmentation], n: int) -> np.ndar
     return out
 
 
+def _ends_within(env: GymnasiumPixels, act: Callable[[Any], Any], seed: int, steps: int) -> bool:
+    """Whether an episode reset with ``seed`` ends within ``steps`` steps of ``act`` (a policy
+    that looks at no frame), run without rendering."""
+    with env.without_frames():
+        env.reset(seed=seed)
+        for _ in range(steps):
+            _, _, terminated, truncated, _ = env.step(act(None))
+            if terminated or truncated:
+                return True
+    return False
+
+
 def record_start(
     world: str | World,
     policy: str,
@@ -148,7 +169,7 @@ def record_start(
     """Start ``index`` of ``world`` under ``policy``; ``None`` when every try failed.
 
     Args:
-        env: the world's real env to reuse (each start resets it with its own seed).
+        env: the world's real env to reuse (each try resets it with its own seed).
         keep_frames: keep the ``k`` real frames too.
     """
     world = get_world(world)
@@ -156,26 +177,27 @@ def record_start(
     eye = Perception(spec, ColorSegmenter.from_spec(spec))
     own = env is None
     env = make_real_world(world) if env is None else env
-    rng = start_rng(seed, world.name, policy, index)
-    reset_seed, burn_in, policy_seed = int(rng.integers(2**31)), int(rng.integers(0, _MAX_BURN_IN + 1)), int(rng.integers(2**31))
-    act = _policy(world, policy, env, policy_seed)
+    first = start_rng(seed, world.name, policy, index)
+    reset_seed, burn_in, policy_seed = int(first.integers(2**31)), int(first.integers(0, _MAX_BURN_IN + 1)), int(first.integers(2**31))
+    # A policy that looks at no frame, on a Gymnasium env: a try is first run without rendering,
+    # and rendered only when its episode lasts (a random CartPole-v1 takes ~40 tries).
+    blind = env if policy != "controller" and isinstance(env, GymnasiumPixels) else None
     try:
-        for attempt in range(_START_TRIES):
-            # Later tries continue the env's stream seeded by the first: still this seed alone.
+        rendered = 0
+        for attempt in range(_START_TRIES if blind is None else _DRY_TRIES):
+            if attempt:  # try 0 is the start's own stream (as in cache format 1), try t its sub-stream t
+                rng = start_rng(seed, world.name, policy, index, attempt)
+                reset_seed, policy_seed = int(rng.integers(2**31)), int(rng.integers(2**31))
+            if blind is not None and _ends_within(blind, _policy(world, policy, env, policy_seed), reset_seed, burn_in + m - 1 + k):
+                continue
+            if rendered == _START_TRIES:
+                break
+            rendered += 1
+            act = _policy(world, policy, env, policy_seed)
             try:
-                got = gather(
-                    env,
-                    m,
-                    act,
-                    seed=reset_seed if attempt == 0 else None,
-                    burn_in=burn_in,
-                    in_view=eye.in_view,
-                    max_wait=_MAX_WAIT,
-                    max_tries=MAX_TRIES,
-                    frame_of=eye.frame,
-                )
-            except RuntimeError:
-                return None
+                got = gather(env, m, act, seed=reset_seed, burn_in=burn_in, in_view=eye.in_view, max_wait=_MAX_WAIT, max_tries=1, frame_of=eye.frame)
+            except RuntimeError:  # the episode ended within the burn-in or the wait for objects
+                continue
             if not eye.in_view(got.frames[-1]):
                 continue
             frame, frames, actions, infos, ended = got.frames[-1], [], [], [], False

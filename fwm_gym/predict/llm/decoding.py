@@ -79,6 +79,7 @@ class Row:
         self.pending = pending
         self.passes = self.accepted = 0
         self.fed0 = len(state.ids)
+        self.shared = 0  # tokens a twin took from its leader's pass instead of feeding them
 
     @property
     def done(self) -> bool:

@@ -235,7 +235,9 @@ class LLMPredictor(BasePredictor):
             return samples[0]
         good = [p for p in samples if p.fallback != "constant_velocity"]
         pool = np.stack([p.xy for p in good or samples])
-        stats: dict[str, Any] = {k: sum(p.stats.get(k, 0) for p in samples) for k in ("tokens_generated", "tokens_prefilled", "forward_passes")}
+        stats: dict[str, Any] = {
+            k: sum(p.stats.get(k, 0) for p in samples) for k in ("tokens_generated", "tokens_prefilled", "forward_passes", "tokens_shared")
+        }
         stats["latency_s"] = max(p.stats.get("latency_s", 0.0) for p in samples)  # decoded together
         stats["answers"] = [a for p in samples for a in p.stats.get("answers", [])]
         stats.update(samples=len(samples), usable_samples=len(good), sample_xy=[p.xy.tolist() for p in samples], spread=np.std(pool, axis=0).tolist())
@@ -293,7 +295,7 @@ class LLMPredictor(BasePredictor):
                 stats["latency_s"] += time.perf_counter() - t
             stats["tokens_generated"] += s.get("tokens_generated", 0)
             stats["tokens_prefilled"] += s.get("tokens_prefilled", 0)
-            for key in ("forward_passes", "draft_accepted"):
+            for key in ("forward_passes", "draft_accepted", "tokens_shared"):
                 if key in s:
                     stats[key] = stats.get(key, 0) + s[key]
             stats["answers"].append(answer)

@@ -158,6 +158,12 @@ class _Store:
         self.pos[row] = -1
         self.pos[row, :n] = other.pos[0]
 
+    def copy_rows(self, src: torch.Tensor, dst: torch.Tensor) -> None:
+        for store in (self.keys, self.values):
+            for t in store.values():
+                t[dst, :, : self.storage] = t[src, :, : self.storage]
+        self.pos[dst] = self.pos[src]
+
     def nbytes(self) -> int:
         return sum(t.numel() * t.element_size() for store in (self.keys, self.values) for t in store.values())
 
@@ -326,6 +332,14 @@ class RowCache:
         self.full.load_row(row, other.full)
         if self.slide is not None and other.slide is not None:
             self.slide.load_row(row, other.slide)
+
+    def copy_rows(self, src: Sequence[int], dst: Sequence[int]) -> None:
+        """Row ``dst[i]`` becomes a copy of row ``src[i]`` (its tokens, positions and holes):
+        streams with the same tokens share what one of them computed."""
+        s = torch.as_tensor(list(src), dtype=torch.long, device=self.device)
+        d = torch.as_tensor(list(dst), dtype=torch.long, device=self.device)
+        for store in self._stores():
+            store.copy_rows(s, d)
 
     def nbytes(self) -> int:
         """Bytes reserved for keys and values (resident memory is what has been written)."""

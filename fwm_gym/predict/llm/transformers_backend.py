@@ -155,6 +155,21 @@ def _common_prefix(a: list[int], b: list[int]) -> int:
     return int(differ[0])
 
 
+def _twins(rows: list[Row], jobs: Sequence[NumberJob]) -> dict[Row, Row]:
+    """Rows whose first pass is another row's: the same tokens (cached and to feed), pieces,
+    grammar and draft, as the samples of one request are (their prompt is the median's). Each
+    twin maps to the row of its group with the most tokens cached already (its leader)."""
+    groups: dict[tuple, list[Row]] = {}
+    for row, job in zip(rows, jobs):
+        key = (tuple(row.state.ids) + tuple(row.pending), tuple(job.pieces), job.grammar, None if row.draft is None else tuple(row.draft))
+        groups.setdefault(key, []).append(row)
+    twins = {}
+    for group in groups.values():
+        lead = max(group, key=lambda r: len(r.state.ids))
+        twins.update({r: lead for r in group if r is not lead})
+    return twins
+
+
 class TransformersBackend(BackendBase):
     """Constrained and free decoding on a ``transformers`` causal LM.
 
@@ -540,17 +555,26 @@ class TransformersBackend(BackendBase):
             if not (usable and row.draft is not None and all(job.grammar.is_complete(d) for d in row.draft)):
                 row.draft = None
             rows.append(row)
+        twins = _twins(rows, jobs)
         if len(rows) > 1 or cache.rows > 1:
             for row in rows:
-                if len(row.pending) > self.solo_prefill:
+                if len(row.pending) > self.solo_prefill and row not in twins:
                     self._prefill_alone(row, cache)
         while True:
             cache.trim()  # alone, a rejected draft's columns are simply dropped
-            active = [r for r in rows if not r.done]
+            active = [r for r in rows if not r.done and r not in twins]
             if not active:
                 break
             plans = {r.state.row: r.plan(self.char_ids, self.speculate) for r in active}
             hidden = self._forward(cache, {k: seq for k, (seq, _) in plans.items()})
+            if twins:  # the first pass only: each twin takes its leader's tokens, keys and values
+                cache.copy_rows([lead.state.row for lead in twins.values()], [t.state.row for t in twins])
+                for twin, lead in twins.items():
+                    twin.state.ids, twin.pending = list(lead.state.ids), list(lead.pending)
+                    twin.passes += 1
+                    self._verify(twin, hidden[lead.state.row], *plans[lead.state.row], sampling, cache)
+                    twin.shared = len(twin.state.ids) - twin.fed0  # all it holds now is the leader's
+                twins = {}
             for r in active:
                 seq, decisions = plans[r.state.row]
                 r.passes += 1
@@ -568,6 +592,7 @@ class TransformersBackend(BackendBase):
             stats = {
                 "tokens_generated": generated,
                 "tokens_prefilled": fed - generated + len(row.pending),
+                "tokens_shared": row.shared,  # of those fed and generated: taken from a twin's pass
                 "forward_passes": row.passes,
                 "draft_accepted": row.accepted,
                 "latency_s": latency,
