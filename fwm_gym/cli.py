@@ -186,7 +186,12 @@ def _verbosity(p: argparse.ArgumentParser, top: bool) -> None:
     # parser's count: "fwm-gym -v eval" and "fwm-gym eval -v" both work.
     default = 0 if top else argparse.SUPPRESS
     p.add_argument("-v", "--verbose", action="count", default=default, help="more log output (debug records, tracebacks of errors)")
-    p.add_argument("-q", "--quiet", action="count", default=default, help="less log output (-q: warnings only, -qq: errors only)")
+    p.add_argument("-q", "--quiet", action="count", default=default, help="less output (-q: no progress bars, log warnings only; -qq: errors only)")
+
+
+def progress(args: argparse.Namespace) -> bool:
+    """Whether a command shows its progress bars: not under ``-q``."""
+    return not getattr(args, "quiet", 0)
 
 
 def _version() -> str:
@@ -246,7 +251,7 @@ def _add_collect(sub: Any) -> argparse.ArgumentParser:
 def _run_collect(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     from fwm_gym.experiments.data import collect
 
-    path = collect(args.world, args.sequences, args.m, args.k, args.out, args.seed, args.shard_size, jobs=args.jobs)
+    path = collect(args.world, args.sequences, args.m, args.k, args.out, args.seed, args.shard_size, jobs=args.jobs, progress=progress(args))
     print(f"dataset at {path}")
     return 0
 
@@ -277,14 +282,17 @@ def _run_train(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
         from fwm_gym.experiments.world_model import save_world_model, train_world_model
 
         # Refuses (VAEReconstructionError, a ValueError) to return a model that loses an object.
-        model = train_world_model(data, spec.frame_size, epochs=args.epochs, seed=args.seed, log_dir=args.log_dir, world_spec=spec)
+        model = train_world_model(
+            data, spec.frame_size, epochs=args.epochs, seed=args.seed, log_dir=args.log_dir, world_spec=spec, progress=progress(args)
+        )
         for name, check in model.report["objects"].items():
             print(
                 f"held-out reconstruction: {name} found in {check['found']:.0%} of {model.report['held_out_frames']} frames, centroid error {check['centroid_error_px']:.2f} px"
             )
         save_world_model(model, args.out)
     else:
-        save_baseline(train_baseline(args.kind, data, spec, args.m, epochs=args.epochs, seed=args.seed, log_dir=args.log_dir), args.out)
+        baseline = train_baseline(args.kind, data, spec, args.m, epochs=args.epochs, seed=args.seed, log_dir=args.log_dir, progress=progress(args))
+        save_baseline(baseline, args.out)
     print(f"saved {args.kind} (m={args.m}) to {args.out}")
     return 0
 
@@ -327,6 +335,7 @@ def _run_eval(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         batch=args.batch,
         fresh=args.fresh,
         jobs=args.jobs,
+        progress=progress(args),
     )
     print(f"eval took {time.perf_counter() - tic:.1f} s (finished cells in {args.out / 'cells'} are reused; --fresh recomputes)")
     for path in write_tables(rows, strips, args.out):
@@ -355,7 +364,7 @@ def _add_fidelity(sub: Any) -> argparse.ArgumentParser:
     f.add_argument("--k", type=int, default=30, help="open-loop steps")
     f.add_argument("--batch", type=int, default=32, help="rows per batched predict call")
     f.add_argument("--samples", type=int, default=1, help="rollouts per start of stochastic (llm*) predictors")
-    _add_predictor_kwargs(f, "the llm* predictors")
+    _add_predictor_kwargs(f, "the LLM predictors (llm*, llamacpp, http)")
     f.add_argument("--seed", type=int, default=20_000, help="seed of the starts (eval uses 10000, collect 0)")
     f.add_argument("--threshold", type=float, default=0.5, help="predicted safe when P(safe) >= threshold")
     f.add_argument("--cache", type=Path, default=None, help="folder caching the recorded starts (.npz)")
@@ -403,7 +412,7 @@ def _fidelity(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         args.seed,
         args.threshold,
         args.cache,
-        progress=True,
+        progress=progress(args),
         llm_kwargs=args.predictor_kwargs,
         jobs=args.jobs,
     )

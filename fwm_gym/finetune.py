@@ -661,6 +661,7 @@ def run(args: argparse.Namespace) -> int:
         device=args.device,
         dtype=args.dtype,
         threads=args.threads,
+        progress=not getattr(args, "quiet", 0),
     )
     t = result.manifest["training"]
     base, best = t["base_val_loss"], t["best_val_loss"]

@@ -131,9 +131,17 @@ def test_jobs_give_the_serial_run(tmp_path, monkeypatch):
 def test_a_rollout_piece_is_whole_serial_batches(batch, samples):
     from fwm_gym.experiments.fidelity import _piece
 
-    per = _piece("llm", batch, samples)
+    per = _piece(True, batch, samples)
     assert 1 <= per <= batch and (per * samples) % batch == 0  # whole batches of rows
-    assert _piece("constant-velocity", batch, samples) == batch  # one row per start
+    assert _piece(False, batch, samples) == batch  # one row per start
+
+
+def test_the_llm_kwargs_and_samples_go_to_every_llm_backend_as_in_eval():
+    from fwm_gym.experiments.fidelity import _Plan, is_stochastic
+
+    plan = _Plan([], ["llm", "llm-velocity", "http", "llamacpp", "constant-velocity"], 1, 4, 2, 8, 2, 0, None, {"samples": 2}, False)
+    assert [bool(plan.kwargs(n)) for n in plan.names] == [True, True, True, True, False]
+    assert [is_stochastic(n, None) for n in plan.names] == [True, True, True, True, False]
 
 
 @pytest.mark.parametrize(
@@ -158,8 +166,11 @@ def test_cli_bad_input_exits_2(argv, capsys):
 def test_cli_tiny_run(tmp_path, capsys):
     argv = ["fidelity", "--worlds", "cartpole", "--policies", "random", "--predictors", "frozen", "--starts", "2", "--k", "2", "--out", str(tmp_path)]
     assert main(argv) == 0
-    out = capsys.readouterr().out
-    assert out.startswith("CPU: ") and "wall time" in out and (tmp_path / "fidelity.md").exists()
+    got = capsys.readouterr()
+    assert got.out.startswith("CPU: ") and "wall time" in got.out and (tmp_path / "fidelity.md").exists()
+    assert "starts cartpole/random" in got.err  # the progress bars
+    assert main(["-q", *argv]) == 0
+    assert "starts cartpole/random" not in capsys.readouterr().err  # -q: none
 
 
 @pytest.mark.slow

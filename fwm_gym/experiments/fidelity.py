@@ -99,8 +99,11 @@ def check_predictor(name: str) -> str | None:
 
 
 def is_stochastic(name: str, predictor: Any) -> bool:
-    """Whether ``samples`` rollouts per start are run: the LLM modes, and unseeded predictors."""
-    return name.startswith("llm") or not getattr(predictor, "deterministic", True)
+    """Whether ``samples`` rollouts per start are run: the LLMs (``llm*``, ``llamacpp``,
+    ``http``), and unseeded predictors."""
+    from fwm_gym.experiments.evaluate import _is_llm
+
+    return _is_llm(name) or not getattr(predictor, "deterministic", True)
 
 
 def report_ks(k: int) -> list[int]:
@@ -264,7 +267,7 @@ def run_fidelity(
 ) -> Fidelity:
     """Run the benchmark; predictor names as :func:`fwm_gym.experiments.evaluate.resolve_predictor`
     takes them (the :data:`TRIVIAL` ones are added when missing); ``llm_kwargs`` go to every
-    ``llm*`` predictor (``{"sampling": {"temperature": 0}}``, say).
+    LLM (``llm*``, ``llamacpp``, ``http``: ``{"sampling": {"temperature": 0}}``, say).
 
     ``jobs > 1`` runs the work in that many spawned processes (:func:`_run_parallel`): first
     the starts not in ``cache`` yet, in pieces of 25 (kept in ``cache``, a temporary folder when
@@ -318,8 +321,11 @@ class _Plan:
     progress: bool
 
     def kwargs(self, name: str) -> dict[str, Any]:
-        """The keyword arguments predictor ``name`` is built with: ``llm_kwargs`` for the ``llm*`` ones."""
-        return dict(self.llm_kwargs) if name.startswith("llm") else {}
+        """The keyword arguments predictor ``name`` is built with: ``llm_kwargs`` for the LLMs
+        (``llm*``, ``llamacpp``, ``http``), as in eval."""
+        from fwm_gym.experiments.evaluate import _is_llm
+
+        return dict(self.llm_kwargs) if _is_llm(name) else {}
 
 
 def _run_serial(plan: _Plan, keep_frames: bool) -> dict[Cell, tuple[Starts, dict[str, OpenLoop]]]:
@@ -367,13 +373,11 @@ def _worker_starts(world: str, policy: str, n: int, m: int, k: int, seed: int, c
     return _WORKER_STARTS[key]
 
 
-def _piece(name: str, batch: int, samples: int) -> int:
-    """Starts per rollout task of predictor ``name``: a whole number of a serial run's batches
-    of ``batch`` rows, so that each row is batched with the same rows as in a serial run. A
-    stochastic predictor (an LLM, a remote server) has ``samples`` rows per start."""
-    if not name.startswith(("llm", "http")):
-        return batch
-    return batch // math.gcd(batch, samples)
+def _piece(stochastic: bool, batch: int, samples: int) -> int:
+    """Starts per rollout task of a predictor: a whole number of a serial run's batches of
+    ``batch`` rows, so that each row is batched with the same rows as in a serial run. A
+    ``stochastic`` one (:func:`is_stochastic`) has ``samples`` rows per start."""
+    return batch // math.gcd(batch, samples) if stochastic else batch
 
 
 def _open_loop_worker(
@@ -431,10 +435,11 @@ def _run_parallel(plan: _Plan, jobs: int) -> dict[Cell, tuple[Starts, dict[str, 
     bad = [n for n in names if n.partition(":")[0] not in (*PREDICTORS, "mlp", "lstm", "knn") and not n.startswith("llm-")]
     if bad:
         raise ValueError(f"jobs > 1 runs the predictor names of the CLI (a worker builds each by name; no 'vae:'), got {bad}")
+    stochastic = {name: True for name in names if _is_llm(name)}  # the models are loaded in the workers only
     for world in dict.fromkeys(w for w, _ in cells):  # an unknown world, missing weights: an error before any start
         for name in names:
-            if not _is_llm(name):  # the models are loaded in the workers only
-                resolve_predictor(name, world, m)
+            if not _is_llm(name):
+                stochastic[name] = is_stochastic(name, resolve_predictor(name, world, m))
     with tempfile.TemporaryDirectory(prefix="fwm_fidelity_") as tmp:
         folder = str(plan.cache if plan.cache is not None else tmp)
         workers, threads = jobs, max(1, cpu_cores() // jobs)
@@ -462,8 +467,8 @@ def _run_parallel(plan: _Plan, jobs: int) -> dict[Cell, tuple[Starts, dict[str, 
                         starts[cell] = Starts(*cell, m, k, seed, recorded, n_starts)
                         save_starts(folder, starts[cell])
                 tasks = []
-                for name in sorted(names, key=lambda n: not n.startswith("llm")):  # the costliest first
-                    per = _piece(name, plan.batch, plan.samples)
+                for name in sorted(names, key=lambda n: not _is_llm(n)):  # the costliest first
+                    per = _piece(stochastic[name], plan.batch, plan.samples)
                     for cell in cells:
                         count = len(starts[cell].starts)
                         tasks += [(cell, name, lo, min(lo + per, count)) for lo in range(0, count, per)]
