@@ -10,13 +10,14 @@ Each subcommand is a pair in :data:`COMMANDS`: a function adding its parser and 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
 import os
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -192,6 +193,22 @@ def _verbosity(p: argparse.ArgumentParser, top: bool) -> None:
 def progress(args: argparse.Namespace) -> bool:
     """Whether a command shows its progress bars: not under ``-q``."""
     return not getattr(args, "quiet", 0)
+
+
+@contextlib.contextmanager
+def _hub_bars(show: bool) -> Iterator[None]:
+    """Hugging Face's own progress bars (transformers' "Loading weights", in this process and in
+    the workers it spawns) follow ``-q`` too, through the variable that huggingface_hub reads
+    when it is imported."""
+    name = "HF_HUB_DISABLE_PROGRESS_BARS"
+    if show or name in os.environ:
+        yield
+        return
+    os.environ[name] = "1"
+    try:
+        yield
+    finally:
+        os.environ.pop(name, None)
 
 
 def _version() -> str:
@@ -479,7 +496,7 @@ def main(argv: list[str] | None = None) -> int:
     parser, parsers = build_parser()
     args = parser.parse_args(argv)
     sub = parsers[args.command]
-    with cli_logging(level_of(args.verbose, args.quiet)):
+    with cli_logging(level_of(args.verbose, args.quiet)), _hub_bars(progress(args)):
         try:
             return COMMANDS[args.command][1](sub, args)
         except BrokenPipeError:  # the reader of the output has gone (fwm-gym ... | head): stop quietly

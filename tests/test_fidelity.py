@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 
 import numpy as np
 import pytest
@@ -169,8 +170,10 @@ def test_cli_tiny_run(tmp_path, capsys):
     got = capsys.readouterr()
     assert got.out.startswith("CPU: ") and "wall time" in got.out and (tmp_path / "fidelity.md").exists()
     assert "starts cartpole/random" in got.err  # the progress bars
+    before = os.environ.get("HF_HUB_DISABLE_PROGRESS_BARS")
     assert main(["-q", *argv]) == 0
     assert "starts cartpole/random" not in capsys.readouterr().err  # -q: none
+    assert os.environ.get("HF_HUB_DISABLE_PROGRESS_BARS") == before  # hub bars: off during the command only
 
 
 @pytest.mark.slow
