@@ -643,6 +643,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``fwm-gym finetune`` with parsed ``args``; the exit status."""
+    from fwm_gym.cli import progress
+
     result = finetune(
         args.data,
         args.out,
@@ -661,7 +663,7 @@ def run(args: argparse.Namespace) -> int:
         device=args.device,
         dtype=args.dtype,
         threads=args.threads,
-        progress=not getattr(args, "quiet", 0),
+        progress=progress(args),
     )
     t = result.manifest["training"]
     base, best = t["base_val_loss"], t["best_val_loss"]
