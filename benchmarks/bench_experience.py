@@ -4,7 +4,8 @@ Each ``--variant LABEL=NAME`` or ``LABEL=NAME:JSON`` is a predictor of
 :func:`fwm_gym.experiments.evaluate.resolve_predictor` with those keyword arguments; every
 variant imagines the same recorded starts (:mod:`fwm_gym.experiments.fidelity_starts`, seed
 20000 unless ``--seed``) open loop, and the table gives each one's mean L2 error and paired
-ratio to the best trivial predictor at ``--k``, and its p50 / p95 seconds per step. The LLM
+ratio to the best trivial predictor at the horizons ``--ks`` up to ``--k``, the
+safety AUROC at ``--k``, and its p50 / p95 seconds per step (``--json``: every row). The LLM
 variants share one loaded model (each its own predictor). Example::
 
     nice -n 10 python benchmarks/bench_experience.py --world cartpole --starts 30 --k 10 \\
@@ -20,7 +21,7 @@ import json
 import time
 
 from fwm_gym.experiments.evaluate import resolve_predictor
-from fwm_gym.experiments.fidelity import TRIVIAL, open_loop, score
+from fwm_gym.experiments.fidelity import TRIVIAL, open_loop, report_ks, score
 from fwm_gym.experiments.fidelity_starts import FIDELITY_SEED, record_starts
 
 
@@ -40,25 +41,35 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=FIDELITY_SEED)
     ap.add_argument("--cache", default="/tmp/fwm_fidelity_cache")
     ap.add_argument("--variant", action="append", default=[], help="LABEL=NAME or LABEL=NAME:JSON")
+    ap.add_argument("--ks", default="1,10,30", help="horizons in the printed table (those up to --k, and --k)")
+    ap.add_argument("--json", default=None, help="also write every variant's report rows (all k) to this file")
     args = ap.parse_args()
     variants = [("linear-fit", "linear-fit", {})] + [_variant(v) for v in args.variant]
+    ks = sorted({k for k in report_ks(args.k) if str(k) in args.ks.split(",")} | {args.k})
+    out: list[dict] = []
     for policy in args.policies.split(","):
         starts = record_starts(args.world, policy, args.starts, args.m, args.k, args.seed, args.cache)
-        print(f"\n{args.world}/{policy}: {len(starts.starts)} starts, k={args.k}")
-        print("| variant | L2 | ratio to best trivial [95% CI] | best trivial | s/step p50 | s/step p95 | fallbacks | wall s |")
-        print("|---|---|---|---|---|---|---|---|", flush=True)
+        print(f"\n{args.world}/{policy}: {len(starts.starts)} starts, k={args.k}; L2 and ratio to the best trivial [95% CI] at each k")
+        cells = " | ".join(f"L2 k={k} | ratio k={k}" for k in ks)
+        print(f"| variant | {cells} | AUROC k={args.k} | s/step p50 | s/step p95 | fallbacks | wall s |")
+        print("|---" * (2 * len(ks) + 6) + "|", flush=True)
         trivial = {t: open_loop(starts, resolve_predictor(t, args.world, args.m), 1, 32) for t in TRIVIAL}
         for label, name, kwargs in [(t, t, {}) for t in TRIVIAL] + variants:
             tic = time.perf_counter()
             result = trivial[label] if label in trivial else open_loop(starts, resolve_predictor(name, args.world, args.m, **kwargs), 1, 32)
             wall = time.perf_counter() - tic
             rows, _ = score(starts, {**trivial, label: result})
-            r = next(r for r in rows if r["k"] == args.k and r["predictor"] == label)
+            mine = {r["k"]: r for r in rows if r["predictor"] == label}
+            out += [{**r, "variant": label, "name": name, "kwargs": kwargs, "wall_s": wall} for r in mine.values()]
+            r = mine[args.k]
+            cells = " | ".join(f"{mine[k]['l2']:.3f} | {mine[k]['ratio']:.3f} [{mine[k]['ratio_lo']:.3f}, {mine[k]['ratio_hi']:.3f}]" for k in ks)
             print(
-                f"| {label} | {r['l2']:.3f} | {r['ratio']:.3f} [{r['ratio_lo']:.3f}, {r['ratio_hi']:.3f}] | {r['best_trivial']} "
-                f"| {r['s_per_step_p50']:.4f} | {r['s_per_step_p95']:.4f} | {r['fallback_rate']:.3f} | {wall:.1f} |",
+                f"| {label} | {cells} | {r['auroc']:.3f} | {r['s_per_step_p50']:.4f} | {r['s_per_step_p95']:.4f} | {r['fallback_rate']:.3f} | {wall:.1f} |",
                 flush=True,
             )
+            if args.json:
+                with open(args.json, "w") as f:
+                    json.dump(out, f, indent=1, default=float)
 
 
 if __name__ == "__main__":

@@ -355,7 +355,12 @@ class ExperienceBank:
     def window(self, sequence: int, t: int, lines: int, order: int) -> tuple[np.ndarray, np.ndarray]:
         """The latents and actions of a worked example ending in transition ``(sequence, t)``:
         frames ``t + 2 - lines - order .. t + 1`` (fewer at a sequence's start), so that a mode
-        of difference ``order`` writes ``lines`` lines, the last one frame ``t + 1``."""
+        of difference ``order`` writes ``lines`` lines, the last one frame ``t + 1``. A frame
+        that lost an object cuts the window: it starts after the last such frame (the
+        transition's own frames ``t - 1 .. t + 1`` are complete in every indexed one)."""
         z, a = self.latents[sequence], self.actions[sequence]
         lo = max(0, t + 2 - lines - order)
+        lost = np.flatnonzero(~np.isfinite(z[lo : t + 2]).all(axis=(1, 2)))
+        if len(lost):
+            lo += int(lost[-1]) + 1
         return z[lo : t + 2], a[lo : t + 2]

@@ -138,6 +138,20 @@ def test_incomplete_transitions_are_left_out():
         _bank([z[:2]], [np.zeros(2, int)])
 
 
+def test_a_worked_example_starts_after_a_frame_that_lost_an_object():
+    # A lander sequence with a lost frame: its example windows must not write the NaN into a prompt.
+    z = np.full((9, 2, 2), 50.0) + np.arange(9)[:, None, None]
+    z[2, 0] = np.nan
+    bank = _bank([z], [np.zeros(9, int)])
+    assert 5 in bank.t.tolist()
+    lines, order = 4, 1
+    w, a = bank.window(0, 5, lines, order)  # frames 3..6: frame 2 cut off (it would be 2..6)
+    assert np.isfinite(w).all() and len(w) == len(a) == 4
+    np.testing.assert_array_equal(w, z[3:7])
+    w, _ = bank.window(0, 6, lines, order)  # 3..7: nothing lost, the full window
+    np.testing.assert_array_equal(w, z[3:8])
+
+
 def test_benchmark_seed_ranges_are_the_benchmarks():
     """The reserved ranges hold the seeds the benchmarks draw their test sequences from."""
     from fwm_gym.experiments.evaluate import TEST_SEED

@@ -150,7 +150,7 @@ def test_recorded_latents_are_the_segmented_ones_and_fill_as_documented(data):
     np.testing.assert_array_equal(out[0][:2, 1], [z[0, 2, 1]] * 2)
 
 
-@pytest.mark.parametrize("mode", ["absolute", "smooth-velocity"])
+@pytest.mark.parametrize("mode", ["absolute", "smooth-velocity", "state"])
 def test_training_text_is_the_predictors_prompt_token_for_token(data, tokenizer, mode):
     from fwm_gym.finetune import _prompt_writer
 

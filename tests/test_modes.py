@@ -28,7 +28,9 @@ class CopyingBackend(BackendBase):
     def generate_numbers(self, slot, prompt, pieces, grammar, sampling, draft=None):
         self.prompts.append(prompt)
         last = prompt.rstrip("\n").split("\n")[-2]  # the line before the open one
-        numbers = re.findall(r"\bd*[xy]=(-?\d+\.\d+)", last)
+        found = re.findall(r"\b(d*)[xy]=(-?\d+\.\d+)", last)
+        order = max(len(d) for d, _ in found)  # the motions, not the positions a state line starts with
+        numbers = [v for d, v in found if len(d) == order]
         return numbers, {"tokens_generated": len(numbers)}
 
 
@@ -78,6 +80,25 @@ def test_difference_modes_put_the_predicted_steps_action_before_its_numbers():
     assert "t=0:" not in prompt  # no motion is known for the first frame
 
 
+def test_the_state_mode_says_where_the_objects_were_before_each_motion():
+    backend = CopyingBackend()
+    req = _request()
+    predictor = LLMPredictor(SPEC, backend, mode="state")
+    fmt, prompt, draft = predictor._prepare(req)
+    motion = predictor.mode.values(req.history, req.observed)[-1] + 15  # motion 3 -> 4, as smooth-velocity writes it
+    line = ", ".join(
+        ["t=4: action=0", "at cart x=72.4", "pole x=1.0 y=-18.9", f"cart dx={motion[0, 0]:.2f}", f"pole dx={motion[1, 0]:.2f} dy={motion[1, 1]:.2f}"]
+    )
+    assert line + "\n" in prompt  # frame 3: cart at 72.4, pole 1.0 right of and 18.9 above it
+    assert prompt.endswith("t=5: action=1, at cart x=73.6, pole x=0.6 y=-19.2, ")  # frame 4, where the predicted motion starts
+    assert fmt.pieces() == ["cart dx=", ", pole dx=", " dy="] and draft == [f"{v:.2f}" for v in (motion[0, 0], *motion[1])]
+    # Only the motions are answered: a copying model gives the smoothed velocity carried on.
+    got = predictor.predict([req])[0]
+    np.testing.assert_allclose(got.xy[:, 0], req.history[-1][:, 0] + motion[:, 0] - 15, atol=0.006)
+    smooth = LLMPredictor(SPEC, CopyingBackend(), mode="smooth-velocity").predict([req])[0]
+    np.testing.assert_allclose(got.xy, smooth.xy)
+
+
 def test_samples_are_decoded_in_one_batch_and_give_the_median_spread_and_p_unsafe():
     backend = NoisyBackend()
     predictor = LLMPredictor(SPEC, backend, mode="velocity", samples=5)
@@ -103,7 +124,7 @@ def test_difference_modes_write_motions_without_minus_signs():
 
 
 def test_bad_mode_and_sample_count_are_refused():
-    with pytest.raises(ValueError, match="prompt mode in \\['absolute', 'acceleration', 'smooth-velocity', 'velocity'\\]"):
+    with pytest.raises(ValueError, match="prompt mode in \\['absolute', 'acceleration', 'smooth-velocity', 'state', 'velocity'\\]"):
         LLMPredictor(SPEC, CopyingBackend(), mode="nope")
     with pytest.raises(ValueError, match="samples >= 1"):
         LLMPredictor(SPEC, CopyingBackend(), samples=0)

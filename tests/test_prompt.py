@@ -140,7 +140,7 @@ def _step_request(spec, bank, steps, slot=0):
     return PredictionRequest.for_world(spec, z, list(bank.actions[1][: 4 + steps]), slot=slot, observed=4)
 
 
-@pytest.mark.parametrize("mode", ["absolute", "smooth-velocity"])
+@pytest.mark.parametrize("mode", ["absolute", "smooth-velocity", "state"])
 def test_worked_examples_before_the_history_in_the_modes_format(mode):
     spec, bank, backend, p = _examples_setup(mode=mode, examples=3, example_lines=2)
     p.reset(0, 0)

@@ -9,6 +9,11 @@ decides the world it imagines:
   moved since (``dx``, ``dy``, shifted by 15 so that no minus sign is written); the open line
   starts with the action the predicted step answers to. Copying gives *constant velocity*;
   ``smooth-velocity`` writes the observed frames' motion as their least-squares slope.
+* ``state``: ``smooth-velocity``'s lines, each also saying where the objects were when the
+  action was applied (``at cart x=75.2, pole x=0.4 y=-22.1``: the first object's position, the
+  others' offsets from it). A cart pole's next motion depends on the pole's lean, which motions
+  alone do not show; zero-shot the model mostly copies the last motion, and the positions are
+  for a fine-tuned model (``fwm-gym finetune --mode state``) to use.
 * ``acceleration``: the same with the change of that motion (``ddx``, ``ddy``); copying gives
   *constant acceleration*, writing zeros constant velocity.
 
@@ -63,6 +68,8 @@ class Mode:
             motion never changed by more than 0.4 px in one step; in the lander's 99% of steps
             by less than 0.05 px, at most 1.3 px at touchdown (docs/fidelity.md). Segmented
             centroids add a few tenths.
+        positions: each line also says where the objects were at the frame the action was applied
+            at (:class:`~fwm_gym.predict.llm.prompt.PromptFormat`'s ``positions``).
     """
 
     name: str
@@ -71,6 +78,7 @@ class Mode:
     smooth: bool = False
     offset: float = 0.0
     max_change: float | None = None
+    positions: bool = False
 
     @property
     def prefix(self) -> str:
@@ -135,12 +143,19 @@ _CHANGE = (
     "plus 15 (15.00: no change)."
 )
 
+_STATE = (
+    "In the lines below, each line gives the action applied at the previous frame, where the objects were then "
+    "(the first object's position, the others' offsets from it), then how many pixels each object moved since, "
+    "plus 15 (15.00: no motion)."
+)
+
 _MAX_CHANGE = 1.0
 
 MODES: dict[str, Mode] = {
     "absolute": Mode("absolute", 0),
     "velocity": Mode("velocity", 1, _MOTION, offset=15.0, max_change=_MAX_CHANGE),
     "smooth-velocity": Mode("smooth-velocity", 1, _MOTION, smooth=True, offset=15.0, max_change=_MAX_CHANGE),
+    "state": Mode("state", 1, _STATE, smooth=True, offset=15.0, max_change=_MAX_CHANGE, positions=True),
     "acceleration": Mode("acceleration", 2, _CHANGE, offset=15.0, max_change=_MAX_CHANGE),
 }
 

@@ -159,6 +159,8 @@ class LLMPredictor(BasePredictor):
         # The history only grows by a line a step: the lines written for this slot's previous
         # prompt are reused as far as their values and actions are unchanged (formatting every
         # line of a long episode for 16 envs took 15% of a batched step).
+        # Where the objects were at each line's previous frame (the mode's positions=True).
+        at = np.asarray(req.history[start:], float)[order - 1 : -1] if order else np.zeros((0,) + values.shape[1:])
         key = (t0, req.names, fmt.spec, self.mode)
         old = self._lines.get(req.slot)
         n = 0
@@ -167,13 +169,20 @@ class LLMPredictor(BasePredictor):
             same = (old[1][:k] == values[:k]).all(axis=(1, 2)) & np.array(
                 [a is b or np.array_equal(a, b) for a, b in zip(old[2], line_actions)], bool
             )
+            if self.mode.positions:
+                same &= (old[4][:k] == at[:k]).all(axis=(1, 2))
             n = k if same.all() else int(np.argmin(same))
         lines: list[str] = (list(old[3][:n]) if old is not None and n else []) + [
-            fmt.format_line(t0 + i, dict(zip(req.names, values[i] + self.mode.offset)), line_actions[i]) for i in range(n, len(values))
+            fmt.format_line(t0 + i, dict(zip(req.names, values[i] + self.mode.offset)), line_actions[i], self._at(req.names, at, i))
+            for i in range(n, len(values))
         ]
-        self._lines[req.slot] = (key, values.copy(), line_actions, lines)
+        self._lines[req.slot] = (key, values.copy(), line_actions, lines, at.copy())
         header = fmt.spec.r1 + (self.mode.note + "\n" if self.mode.note else "") + self._worked_examples(req, fmt)
-        return header + "".join(line + "\n" for line in lines) + fmt.open_line(t0 + len(lines), actions[-1])
+        return header + "".join(line + "\n" for line in lines) + fmt.open_line(t0 + len(lines), actions[-1], self._at(req.names, req.history[-1:], 0))
+
+    def _at(self, names: Sequence[str], positions: np.ndarray, i: int) -> dict[str, Any] | None:
+        """Frame ``i`` of ``positions`` by object name, for a line of a mode with positions."""
+        return dict(zip(names, np.asarray(positions[i], float))) if self.mode.positions else None
 
     def _worked_examples(self, req: PredictionRequest, fmt: PromptFormat) -> str:
         """The slot's block of worked examples (empty without a bank): retrieved at the
@@ -199,7 +208,13 @@ class LLMPredictor(BasePredictor):
             acts = list(a)
             line_actions = acts[order - 1 : len(acts) - 1] if fmt.action_first else acts
             t0 = int(t) + 2 - len(z) + order
-            blocks.append([fmt.format_line(t0 + j, dict(zip(req.names, values[j] + self.mode.offset)), line_actions[j]) for j in range(len(values))])
+            at = z[:, idx][order - 1 : -1] if order else z[:, idx]
+            blocks.append(
+                [
+                    fmt.format_line(t0 + j, dict(zip(req.names, values[j] + self.mode.offset)), line_actions[j], self._at(req.names, at, j))
+                    for j in range(len(values))
+                ]
+            )
         if self.example_order == "nearest-last":
             blocks.reverse()
         text = fmt.examples(blocks)
@@ -248,7 +263,7 @@ class LLMPredictor(BasePredictor):
         """The request's prompt format, prompt and draft."""
         fields = [Field(n, c) for n, row in zip(req.names, req.mask) for c, on in zip(("x", "y"), row) if on]
         decimals = self.spec.prompt.decimals + (1 if self.mode.order else 0)  # motions are a few tenths of a pixel
-        fmt = PromptFormat(self.spec.prompt, fields, self.mode.prefix, self.mode.action_first, decimals)
+        fmt = PromptFormat(self.spec.prompt, fields, self.mode.prefix, self.mode.action_first, decimals, self.mode.positions)
         return fmt, self._prompt(req, fmt), self._draft(req, fmt)
 
     @staticmethod

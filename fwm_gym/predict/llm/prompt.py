@@ -98,7 +98,15 @@ class NumberGrammar:
 class PromptFormat:
     """Writes history lines and the open line; knows the fields and the template pieces."""
 
-    def __init__(self, prompt: PromptSpec, fields: Sequence[Field], prefix: str = "", action_first: bool = False, decimals: int | None = None):
+    def __init__(
+        self,
+        prompt: PromptSpec,
+        fields: Sequence[Field],
+        prefix: str = "",
+        action_first: bool = False,
+        decimals: int | None = None,
+        positions: bool = False,
+    ):
         """Args:
         prompt: the spec's fragments.
         fields: the predicted coordinates, in line order.
@@ -106,13 +114,20 @@ class PromptFormat:
         action_first: a line starts with the action that led to it (and the open line with the
             action the predicted step answers to) instead of ending with its frame's action.
         decimals: digits after the point (default: the spec's).
+        positions: after the action, a line also says where the objects were at the frame the
+            action was applied at (``at cart x=75.2, pole x=0.4 y=-22.1, ``: the first object's
+            position, each other's offset from it; the spec's decimals), which a line of motions
+            alone does not (needs ``action_first``).
         """
         if not fields:
             raise ValueError("Expected at least one predicted field, got none")
+        if positions and not action_first:
+            raise ValueError("Expected action_first=True with positions=True: the positions follow the action that starts a line")
         self.spec = prompt
         self.fields = tuple(fields)
         self.prefix = prefix
         self.action_first = action_first
+        self.positions = positions
         self.decimals = prompt.decimals if decimals is None else int(decimals)
         self.grammar = NumberGrammar(decimals=self.decimals)
 
@@ -142,14 +157,35 @@ class PromptFormat:
     def action_text(self, action: object) -> str:
         return self.spec.action_format.format(a=format_action(action))
 
-    def format_line(self, t: int, latent: Mapping[str, Sequence[float]], action: object) -> str:
+    def position_text(self, at: Mapping[str, Sequence[float]] | None) -> str:
+        """``at cart x=75.2, pole x=0.4 y=-22.1, ``: the fields' object positions ``at`` (the
+        first field's object absolute, the others as offsets from it; empty unless
+        ``positions``)."""
+        if not self.positions:
+            return ""
+        if at is None:
+            raise ValueError("Expected the objects' positions for a line of a format with positions=True, got none")
+        origin = self.fields[0].obj
+        parts = []
+        previous = None
+        for f in self.fields:
+            value = float(at[f.obj][f.index]) - (0.0 if f.obj == origin else float(at[origin][f.index]))
+            label = (f"{f.obj} " if f.obj != previous else "") + f"{f.coord}="
+            parts.append(("" if previous is None else ", " if f.obj != previous else " ") + label + format_number(value, self.spec.decimals))
+            previous = f.obj
+        return "at " + "".join(parts) + ", "
+
+    def format_line(self, t: int, latent: Mapping[str, Sequence[float]], action: object, at: Mapping[str, Sequence[float]] | None = None) -> str:
+        """One history line: ``latent`` the line's values; ``at`` the positions it starts from
+        (only with ``positions``)."""
         if self.action_first:
-            return self.spec.r2.format(t=t) + self.action_text(action) + ", " + self.format_values(latent)
+            return self.spec.r2.format(t=t) + self.action_text(action) + ", " + self.position_text(at) + self.format_values(latent)
         return self.spec.r2.format(t=t) + self.format_values(latent) + ", " + self.action_text(action)
 
-    def open_line(self, t: int, action: object = None) -> str:
-        """The line the model completes: ``r3``, and the action it answers to when it comes first."""
-        return self.spec.r3.format(t=t) + (self.action_text(action) + ", " if self.action_first else "")
+    def open_line(self, t: int, action: object = None, at: Mapping[str, Sequence[float]] | None = None) -> str:
+        """The line the model completes: ``r3``, and the action it answers to when it comes
+        first (then the positions ``at``, with ``positions``)."""
+        return self.spec.r3.format(t=t) + (self.action_text(action) + ", " + self.position_text(at) if self.action_first else "")
 
     def build(self, latents: Sequence[Mapping[str, Sequence[float]]], actions: Sequence[object], t0: int = 0) -> str:
         """Algorithm 1: ``r1`` + one line per step + the open line ``r3`` (without its fields)."""
