@@ -156,11 +156,11 @@ class LLMPredictor(BasePredictor):
         # The line of frame t holds the action taken there (absolute) or the one that led to it.
         line_actions = actions[order - 1 : len(actions) - 1] if fmt.action_first else actions
         t0 = req.t0 + start + order
-        # The history only grows by a line a step: the lines written for this slot's previous
-        # prompt are reused as far as their values and actions are unchanged (formatting every
-        # line of a long episode for 16 envs took 15% of a batched step).
-        # Where the objects were at each line's previous frame (the mode's positions=True).
+        # Where the objects were at each line's previous frame (written with positions=True).
         at = np.asarray(req.history[start:], float)[order - 1 : -1] if order else np.zeros((0,) + values.shape[1:])
+        # The history only grows by a line a step: the lines written for this slot's previous
+        # prompt are reused as far as their values, actions and positions are unchanged
+        # (formatting every line of a long episode for 16 envs took 15% of a batched step).
         key = (t0, req.names, fmt.spec, self.mode)
         old = self._lines.get(req.slot)
         n = 0
