@@ -56,7 +56,10 @@ def demo(
     kwargs: dict[str, Any] = dict(predictor_kwargs or {})
     if predictor.startswith("llm") and temperature is not None:
         kwargs["sampling"] = {**kwargs.get("sampling", {}), "temperature": temperature}
+    from fwm_gym.registration import headless_pygame
+
     t0 = time.perf_counter()
+    headless_pygame()
     real = gym.make("CartPole-v1", render_mode="rgb_array")
     env = FoundationWorldEnv(real, world_spec="cartpole", predictor=predictor, predictor_kwargs=kwargs, history=history, info_latency=True)
     frame, info = env.reset(seed=seed)

@@ -7,6 +7,7 @@ spec. ``import fwm_gym`` calls :func:`register_worlds`.
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import gymnasium as gym
@@ -16,7 +17,18 @@ from fwm_gym.spec import WorldSpec
 from fwm_gym.worlds import all_worlds
 from fwm_gym.wrapper import FoundationWorldEnv
 
-__all__ = ["make_surrogate", "register_worlds"]
+__all__ = ["headless_pygame", "make_surrogate", "register_worlds"]
+
+
+def headless_pygame() -> bool:
+    """Point SDL at its dummy video driver where there is no display to open (neither
+    ``DISPLAY`` nor ``WAYLAND_DISPLAY`` set) and the user chose no driver: Gymnasium's
+    pygame renderers draw ``rgb_array`` frames off screen either way, and SDL otherwise prints
+    "XDG_RUNTIME_DIR is invalid" for every env it renders. Returns whether it set it."""
+    if os.environ.get("SDL_VIDEODRIVER") or os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        return False
+    os.environ["SDL_VIDEODRIVER"] = "dummy"
+    return True
 
 
 def make_surrogate(
@@ -39,6 +51,7 @@ def make_surrogate(
     """
     if render_mode not in (None, "rgb_array"):
         raise ValueError(f"Expected render_mode None or 'rgb_array' (imagined worlds render only frames), got {render_mode!r}")
+    headless_pygame()
     real = gym.make(real_id, render_mode="rgb_array", **(real_kwargs or {}))
     return FoundationWorldEnv(real, world_spec=world_spec, render_mode=render_mode, **kwargs)
 

@@ -133,3 +133,36 @@ def test_unknown_world_name():
         get_world("pong")
     assert set(world_names()) == {"cartpole", "lunar_lander", "robot", "gym_cartpole", "gym_lunar_lander"}
     assert get_world(get_world("robot")) is get_world("robot")
+
+
+@pytest.mark.parametrize(
+    ("env", "expected"),
+    [({}, "dummy"), ({"DISPLAY": ":0"}, None), ({"WAYLAND_DISPLAY": "wayland-0"}, None), ({"SDL_VIDEODRIVER": "x11"}, "x11")],
+)
+def test_gymnasium_worlds_render_off_screen_without_sdls_complaint(env, expected):
+    """Without a display, a Gymnasium world's pygame renderer gets SDL's dummy video driver
+    (SDL otherwise prints "XDG_RUNTIME_DIR is invalid" once per env, in every collect worker);
+    a display or a driver the user chose is left alone."""
+    import os
+    import subprocess
+    import sys
+
+    base = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "SDL_VIDEODRIVER", "XDG_RUNTIME_DIR")}
+    code = (
+        "import os\n"
+        "from fwm_gym.experiments.data import make_real_world\n"
+        "env = make_real_world('gym_cartpole')\n"
+        "frame, _ = env.reset(seed=0)\n"
+        "print(frame.shape, os.environ.get('SDL_VIDEODRIVER'))\n"
+    )
+    left_alone = bool(env)
+    if left_alone:  # no display or X server to open here: only look at the variable
+        code = "import os\nfrom fwm_gym.registration import headless_pygame\nprint(headless_pygame(), os.environ.get('SDL_VIDEODRIVER'))\n"
+    run = subprocess.run([sys.executable, "-c", code], env={**base, **env}, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split()[-1] == str(expected)
+    if left_alone:
+        assert run.stdout.split()[0] == "False"
+    else:
+        assert run.stdout.startswith("(100, 150, 3)")
+        assert "XDG_RUNTIME_DIR" not in run.stderr, run.stderr

@@ -42,6 +42,7 @@ import gymnasium as gym
 import numpy as np
 
 from fwm_gym.perception import gather
+from fwm_gym.registration import headless_pygame
 from fwm_gym.worlds import World, get_world
 
 __all__ = [
@@ -159,6 +160,7 @@ def make_real_world(world: str | World, run_on: bool = False) -> gym.Env:
     world = get_world(world)
 
     if not world.own_env:
+        headless_pygame()
         env = gym.make(world.real_id, render_mode="rgb_array", **world.real_kwargs)
         if run_on and world.real_id in _RUN_ON:
             return GymnasiumPixels(env.unwrapped, world, terminate=False)  # no checks: stepping past the end is what is asked
