@@ -147,6 +147,16 @@ def _int_at_least(low: int) -> Callable[[str], int]:
     return parse
 
 
+def _probability(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a probability, got {text!r}") from None
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"expected a probability in [0, 1], got {value}")
+    return value
+
+
 def _int_list(text: str) -> list[int]:
     """``"1,2,4"`` -> ``[1, 2, 4]``, each >= 1."""
     parse = _int_at_least(1)
@@ -265,13 +275,21 @@ def _add_collect(sub: Any) -> argparse.ArgumentParser:
     c.add_argument("--seed", type=int, default=0, help="seed of the sequences (eval uses 10000, fidelity 20000)")
     c.add_argument("--shard-size", type=_int_at_least(1), default=50, help="sequences per .npz shard")
     c.add_argument("--jobs", type=_int_at_least(1), default=1, help="worker processes recording shards in parallel (same data as 1)")
+    c.add_argument(
+        "--noise",
+        type=_probability,
+        default=None,
+        help="probability of a uniformly random action at each step (1: random actions; default: the world's)",
+    )
     return c
 
 
 def _run_collect(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     from fwm_gym.experiments.data import collect
 
-    path = collect(args.world, args.sequences, args.m, args.k, args.out, args.seed, args.shard_size, jobs=args.jobs, progress=progress(args))
+    path = collect(
+        args.world, args.sequences, args.m, args.k, args.out, args.seed, args.shard_size, noise=args.noise, jobs=args.jobs, progress=progress(args)
+    )
     print(f"dataset at {path}")
     return 0
 

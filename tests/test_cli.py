@@ -48,6 +48,7 @@ def test_an_unknown_world_is_one_line_naming_the_choices(argv, capsys):
         (["demo", "--steps", "0"], "--steps: expected an integer >= 1, got 0"),
         (["demo", "--predictor", "oracle"], "invalid choice: 'oracle'"),
         (["collect", "--world", "cartpole", "--sequences", "-3", "--out", "unused"], "--sequences"),
+        (["collect", "--world", "cartpole", "--noise", "1.5", "--out", "unused"], "--noise: expected a probability in [0, 1], got 1.5"),
         (["train", "--kind", "mlp", "--data", "d", "--m", "x", "--out", "o"], "--m"),
         (["fidelity", "--starts", "0"], "--starts must be >= 1"),
         (["bogus"], "invalid choice: 'bogus'"),
@@ -172,3 +173,18 @@ def test_the_guard_logs_its_fallbacks_at_debug(caplog):
     with caplog.at_level(logging.DEBUG, logger=LOGGER):
         assert guarded(req, Prediction(np.array([[9.0, 5.0]]))).fallback == "constant_velocity"
     assert [r.getMessage() for r in caplog.records] == ["answer replaced by constant velocity: displacement of 7.0 px exceeds the 2.0 px bound"]
+
+
+def test_collect_records_random_actions_with_noise_one(tmp_path, capsys):
+    """``--noise 1``: every action drawn at random (the random-action training data), written
+    in the manifest; the same seeds under the controller give other actions."""
+    from fwm_gym.experiments.data import load_dataset
+
+    runs = {}
+    for noise in ("1", "0"):
+        out = tmp_path / f"noise{noise}"
+        assert main(["collect", "-q", "--world", "cartpole", "--sequences", "3", "--m", "2", "--k", "8", "--out", str(out), "--noise", noise]) == 0
+        assert json.loads((out / "manifest.json").read_text())["config"]["noise"] == float(noise)
+        runs[noise] = load_dataset(out, frames=False).actions
+    assert runs["1"].shape == runs["0"].shape == (3, 10)
+    assert (runs["1"] != runs["0"]).any()
