@@ -18,9 +18,11 @@ the final hidden states at the answer positions times the 12 rows of the output 
 ``0123456789.-``. The 262k-row vocabulary head is never computed. The prompt's own tokens
 carry no loss.
 
-Sequences are split into training and held-out validation sequences; each epoch takes one
-window per training sequence with a random start (an episode may start anywhere in a recording);
-validation takes each held-out sequence whole. Training stops early when the validation loss has
+Sequences are split into training and held-out validation sequences. The first epoch takes each
+training sequence whole; every later one takes one window of each with a random start (an
+episode may start anywhere in a recording); validation takes each held-out sequence whole. The
+default is 3 epochs: on the cart pole's tuning starts it scored 0.55x constant velocity at k = 10
+against 0.70x for one epoch, and 0.45x against 0.83x on fresh starts (``docs/results.md``). Training stops early when the validation loss has
 not improved for ``patience`` evaluations, and the best adapter is kept. The adapter folder holds
 peft's files and a manifest (:mod:`fwm_gym.predict.llm.adapter`) that the backend checks when it
 loads the adapter (``predictor_kwargs={"adapter": "adapters/cartpole"}``).
@@ -291,7 +293,7 @@ def finetune(
     data: str | Path,
     out: str | Path,
     *,
-    epochs: int = 1,
+    epochs: int = 3,
     rank: int = 8,
     lr: float = 3e-4,
     m: int | None = None,
@@ -315,7 +317,8 @@ def finetune(
     Args:
         data: a ``fwm-gym collect`` folder.
         out: the adapter folder (created; its adapter files are replaced).
-        epochs: passes over the training sequences (one random window of each per pass).
+        epochs: passes over the training sequences (the first takes each sequence whole, every
+            later one a window of each with a random start).
         rank: LoRA rank (``alpha = 2 * rank``).
         lr: AdamW learning rate.
         m: reset frames of a window (default: the world spec's ``history``).
@@ -624,7 +627,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``finetune`` subcommand's arguments."""
     parser.add_argument("--data", type=Path, required=True, help="a fwm-gym collect folder")
     parser.add_argument("--out", type=Path, required=True, help="the adapter folder")
-    parser.add_argument("--epochs", type=int, default=1, help="passes over the training sequences")
+    parser.add_argument("--epochs", type=int, default=3, help="passes over the training sequences (the first whole, later ones from random starts)")
     parser.add_argument("--rank", type=int, default=8, help="LoRA rank (alpha = 2 x rank)")
     parser.add_argument("--lr", type=float, default=3e-4, help="AdamW learning rate")
     parser.add_argument("--m", type=int, default=None, help="reset frames of a window (default: the world spec's history)")
