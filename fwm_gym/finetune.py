@@ -22,8 +22,9 @@ Sequences are split into training and held-out validation sequences. The first e
 training sequence whole; every later one takes one window of each with a random start (an
 episode may start anywhere in a recording); validation takes each held-out sequence whole. The
 default is 3 epochs: on the cart pole's tuning starts it scored 0.55x constant velocity at k = 10
-against 0.70x for one epoch, and 0.45x against 0.83x on fresh starts (``docs/results.md``). Training stops early when the validation loss has
-not improved for ``patience`` evaluations, and the best adapter is kept. The adapter folder holds
+against 0.70x for one epoch, and 0.45x against 0.83x on fresh starts (``docs/results.md``).
+Training stops early when the validation loss has not improved for ``patience`` evaluations,
+and the best adapter is kept. The adapter folder holds
 peft's files and a manifest (:mod:`fwm_gym.predict.llm.adapter`) that the backend checks when it
 loads the adapter (``predictor_kwargs={"adapter": "adapters/cartpole"}``).
 
