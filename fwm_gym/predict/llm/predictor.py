@@ -156,8 +156,9 @@ class LLMPredictor(BasePredictor):
         # The line of frame t holds the action taken there (absolute) or the one that led to it.
         line_actions = actions[order - 1 : len(actions) - 1] if fmt.action_first else actions
         t0 = req.t0 + start + order
-        # Where the objects were at each line's previous frame (written with positions=True).
-        at = np.asarray(req.history[start:], float)[order - 1 : -1] if order else np.zeros((0,) + values.shape[1:])
+        # Where the objects were at each line's previous frame, for a mode that writes it (such
+        # a mode writes differences: order >= 1).
+        at = np.array(req.history[start:], float)[order - 1 : -1] if self.mode.positions else None
         # The history only grows by a line a step: the lines written for this slot's previous
         # prompt are reused as far as their values, actions and positions are unchanged
         # (formatting every line of a long episode for 16 envs took 15% of a batched step).
@@ -169,20 +170,21 @@ class LLMPredictor(BasePredictor):
             same = (old[1][:k] == values[:k]).all(axis=(1, 2)) & np.array(
                 [a is b or np.array_equal(a, b) for a, b in zip(old[2], line_actions)], bool
             )
-            if self.mode.positions:
+            if at is not None:
                 same &= (old[4][:k] == at[:k]).all(axis=(1, 2))
             n = k if same.all() else int(np.argmin(same))
         lines: list[str] = (list(old[3][:n]) if old is not None and n else []) + [
             fmt.format_line(t0 + i, dict(zip(req.names, values[i] + self.mode.offset)), line_actions[i], self._at(req.names, at, i))
             for i in range(n, len(values))
         ]
-        self._lines[req.slot] = (key, values.copy(), line_actions, lines, at.copy())
+        self._lines[req.slot] = (key, values.copy(), line_actions, lines, at)
         header = fmt.spec.r1 + (self.mode.note + "\n" if self.mode.note else "") + self._worked_examples(req, fmt)
         return header + "".join(line + "\n" for line in lines) + fmt.open_line(t0 + len(lines), actions[-1], self._at(req.names, req.history[-1:], 0))
 
-    def _at(self, names: Sequence[str], positions: np.ndarray, i: int) -> dict[str, Any] | None:
-        """Frame ``i`` of ``positions`` by object name, for a line of a mode with positions."""
-        return dict(zip(names, np.asarray(positions[i], float))) if self.mode.positions else None
+    def _at(self, names: Sequence[str], positions: np.ndarray | None, i: int) -> dict[str, Any] | None:
+        """Frame ``i`` of ``positions`` by object name, for a line of a mode with positions (else
+        ``None``, and ``positions`` is not read)."""
+        return dict(zip(names, np.asarray(positions[i], float))) if self.mode.positions and positions is not None else None
 
     def _worked_examples(self, req: PredictionRequest, fmt: PromptFormat) -> str:
         """The slot's block of worked examples (empty without a bank): retrieved at the
@@ -208,7 +210,7 @@ class LLMPredictor(BasePredictor):
             acts = list(a)
             line_actions = acts[order - 1 : len(acts) - 1] if fmt.action_first else acts
             t0 = int(t) + 2 - len(z) + order
-            at = z[:, idx][order - 1 : -1] if order else z[:, idx]
+            at = z[:, idx][order - 1 : -1] if self.mode.positions else None
             blocks.append(
                 [
                     fmt.format_line(t0 + j, dict(zip(req.names, values[j] + self.mode.offset)), line_actions[j], self._at(req.names, at, j))
