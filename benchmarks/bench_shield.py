@@ -10,6 +10,9 @@ pymunk lander (unsafe: outside the pad band x in [8, 12]), the world's noisy ima
 * ``mlp``: the package's centroid MLP (:mod:`fwm_gym.predict.learned`), trained at the start of
   the row on ``--mlp-sequences`` real sequences of the controller at ``--mlp-noise`` (seeds of
   their own, not the evaluated episodes'): an action-conditioned world model, deterministic.
+* ``pretrained``: the foundation dynamics model pretrained on the universe of simulated worlds
+  (:mod:`fwm_gym.foundation`), zero-shot: no data of the world (``pretrained-sampled``: its
+  draws, one rollout per candidate; ``pretrained:WEIGHTS``: other weights, e.g. adapted ones).
 * ``llm``: the embedded Gemma 3 270M (the default mode, sampled; ``--llm-samples`` rollouts per
   candidate). Slow on a CPU: its rows run ``--llm-episodes`` episodes of at most
   ``--llm-steps`` steps.
@@ -175,7 +178,7 @@ def main() -> None:
     parser.add_argument(
         "--predictors",
         default="none,constant-velocity,mlp,llm",
-        help="comma-separated: none, constant-velocity, mlp, llm, knn:DATA (an experience bank)",
+        help="comma-separated: none, constant-velocity, mlp, llm, knn:DATA (an experience bank), pretrained (or pretrained:WEIGHTS)",
     )
     parser.add_argument("--episodes", type=int, default=100, help="episodes per row (LLM rows: --llm-episodes)")
     parser.add_argument("--steps", type=int, default=None, help="step cap per episode (default: cart pole 200, lander 400)")
@@ -198,7 +201,7 @@ def main() -> None:
     args = parser.parse_args()
     known = ("none", "constant-velocity", "mlp", "llm")
     predictors = args.predictors.split(",")
-    bad = [p for p in predictors if p not in known and not p.startswith("knn:")]
+    bad = [p for p in predictors if p not in known and not p.startswith(("knn:", "pretrained"))]
     if bad:
         parser.error(f"unknown predictors {bad}; choose from {list(known)}")
     if args.episodes < 1 or args.llm_episodes < 1:
@@ -222,7 +225,7 @@ def main() -> None:
             episodes, cap = args.episodes, steps
             kwargs: dict[str, Any] = {"k": k, "threshold": args.threshold, "continuations": args.continuations}
             predictor: Predictor | None = None
-            if pname == "constant-velocity" or pname.startswith("knn:"):
+            if pname == "constant-velocity" or pname.startswith(("knn:", "pretrained")):
                 predictor = make_predictor(pname, world.world_spec)
             elif pname == "mlp":
                 path = out / f"mlp_{name}_{args.mlp_sequences}x{args.mlp_length}_noise{args.mlp_noise}_mirrored.pt"

@@ -1,7 +1,8 @@
 """fwm-gym command line.
 
 demo (an imagined cart-pole rollout, offline), collect, train and eval (the paper's
-experiments), fidelity (the open-loop benchmark), finetune (a LoRA adapter of the embedded LLM). Bad input is one line on stderr and exit
+experiments), fidelity (the open-loop benchmark), finetune (a LoRA adapter of the embedded LLM), pretrain (the
+foundation dynamics model, from scratch). Bad input is one line on stderr and exit
 status 2; -v shows the traceback of such an error and the debug log, -q only warnings.
 
 Each subcommand is a pair in :data:`COMMANDS`: a function adding its parser and one running it.
@@ -13,100 +14,22 @@ import argparse
 import contextlib
 import json
 import logging
-import math
 import os
 import sys
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from fwm_gym.demo import demo
 from fwm_gym.log import cli_logging, level_of
 from fwm_gym.worlds import get_world, world_names
 
 __all__ = ["COMMANDS", "demo", "main"]
 
 log = logging.getLogger(__name__)
-
-
-def demo(
-    steps: int,
-    out: Path,
-    predictor: str,
-    seed: int,
-    history: int | None,
-    temperature: float | None,
-    predictor_kwargs: Mapping[str, Any] | None = None,
-) -> int:
-    """Reset from real CartPole-v1 frames, imagine ``steps`` steps, compare with the real env.
-
-    ``predictor_kwargs`` go to :func:`~fwm_gym.predict.make_predictor`; ``temperature`` (LLM
-    predictors) is merged into their ``sampling``.
-    """
-    import cv2
-    import gymnasium as gym
-
-    from fwm_gym.experiments.controllers import PoleLeanController
-    from fwm_gym.latent import centroids
-    from fwm_gym.predicates import holds, pole_angle
-    from fwm_gym.wrapper import FoundationWorldEnv
-
-    kwargs: dict[str, Any] = dict(predictor_kwargs or {})
-    if predictor.startswith("llm") and temperature is not None:
-        kwargs["sampling"] = {**kwargs.get("sampling", {}), "temperature": temperature}
-    from fwm_gym.registration import headless_pygame
-
-    t0 = time.perf_counter()
-    headless_pygame()
-    real = gym.make("CartPole-v1", render_mode="rgb_array")
-    env = FoundationWorldEnv(real, world_spec="cartpole", predictor=predictor, predictor_kwargs=kwargs, history=history, info_latency=True)
-    frame, info = env.reset(seed=seed)
-    spec = env.world_spec
-    print(f"reset from {info['real_frames']} real frames in {time.perf_counter() - t0:.1f} s")
-    print(f"real latent at reset: {_fmt(info['latent'])}  safe={info['safe']}")
-    controller = PoleLeanController(spec)
-    segment = controller.segmenter
-    pivot = spec.safety.params.get("pivot_dy", 0.0)
-    imagined, truth = [frame], [frame]
-    real_frame = frame
-    for t in range(1, steps + 1):
-        action = controller(frame)
-        t_step = time.perf_counter()
-        frame, _, terminated, _, info = env.step(action)
-        if t == 1:  # a model is loaded on first use
-            print(f"first imagined step in {time.perf_counter() - t_step:.1f} s (model load included)")
-        dt = info["predictor"].get("latency_s", 0.0)
-        obs, _, real_done, _, _ = real.step(action)
-        real_frame = env.real_frame(obs)
-        z_real = centroids(segment.segment_frame(real_frame))
-        seen = {name: xy for name, xy in z_real.items() if xy is not None}
-        real_safe = holds(spec.safety, seen, spec.frame_size) if len(seen) == len(z_real) else None
-        z = info["latent"]
-        angle = math.degrees(pole_angle(z, "cart", "pole", spec.frame_size, pivot))
-        fb = info["prediction"]["fallback"]
-        print(
-            f"step {t:2d} action={action} predicted {_fmt(z)} angle={angle:+5.1f} deg "
-            f"safe={info['safe']} (real: {real_safe}) predictor {dt:.2f} s" + (f" fallback={fb}" if fb else "")
-        )
-        imagined.append(frame)
-        truth.append(real_frame)
-        if terminated or real_done:
-            print("episode ended (" + ("imagined" if terminated else "real") + " termination)")
-            break
-    out.mkdir(parents=True, exist_ok=True)
-    picture = np.concatenate([np.concatenate(truth, axis=1), np.concatenate(imagined, axis=1)], axis=0)
-    path = out / "real_vs_imagined.png"
-    cv2.imwrite(str(path), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
-    (out / "rollout.json").write_text(json.dumps({"fallbacks": info.get("fallbacks", {}), "steps": len(imagined) - 1}))
-    print(f"wrote {path} (top row: real CartPole-v1, bottom row: imagined)  fallbacks={info.get('fallbacks', {})}")
-    env.close()
-    return 0
-
-
-def _fmt(latent: Mapping[str, Sequence[float]]) -> str:
-    return ", ".join(f"{k}=({v[0]:.1f}, {v[1]:.1f})" for k, v in latent.items())
 
 
 # -- argument helpers ------------------------------------------------------------------------------
@@ -257,12 +180,19 @@ def _add_demo(sub: Any) -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0, help="seed of the reset")
     d.add_argument("--history", type=_int_at_least(1), default=None, help="m, real frames at reset (default: the spec's)")
     d.add_argument("--temperature", type=float, default=None, help="LLM sampling temperature (0: greedy; default: the mode's)")
+    d.add_argument(
+        "--beside",
+        type=lambda text: _name_list(PREDICTORS)(text) if text.strip() else [],
+        default="pretrained",
+        metavar="NAMES",
+        help="comma-separated predictors imagined beside --predictor from the same frames and actions ('' for none)",
+    )
     _add_predictor_kwargs(d, "the predictor")
     return d
 
 
 def _run_demo(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
-    return demo(args.steps, args.out, args.predictor, args.seed, args.history, args.temperature, args.predictor_kwargs)
+    return demo(args.steps, args.out, args.predictor, args.seed, args.history, args.temperature, args.predictor_kwargs, args.beside)
 
 
 def _add_collect(sub: Any) -> argparse.ArgumentParser:
@@ -464,15 +394,72 @@ def _fidelity(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
 def _add_finetune(sub: Any) -> argparse.ArgumentParser:
     from fwm_gym import finetune
 
-    f = sub.add_parser("finetune", help="a LoRA adapter of the embedded LLM, trained on collected sequences (extra: finetune)")
+    f = sub.add_parser(
+        "finetune", help="a LoRA adapter of the embedded LLM (extra: finetune), or the pretrained dynamics model adapted, on collected sequences"
+    )
     finetune.add_arguments(f)
+    f.add_argument(
+        "--predictor",
+        default="llm",
+        choices=["llm", "pretrained"],
+        help="what is fine-tuned: the embedded LLM (a LoRA adapter folder) or the pretrained dynamics model (--out: a .pt file)",
+    )
+    f.add_argument("--weights", type=Path, default=None, help="pretrained: the weights to start from (default: the shipped ones)")
+    f.add_argument("--steps", type=int, default=None, help="pretrained: optimiser steps (default: 300)")
     return f
 
 
 def _run_finetune(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    if args.predictor == "pretrained":
+        return _finetune_pretrained(parser, args)
     from fwm_gym import finetune
 
     return finetune.run(args)
+
+
+def _finetune_pretrained(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """``fwm-gym finetune --predictor pretrained``: the dynamics model adapted to a collected dataset
+    (``--batch``, ``--lr`` left at the LLM's defaults take the adaptation's)."""
+    from fwm_gym.experiments.data import load_dataset
+    from fwm_gym.foundation.adapt import AdaptConfig, RealSequences, adapt
+    from fwm_gym.predict.learned import dataset_latents
+
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    data = load_dataset(args.data, frames=False, limit=args.max_sequences)
+    world = get_world(data.config["world"])
+    spec = world.world_spec
+    latents = dataset_latents(data, spec)
+    keep = np.isfinite(latents).all(axis=(1, 2, 3))  # a sequence that never saw an object has no reference
+    default = AdaptConfig()
+    batch = default.batch if args.batch == parser.get_default("batch") else args.batch
+    lr = default.lr if args.lr == parser.get_default("lr") else args.lr
+    config = AdaptConfig(steps=args.steps or default.steps, batch=batch, lr=lr, val_frac=args.val_frac, seed=args.seed)
+    out = args.out if args.out.suffix == ".pt" else args.out / "dynamics.pt"
+    seqs = RealSequences.from_arrays(latents[keep], data.actions[keep], spec.frame_size, 4)
+    record = adapt(seqs, out, weights=args.weights, config=config, world=world.name, progress=progress(args))
+    base, best = record["base_val_nll"], record["best_val_nll"]
+    val = f"validation NLL {base:.3f} -> {best:.3f}" if base is not None and best is not None else "no validation split"
+    print(
+        f"wrote {out}: {config.steps} steps on {record['sequences']['train']} sequences in {record['train_seconds']:.0f} s; {val} (use it as pretrained:{out})"
+    )
+    return 0
+
+
+def _add_pretrain(sub: Any) -> argparse.ArgumentParser:
+    from fwm_gym.foundation import pretrain
+
+    p = sub.add_parser("pretrain", help="train the foundation dynamics model from scratch on the universe of simulated object worlds")
+    pretrain.add_arguments(p)
+    return p
+
+
+def _run_pretrain(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from fwm_gym.foundation import pretrain
+
+    return pretrain.run(args, progress=progress(args))
 
 
 COMMANDS: dict[str, Command] = {
@@ -482,6 +469,7 @@ COMMANDS: dict[str, Command] = {
     "eval": (_add_eval, _run_eval),
     "fidelity": (_add_fidelity, _fidelity),
     "finetune": (_add_finetune, _run_finetune),
+    "pretrain": (_add_pretrain, _run_pretrain),
 }
 """The subcommands: name -> (add its parser to the subparsers, run it on the parsed arguments)."""
 

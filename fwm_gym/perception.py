@@ -40,7 +40,7 @@ from fwm_gym.latent import centroid, weighted_centroid
 from fwm_gym.segment import Segmentation, Segmenter
 from fwm_gym.spec import WorldSpec
 
-__all__ = ["Gathered", "gather", "Perception", "to_rgb_frame", "is_image_space", "frames_from_options", "RESET_OPTIONS"]
+__all__ = ["EpisodeTooShortError", "Gathered", "gather", "Perception", "to_rgb_frame", "is_image_space", "frames_from_options", "RESET_OPTIONS"]
 
 
 def to_rgb_frame(frame: Any) -> np.ndarray:
@@ -104,6 +104,12 @@ class Gathered:
     tries: int = 1
 
 
+class EpisodeTooShortError(RuntimeError, ValueError):
+    """The real env's episodes end before the reset frames are gathered: a ``RuntimeError`` (a
+    start that can be tried again) and a ``ValueError`` (the history asked for is too long for
+    the env: one line on the command line)."""
+
+
 def gather(
     env: gym.Env,
     m: int,
@@ -122,7 +128,7 @@ def gather(
     random stream, so the result still depends on ``seed`` alone), takes ``burn_in`` steps,
     then records ``m`` frames. While ``in_view(last frame)`` is false, it steps on, the window
     sliding, at most ``max_wait`` extra steps. A try whose episode ends before that is over is
-    dropped; after ``max_tries`` such tries it raises ``RuntimeError``.
+    dropped; after ``max_tries`` such tries it raises :class:`EpisodeTooShortError`.
 
     Args:
         frame_of: the frame of an observation (default: the observation itself).
@@ -153,7 +159,7 @@ def gather(
             ended = terminated or truncated
             if len(frames) > m:  # still waiting for the objects to come into view
                 frames, actions, infos, waited = frames[1:], actions[1:], infos[1:], waited + 1
-    raise RuntimeError(f"The real env ended within {burn_in + m} steps (plus up to {max_wait} waiting) in {max_tries} tries; lower history m")
+    raise EpisodeTooShortError(f"The real env ended within {burn_in + m} steps (plus up to {max_wait} waiting) in {max_tries} tries; lower history m")
 
 
 class Perception:
@@ -200,7 +206,7 @@ class Perception:
         ``options`` (:func:`frames_from_options`), or :func:`gather`-ed from ``env`` under
         ``policy``, waiting up to ``max_wait`` steps for every object to come into view."""
         if options:
-            frames, actions = frames_from_options(options, env.action_space, self.frame)
+            frames, actions = frames_from_options(options, env.action_space, self.frame, m)
             return frames, actions, {"reset_waited": 0}
         got = gather(env, m, policy, seed=seed, in_view=self.in_view, max_wait=max_wait, frame_of=lambda obs: self.real_frame(env, obs))
         info: dict[str, Any] = {"reset_waited": got.waited}
@@ -251,11 +257,12 @@ class Perception:
             out.append(centroid(seg.masks[i]) if seg.weights is None else weighted_centroid(seg.weights[i]))
         return out
 
-    def latents(self, segs: Sequence[Segmentation]) -> tuple[np.ndarray, int]:
+    def latents(self, segs: Sequence[Segmentation], frames: Sequence[np.ndarray] | None = None) -> tuple[np.ndarray, int]:
         """``(T, n, 2)`` centroids of the spec's objects, and how many were backfilled.
 
         Every object must be visible in the last frame; one hidden in an earlier frame takes
-        its next visible position (counted).
+        its next visible position (counted). With the ``frames`` the error says why an object
+        may be missing (a grayscale frame, a frame of one colour).
         """
         points = [self.points(s) for s in segs]
         names = self.world_spec.object_names
@@ -263,7 +270,8 @@ class Perception:
         missing = [n for n, p in zip(names, last) if p is None]
         if missing:
             seen = [n for n, p in zip(names, last) if p is not None]
-            raise ValueError(f"Segmentation found no {missing} in the last reset frame (objects found: {seen})")
+            why = self._why_missing(frames[-1], missing) if frames else ""
+            raise ValueError(f"Segmentation found no {missing} in the last reset frame (objects found: {seen}){why}")
         backfilled = 0
         for t in range(len(points) - 2, -1, -1):
             for i, p in enumerate(points[t]):
@@ -272,28 +280,70 @@ class Perception:
                     backfilled += 1
         return np.asarray(points, float), backfilled
 
+    def _why_missing(self, frame: np.ndarray, missing: Sequence[str]) -> str:
+        """A hint at why ``missing`` objects were not found in ``frame`` (or ``""``)."""
+        frame = np.asarray(frame)
+        if frame.ndim != 3 or frame.shape[2] != 3 or not frame.size:
+            return ""
+        pixels = frame.reshape(-1, 3)
+        if (pixels == pixels[0]).all():
+            return f": the frame is one colour everywhere {tuple(int(v) for v in pixels[0])}, nothing is drawn in it"
+        if (pixels[:, 0] == pixels[:, 1]).all() and (pixels[:, 1] == pixels[:, 2]).all():
+            coloured = [n for n in missing if any(len(set(c)) > 1 for c in self.world_spec.object(n).colors)]
+            if coloured:
+                return (
+                    ": the frame is grayscale (R = G = B everywhere: a gray render, or a 1-channel observation made RGB), while "
+                    f"{coloured} are found by their colours {[self.world_spec.object(n).colors for n in coloured]}; "
+                    "hand in colour frames, or use a spec whose colours are the objects' gray levels"
+                )
+        return ""
+
 
 RESET_OPTIONS = ("frames", "actions")
 
 
 def frames_from_options(
-    options: dict[str, Any], action_space: gym.Space, to_frame: Callable[[Any], np.ndarray]
+    options: dict[str, Any], action_space: gym.Space, to_frame: Callable[[Any], np.ndarray], m: int | None = None
 ) -> tuple[list[np.ndarray], list[Any]]:
     """The frames and actions handed to ``reset`` through ``options``, checked.
 
-    ``options["frames"]`` is a non-empty sequence of frames (or an array of them),
-    ``options["actions"]`` the ``len(frames) - 1`` actions between them, each in ``action_space``.
+    ``options["frames"]`` is a non-empty sequence of frames (or an array of them): at most
+    ``m`` (the env's history; more is a ``ValueError``), and fewer give a shorter history
+    (``info["real_frames"]`` says how many were used). ``options["actions"]`` is the
+    ``len(frames) - 1`` actions between them, each in ``action_space`` (it may be left out
+    with one frame).
     """
-    unknown = set(options) - set(RESET_OPTIONS)
-    if unknown or "frames" not in options:
-        raise ValueError(f"Unknown reset options {sorted(options)}; expected 'frames' and 'actions' (or no options)")
+    if not isinstance(options, dict):
+        raise ValueError(f"Expected reset options to be a dict, got {type(options).__name__}")
+    unknown = sorted(set(options) - set(RESET_OPTIONS), key=str)
+    if unknown:
+        raise ValueError(f"Unknown reset options {unknown}; expected 'frames' and 'actions' (or no options)")
+    if "frames" not in options:
+        raise ValueError("Expected options['frames'] with options['actions']: the actions are those between the frames handed in")
     raw = options["frames"]
     if isinstance(raw, np.ndarray) and raw.ndim in (3, 4):
         raw = list(raw)
     if not isinstance(raw, (list, tuple)) or not raw:
         raise ValueError(f"Expected options['frames'] to be a non-empty sequence of frames, got {type(raw).__name__}")
-    frames = [to_frame(f) for f in raw]
-    actions = list(options.get("actions", []))
+    if m is not None and len(raw) > m:
+        raise ValueError(
+            f"Expected at most m={m} frames in options['frames'] (the env's history), got {len(raw)}; "
+            f"pass the last {m}, or make the env with history={len(raw)}"
+        )
+    frames = []
+    for i, f in enumerate(raw):
+        try:
+            frames.append(to_frame(f))
+        except ValueError as exc:
+            raise ValueError(f"options['frames'][{i}]: {exc}") from None
+    if "actions" not in options and len(frames) > 1:
+        raise ValueError(f"Expected options['actions']: the {len(frames) - 1} actions between the {len(frames)} frames, got none")
+    given = options.get("actions", [])
+    if given is None:
+        raise ValueError(f"Expected options['actions'] to be the {len(frames) - 1} actions between the {len(frames)} frames, got None")
+    if isinstance(given, (str, bytes)) or not hasattr(given, "__len__") or not hasattr(given, "__iter__"):
+        raise ValueError(f"Expected options['actions'] to be a sequence of {len(frames) - 1} actions, got {type(given).__name__}")
+    actions = list(given)
     if len(actions) != len(frames) - 1:
         raise ValueError(f"Expected {len(frames) - 1} actions between {len(frames)} frames in options['actions'], got {len(actions)}")
     for a in actions:

@@ -38,18 +38,24 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
+import reprlib
 import types
-from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, NewType, TypeVar, Union, get_args, get_origin, get_type_hints
 
 __all__ = [
     "PREDICATES",
+    "MAX_DEPTH",
+    "MAX_PREDICATE_DEPTH",
     "Axis",
+    "FieldError",
     "Latent",
     "ObjectName",
     "Predicate",
     "PredicateSpec",
+    "brief",
+    "check_depth",
     "check_objects",
     "check_params",
     "holds",
@@ -66,6 +72,52 @@ Axis = Literal["x", "y"]
 _F = TypeVar("_F", bound=Callable[..., bool])
 # bool is a subclass of int: it is refused where a number is expected (``True`` is no angle).
 _SCALARS: dict[Any, str] = {float: "a number", int: "an integer", str: "a string", bool: "a boolean"}
+MAX_DEPTH = 32
+"""The deepest nesting of lists and objects a spec's JSON may have (the shipped ones: 7)."""
+MAX_PREDICATE_DEPTH = 8
+"""The deepest nesting of predicates (``not`` of ``all_of`` of ...: 4)."""
+
+Check = Callable[[Mapping[str, Any]], Iterable[tuple[str, str]]]
+
+_brief_repr = reprlib.Repr()
+_brief_repr.maxlevel, _brief_repr.maxstring, _brief_repr.maxother = 3, 60, 60
+_brief_repr.maxlist = _brief_repr.maxtuple = _brief_repr.maxdict = 6
+
+
+def brief(value: Any) -> str:
+    """A short ``repr`` of a JSON value for a message (never the whole of a huge or deep one)."""
+    return _brief_repr.repr(value)
+
+
+class FieldError(ValueError):
+    """A ``ValueError`` about one field of a spec's dataclass; whoever parses the JSON puts the
+    path of the dataclass before ``field`` (``objects[1]`` + ``name``)."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"{field}: {message}")
+        self.field, self.message = field, message
+
+
+def check_depth(value: Any, path: str = "", limit: int = MAX_DEPTH) -> None:
+    """``ValueError`` (naming the JSON path) if ``value`` nests lists and objects deeper than
+    ``limit``, or an object has a key that is not a string. Iterative: any depth is refused
+    without recursion."""
+    stack: list[tuple[Any, str, int]] = [(value, path, 0)]
+    while stack:
+        v, where, depth = stack.pop()
+        items: Iterable[tuple[str, Any]]
+        if isinstance(v, Mapping):
+            for k in v:
+                if not isinstance(k, str):
+                    raise ValueError(f"{where or '$'}: expected string keys, got {brief(k)}")
+            items = ((_at(where, k), x) for k, x in v.items())
+        elif isinstance(v, (list, tuple)):
+            items = ((f"{where}[{i}]", x) for i, x in enumerate(v))
+        else:
+            continue
+        if depth >= limit:
+            raise ValueError(f"{where or '$'}: nested deeper than {limit} levels of lists and objects")
+        stack.extend((x, w, depth + 1) for w, x in items)
 
 
 @dataclass(frozen=True)
@@ -77,12 +129,15 @@ class Predicate:
         fn: ``fn(latent, frame_size, **params) -> bool``.
         hints: each keyword parameter's annotation, in signature order.
         required: the parameters without a default.
+        check: ``check(params) -> [(param, problem), ...]``: what the types do not say (an
+            angle in range, a non-empty list); ``None``: nothing.
     """
 
     name: str
     fn: Callable[..., bool]
     hints: Mapping[str, Any]
     required: tuple[str, ...]
+    check: Check | None = None
 
 
 PREDICATES: dict[str, Predicate] = {}
@@ -141,8 +196,9 @@ def _supported(hint: Any) -> bool:
     return get_origin(hint) is Sequence and _supported(get_args(hint)[0])
 
 
-def predicate(name: str) -> Callable[[_F], _F]:
-    """Register ``fn(latent, frame_size, *, <params>) -> bool`` as predicate kind ``name``.
+def predicate(name: str, check: Check | None = None) -> Callable[[_F], _F]:
+    """Register ``fn(latent, frame_size, *, <params>) -> bool`` as predicate kind ``name``
+    (``check``: :attr:`Predicate.check`, run on the parameters given, when a spec loads).
 
     Raises:
         ValueError: if ``name`` is taken.
@@ -163,7 +219,7 @@ def predicate(name: str) -> Callable[[_F], _F]:
             if not _supported(hint):
                 raise TypeError(f"Expected a supported annotation for parameter {param!r} of predicate {name!r}, got {hint!r}")
         required = tuple(p.name for p in params[2:] if p.default is p.empty)
-        PREDICATES[name] = Predicate(name, fn, types.MappingProxyType(hints), required)
+        PREDICATES[name] = Predicate(name, fn, types.MappingProxyType(hints), required, check)
         return fn
 
     return register
@@ -178,14 +234,29 @@ def _entry(kind: Any, where: str) -> Predicate:
 
 def _parse_params(kind: Any, params: Any, path: str) -> Mapping[str, Any]:
     entry = _entry(kind, _at(path, "kind"))
-    return check_params(params, entry.hints, entry.required, f"predicate {kind!r}", _at(path, "params"))
+    where = _at(path, "params")
+    if isinstance(params, Mapping):
+        check_depth(params, where)  # before parsing: a chain of 200 nots is refused, not a RecursionError
+    checked = check_params(params, entry.hints, entry.required, f"predicate {kind!r}", where)
+    for name, problem in entry.check(checked) if entry.check else ():
+        raise ValueError(f"{where}.{name}: {problem}")
+    if _depth(checked) >= MAX_PREDICATE_DEPTH:
+        raise ValueError(f"{where}: predicates nested deeper than {MAX_PREDICATE_DEPTH} levels")
+    return checked
+
+
+def _depth(params: Mapping[str, Any]) -> int:
+    """How deep the predicates among ``params`` nest (0: none)."""
+    nested = [v for v in params.values() if isinstance(v, PredicateSpec)]
+    nested += [x for v in params.values() if isinstance(v, tuple) for x in v if isinstance(x, PredicateSpec)]
+    return 1 + max(_depth(p.params) for p in nested) if nested else 0
 
 
 def check_params(params: Any, hints: Mapping[str, Any], required: Sequence[str], what: str, where: str) -> Mapping[str, Any]:
     """The parameters of a registered kind (a predicate, a reward: ``what`` names it in errors),
     checked against its ``hints`` and frozen; errors name the JSON path ``where``."""
     if not isinstance(params, Mapping):
-        raise ValueError(f"{where}: expected an object of parameters, got {params!r}")
+        raise ValueError(f"{where}: expected an object of parameters, got {brief(params)}")
     for name in params:
         if name not in hints:
             raise ValueError(f"{where}.{name}: unknown parameter of {what}; expected one of {', '.join(hints)}")
@@ -202,6 +273,8 @@ def parse_value(value: Any, hint: Any, path: str = "") -> Any:
     (from objects with exactly their fields), ``X | None`` and ``tuple[X, ...]`` or ``tuple[X, Y]``.
     Lists become tuples, integers become floats where a float is expected.
 
+    Numbers must be finite (a NaN threshold would make every comparison false).
+
     Raises:
         ValueError: naming the JSON ``path`` of the first value that does not fit.
     """
@@ -216,28 +289,36 @@ def parse_value(value: Any, hint: Any, path: str = "") -> Any:
         return parse_value(value, inner, path)
     if origin is Literal:
         if not any(type(value) is type(a) and value == a for a in args):
-            raise ValueError(f"{where}: expected one of {', '.join(map(repr, args))}, got {value!r}")
+            raise ValueError(f"{where}: expected one of {', '.join(map(repr, args))}, got {brief(value)}")
         return value
     if origin is tuple or origin is Sequence:
         if not isinstance(value, (list, tuple)):
-            raise ValueError(f"{where}: expected a list, got {value!r}")
+            raise ValueError(f"{where}: expected a list, got {brief(value)}")
         if origin is tuple and args[-1] is not Ellipsis:
             if len(value) != len(args):
-                raise ValueError(f"{where}: expected a list of {len(args)} items, got {value!r}")
+                raise ValueError(f"{where}: expected a list of {len(args)} items, got {brief(value)}")
             return tuple(parse_value(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
         return tuple(parse_value(v, args[0], f"{path}[{i}]") for i, v in enumerate(value))
     scalar = str if hint is ObjectName else hint
     if scalar in _SCALARS:
         expected = (int, float) if scalar is float else scalar
         if not isinstance(value, expected) or (isinstance(value, bool) and scalar is not bool):
-            raise ValueError(f"{where}: expected {_SCALARS[scalar]}, got {value!r}")
-        return float(value) if scalar is float else value
+            raise ValueError(f"{where}: expected {_SCALARS[scalar]}, got {brief(value)}")
+        if scalar is not float:
+            return value
+        try:
+            number = float(value)
+        except OverflowError:
+            number = math.inf
+        if not math.isfinite(number):
+            raise ValueError(f"{where}: expected a finite number, got {brief(value)}")
+        return number
     raise TypeError(f"{where}: unsupported annotation {hint!r}")
 
 
 def _parse_dataclass(value: Any, cls: type[Any], path: str) -> Any:
     if not isinstance(value, Mapping):
-        raise ValueError(f"{path or 'value'}: expected an object, got {value!r}")
+        raise ValueError(f"{path or 'value'}: expected an object, got {brief(value)}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(value) - set(fields))
     if unknown:
@@ -252,6 +333,10 @@ def _parse_dataclass(value: Any, cls: type[Any], path: str) -> Any:
     kwargs = {name: parse_value(v, hints[name], _at(path, name)) for name, v in value.items()}
     try:
         return cls(**kwargs)
+    except FieldError as exc:
+        if not path:
+            raise
+        raise ValueError(f"{_at(path, exc.field)}: {exc.message}") from None
     except ValueError as exc:
         if not path:
             raise
@@ -296,7 +381,38 @@ def pole_angle(latent: Latent, cart: str, pole: str, frame_size: tuple[int, int]
     return math.atan2(px - cx, pivot_y - py)
 
 
-@predicate("pole_angle")
+def _check_pole_angle(params: Mapping[str, Any]) -> Iterator[tuple[str, str]]:
+    if params["cart"] == params["pole"]:
+        yield "pole", f"expected an object other than the cart, got {params['pole']!r} twice"
+    if not 0 < params["max_abs_angle"] <= math.pi:
+        yield "max_abs_angle", f"expected an angle in (0, pi] radians, got {params['max_abs_angle']!r}"
+    if not -1 <= params.get("pivot_dy", 0.0) <= 1:
+        yield "pivot_dy", f"expected a fraction of the frame height in [-1, 1], got {params['pivot_dy']!r}"
+
+
+def _check_coord_range(params: Mapping[str, Any]) -> Iterator[tuple[str, str]]:
+    low, high = params.get("low", -math.inf), params.get("high", math.inf)
+    if not low < high:
+        yield "high", f"expected low < high, got low={low!r}, high={high!r}"
+    if not params.get("scale", 1.0) > 0:
+        yield "scale", f"expected a scale > 0, got {params['scale']!r}"
+
+
+def _check_min_distance(params: Mapping[str, Any]) -> Iterator[tuple[str, str]]:
+    if not params["others"]:
+        yield "others", "expected at least one other object"
+    elif params["object"] in params["others"]:
+        yield "others", f"expected objects other than {params['object']!r} itself"
+    if not 0 <= params["threshold"] <= 1:
+        yield "threshold", f"expected a fraction of the frame's larger side in [0, 1], got {params['threshold']!r}"
+
+
+def _check_some(params: Mapping[str, Any]) -> Iterator[tuple[str, str]]:
+    if not params["predicates"]:
+        yield "predicates", "expected at least one predicate"
+
+
+@predicate("pole_angle", _check_pole_angle)
 def _pole_upright(
     latent: Latent, frame_size: tuple[int, int], *, cart: ObjectName, pole: ObjectName, max_abs_angle: float, pivot_dy: float = 0.0
 ) -> bool:
@@ -304,7 +420,7 @@ def _pole_upright(
     return abs(pole_angle(latent, cart, pole, frame_size, pivot_dy)) < max_abs_angle
 
 
-@predicate("coord_range")
+@predicate("coord_range", _check_coord_range)
 def _coord_range(
     latent: Latent,
     frame_size: tuple[int, int],
@@ -320,7 +436,7 @@ def _coord_range(
     return low < latent[object][index] / extent * scale < high
 
 
-@predicate("min_distance")
+@predicate("min_distance", _check_min_distance)
 def _min_distance(latent: Latent, frame_size: tuple[int, int], *, object: ObjectName, others: Sequence[ObjectName], threshold: float) -> bool:
     """Every other object's centroid is farther than ``threshold`` (fraction of the larger side)."""
     x, y = latent[object]
@@ -328,13 +444,13 @@ def _min_distance(latent: Latent, frame_size: tuple[int, int], *, object: Object
     return all(math.hypot(latent[o][0] - x, latent[o][1] - y) > limit for o in others)
 
 
-@predicate("all_of")
+@predicate("all_of", _check_some)
 def _all_of(latent: Latent, frame_size: tuple[int, int], *, predicates: Sequence[PredicateSpec]) -> bool:
     """Every nested predicate holds."""
     return all(holds(p, latent, frame_size) for p in predicates)
 
 
-@predicate("any_of")
+@predicate("any_of", _check_some)
 def _any_of(latent: Latent, frame_size: tuple[int, int], *, predicates: Sequence[PredicateSpec]) -> bool:
     """At least one nested predicate holds."""
     return any(holds(p, latent, frame_size) for p in predicates)

@@ -5,7 +5,9 @@ predictor must forecast, the safety predicate of the paper, reward and terminati
 fragments of Algorithm 1 and the defaults (history length ``m``, horizon ``k``, frame size). It
 holds only names, numbers and strings, so it round-trips through JSON and can live in a
 Gymnasium ``EnvSpec``'s kwargs. :meth:`WorldSpec.from_dict` checks every key and type against
-the dataclasses' annotations and names the JSON path of the first error.
+the dataclasses' annotations, then that the values make sense (finite numbers, sizes and
+counts in range, the prompt's format fields, object names, nesting depth), and names the JSON
+path of the first error (``objects[1].name: ...``): a spec that loads round-trips through JSON.
 
 Example:
     >>> spec = load_spec("cartpole")
@@ -23,16 +25,21 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import re
+import string
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from fwm_gym.constraints import RigidLink, check_constraint
-from fwm_gym.predicates import Axis, PredicateSpec, check_objects, parse_value
+from fwm_gym.predicates import Axis, FieldError, PredicateSpec, brief, check_depth, check_objects, parse_value
 from fwm_gym.rewards import RewardSpec, check_reward_objects
 
 __all__ = [
+    "LIMITS",
     "ObjectSpec",
     "PredicateSpec",
     "PromptSpec",
@@ -44,16 +51,61 @@ __all__ = [
 ]
 
 _COORDS: tuple[Axis, ...] = ("x", "y")
+_NAME = re.compile(r"[a-z_][a-z0-9_]*")
+
+LIMITS: dict[str, int] = {
+    "frame_side": 4096,  # px per side of frame_size (a frame of 4096x4096 is 48 MiB)
+    "objects": 64,
+    "colors": 64,  # per object
+    "name": 64,  # characters of an object's name
+    "text": 100_000,  # characters of a prompt fragment
+    "history": 10_000,  # m
+    "horizon": 100_000,  # k
+    "max_episode_steps": 1_000_000_000,
+}
+"""The largest values a world spec may hold (see :class:`WorldSpec`)."""
 
 
-def _rgb(value: Any, what: str) -> tuple[int, int, int]:
+def _rgb(value: Any, what: str, field: str) -> tuple[int, int, int]:
     try:
         rgb = tuple(int(v) for v in value)
-    except TypeError as exc:
-        raise ValueError(f"Expected {what} to be an RGB triple, got {value!r}") from exc
+    except (TypeError, ValueError, OverflowError):
+        raise FieldError(field, f"expected {what} to be an RGB triple, got {brief(value)}") from None
     if len(rgb) != 3 or not all(0 <= v <= 255 for v in rgb):
-        raise ValueError(f"Expected {what} to be an RGB triple in [0, 255], got {value!r}")
+        raise FieldError(field, f"expected {what} to be an RGB triple in [0, 255], got {brief(value)}")
     return rgb
+
+
+def _check_format(template: Any, field: str, allowed: str, sample: Any) -> None:
+    """``template`` formats with only the field ``{allowed}`` (no attribute, index, nested field
+    or width past 99), on one line."""
+    if not isinstance(template, str):
+        raise FieldError(field, f"expected a string, got {brief(template)}")
+    if len(template) > LIMITS["text"]:
+        raise FieldError(field, f"expected at most {LIMITS['text']} characters, got {len(template)}")
+    if "\n" in template:
+        raise FieldError(field, f"expected a single-line fragment (each step is one line), got {brief(template)}")
+    try:
+        for _, name, spec, _ in string.Formatter().parse(template):
+            if name is not None and name != allowed:
+                raise FieldError(field, f"expected only the field {{{allowed}}}, got {{{name}}} in {brief(template)}")
+            if spec and ("{" in spec or any(len(d) > 2 for d in re.findall(r"\d+", spec))):
+                raise FieldError(field, f"expected a plain format spec (a width below 100) for {{{allowed}}}, got {spec!r}")
+        template.format(**{allowed: sample})
+    except FieldError:
+        raise
+    except (KeyError, IndexError, ValueError, TypeError, AttributeError) as exc:
+        raise FieldError(field, f"expected a format string using only the field {{{allowed}}}, got {brief(template)} ({exc})") from None
+
+
+def _in_range(value: Any, field: str, low: float, high: float, what: str) -> None:
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or not (isinstance(value, int) or math.isfinite(value))
+        or not low <= value <= high
+    ):
+        raise FieldError(field, f"expected {what} in [{low}, {high}], got {brief(value)}")
 
 
 @dataclass(frozen=True)
@@ -75,15 +127,20 @@ class ObjectSpec:
     coords: tuple[Axis, ...] = _COORDS
 
     def __post_init__(self) -> None:
-        if not self.name.isidentifier() or self.name != self.name.lower():
-            raise ValueError(f"Expected a lower-case identifier as object name, got {self.name!r}")
-        colors = tuple(_rgb(c, f"colour of object {self.name!r}") for c in self.colors)
+        if not isinstance(self.name, str) or len(self.name) > LIMITS["name"] or not _NAME.fullmatch(self.name):
+            raise FieldError(
+                "name", f"expected a lower-case identifier [a-z_][a-z0-9_]* of at most {LIMITS['name']} characters, got {brief(self.name)}"
+            )
+        raw = tuple(self.colors)
+        if len(raw) > LIMITS["colors"]:
+            raise FieldError("colors", f"expected at most {LIMITS['colors']} colours for object {self.name!r}, got {len(raw)}")
+        colors = tuple(_rgb(c, f"colour of object {self.name!r}", f"colors[{i}]") for i, c in enumerate(raw))
         if not colors:
-            raise ValueError(f"Expected at least one colour for object {self.name!r}, got none")
+            raise FieldError("colors", f"expected at least one colour for object {self.name!r}, got none")
         object.__setattr__(self, "colors", colors)
         coords = tuple(self.coords)
         if not coords or any(c not in _COORDS for c in coords) or len(set(coords)) != len(coords):
-            raise ValueError(f"Expected coords of object {self.name!r} to be a non-empty subset of {_COORDS}, got {self.coords!r}")
+            raise FieldError("coords", f"expected coords of object {self.name!r} to be a non-empty subset of {_COORDS}, got {brief(self.coords)}")
         object.__setattr__(self, "coords", tuple(c for c in _COORDS if c in coords))
 
 
@@ -112,16 +169,13 @@ class PromptSpec:
     action_format: str = "action={a}"
 
     def __post_init__(self) -> None:
-        if not 1 <= int(self.decimals) <= 4:
-            raise ValueError(f"Expected 1 <= decimals <= 4, got {self.decimals!r}")
+        if isinstance(self.decimals, bool) or not isinstance(self.decimals, int) or not 1 <= self.decimals <= 4:
+            raise FieldError("decimals", f"expected 1 <= decimals <= 4, got {brief(self.decimals)}")
+        if not isinstance(self.r1, str) or len(self.r1) > LIMITS["text"]:
+            raise FieldError("r1", f"expected a string of at most {LIMITS['text']} characters, got {brief(self.r1)}")
         for name in ("r2", "r3"):
-            template = getattr(self, name)
-            try:
-                template.format(t=0)
-            except (KeyError, IndexError) as exc:
-                raise ValueError(f"Expected {name} to use only the field {{t}}, got {template!r}") from exc
-        if "\n" in self.r2 or "\n" in self.r3:
-            raise ValueError("Expected r2 and r3 to be single-line fragments (each step is one line)")
+            _check_format(getattr(self, name), name, "t", 0)
+        _check_format(self.action_format, "action_format", "a", "1")
 
 
 @dataclass(frozen=True)
@@ -165,31 +219,43 @@ class WorldSpec:
     constraints: tuple[RigidLink, ...] = ()
 
     def __post_init__(self) -> None:
-        h, w = (int(v) for v in self.frame_size)
-        if h < 8 or w < 8:
-            raise ValueError(f"Expected a frame size of at least 8x8, got {self.frame_size!r}")
+        side = LIMITS["frame_side"]
+        try:
+            h, w = (int(v) for v in self.frame_size)
+        except (TypeError, ValueError, OverflowError):
+            raise FieldError("frame_size", f"expected a frame size (height, width), got {brief(self.frame_size)}") from None
+        if not (8 <= h <= side and 8 <= w <= side):
+            raise FieldError("frame_size", f"expected a frame size of at least 8x8 and at most {side}x{side}, got {brief(self.frame_size)}")
         object.__setattr__(self, "frame_size", (h, w))
-        object.__setattr__(self, "background", _rgb(self.background, "background"))
+        object.__setattr__(self, "background", _rgb(self.background, "background", "background"))
         objects = tuple(self.objects)
         if not objects:
-            raise ValueError("Expected at least one object in the world spec, got none")
+            raise FieldError("objects", "expected at least one object in the world spec, got none")
+        if len(objects) > LIMITS["objects"]:
+            raise FieldError("objects", f"expected at most {LIMITS['objects']} objects, got {len(objects)}")
         names = [o.name for o in objects]
-        if len(set(names)) != len(names):
-            raise ValueError(f"Expected unique object names, got {names!r}")
+        for i, n in enumerate(names):
+            if n in names[:i]:
+                raise FieldError(f"objects[{i}].name", f"expected unique object names, got {n!r} twice")
         object.__setattr__(self, "objects", objects)
-        if int(self.history) < 1:
-            raise ValueError(f"Expected history m >= 1, got {self.history!r}")
-        if int(self.horizon) < 1:
-            raise ValueError(f"Expected horizon k >= 1, got {self.horizon!r}")
-        if not 0 < float(self.max_step_fraction) <= 1:
-            raise ValueError(f"Expected 0 < max_step_fraction <= 1, got {self.max_step_fraction!r}")
+        _in_range(self.history, "history", 1, LIMITS["history"], "history m, an integer,")
+        _in_range(self.horizon, "horizon", 1, LIMITS["horizon"], "horizon k, an integer,")
+        _in_range(self.max_episode_steps, "max_episode_steps", 1, LIMITS["max_episode_steps"], "an integer")
+        for name in ("history", "horizon", "max_episode_steps"):
+            if not isinstance(getattr(self, name), int):
+                raise FieldError(name, f"expected an integer, got {brief(getattr(self, name))}")
+        if isinstance(self.max_step_fraction, bool) or not isinstance(self.max_step_fraction, (int, float)) or not 0 < self.max_step_fraction <= 1:
+            raise FieldError("max_step_fraction", f"expected 0 < max_step_fraction <= 1, got {brief(self.max_step_fraction)}")
         check_objects(self.safety, names, "safety")
         if self.termination is not None:
             check_objects(self.termination, names, "termination")
         check_reward_objects(self.reward, names, "reward")
+        for param, problem in _REWARD_CHECKS.get(self.reward.kind, _no_check)(self.reward.params):
+            raise FieldError(f"reward.params.{param}", problem)
         object.__setattr__(self, "constraints", tuple(self.constraints))
         for i, c in enumerate(self.constraints):
             check_constraint(c, {o.name: o.coords for o in objects}, f"constraints[{i}]")
+            _in_range(c.pivot_dy, f"constraints[{i}].pivot_dy", -1, 1, "a fraction of the frame height")
 
     @property
     def object_names(self) -> tuple[str, ...]:
@@ -214,25 +280,55 @@ class WorldSpec:
         return json.dumps(self.to_dict(), indent=indent, sort_keys=True)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> WorldSpec:
-        """Parse the JSON form, checking every key and type (errors name the JSON path)."""
-        if isinstance(data, dict) and "reward_per_step" in data:
+    def from_dict(cls, data: Mapping[str, Any]) -> WorldSpec:
+        """Parse the JSON form, checking every key, type and value (errors name the JSON path;
+        ``$`` is the top level)."""
+        if not isinstance(data, Mapping):
+            raise ValueError(f"$: expected a JSON object (a world spec), got {type(data).__name__} {brief(data)}")
+        check_depth(data)
+        if "reward_per_step" in data:
             if "reward" in data:
                 raise ValueError("reward_per_step: give either reward or the older reward_per_step, not both")
             data = {**data, "reward": {"kind": "constant", "params": {"value": data["reward_per_step"]}}}
             del data["reward_per_step"]
         known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known if isinstance(data, dict) else set()
+        unknown = sorted(set(data) - known)
         if unknown:
-            raise ValueError(f"Unknown world spec fields {sorted(unknown)}; expected some of {sorted(known)}")
+            raise ValueError(f"{unknown[0]}: Unknown world spec fields {unknown}; expected some of {sorted(known)}")
         data = dict(data)
         reward = RewardSpec.from_dict(data.pop("reward"), "reward") if "reward" in data else None
         spec: WorldSpec = parse_value(data, cls)
         return spec if reward is None else spec.replace(reward=reward)
 
     @classmethod
-    def from_json(cls, text: str) -> WorldSpec:
-        return cls.from_dict(json.loads(text))
+    def from_json(cls, text: str | bytes) -> WorldSpec:
+        """Parse a spec's JSON text (see :meth:`from_dict`); text that is not JSON is a
+        ``ValueError`` too."""
+        try:
+            data = json.loads(text)
+        except RecursionError:
+            raise ValueError(f"$: nested deeper than {MAX_JSON_NESTING} levels of lists and objects") from None
+        except ValueError as exc:  # json.JSONDecodeError, an integer of too many digits, bad UTF-8
+            raise ValueError(f"$: not a JSON document: {exc}") from None
+        return cls.from_dict(data)
+
+
+MAX_JSON_NESTING = 32  # what json.loads could nest is refused by from_dict's check_depth
+
+
+def _no_check(params: Mapping[str, Any]) -> Iterator[tuple[str, str]]:
+    return iter(())
+
+
+def _check_lander(params: Mapping[str, Any]) -> Iterator[tuple[str, str]]:
+    for name in ("half_x", "half_y"):
+        if name in params and not params[name] > 0:
+            yield name, f"expected a half extent > 0 (a fraction of the frame), got {params[name]!r}"
+    if params.get("landing_speed", 0.0) < 0:
+        yield "landing_speed", f"expected a speed >= 0, got {params['landing_speed']!r}"
+
+
+_REWARD_CHECKS = {"lander_shaping": _check_lander}
 
 
 def _plain(value: Any) -> Any:
@@ -260,7 +356,7 @@ def load_spec(spec: str | Path | dict[str, Any] | WorldSpec) -> WorldSpec:
         return WorldSpec.from_dict(spec)
     text = str(spec)
     if text.endswith(".json"):
-        return WorldSpec.from_json(Path(text).read_text())
+        return WorldSpec.from_json(Path(text).read_bytes())
     names = builtin_specs()
     if text not in names:
         raise ValueError(f"Unknown world spec {text!r}; shipped specs: {names} (or pass a .json path)")

@@ -140,7 +140,7 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._warmup_space.seed(int(self._rng.integers(2**31)))
         frames, actions, info = self.perception.reset_frames(self.env, self.m, self._warmup_action, seed, options, self.max_wait_steps)
         segs = self.perception.segment(frames)
-        xy, backfilled = self.perception.latents(segs)
+        xy, backfilled = self.perception.latents(segs, frames)
         self.imagination = Imagination(self.world_spec, frames, actions, segs, xy, self.drop_static, self.slot, self.max_episode_steps)
         self.predictor.reset(self.slot, int(self._rng.integers(2**31)))
         self._frame = frames[-1]

@@ -188,3 +188,9 @@ def test_collect_records_random_actions_with_noise_one(tmp_path, capsys):
         runs[noise] = load_dataset(out, frames=False).actions
     assert runs["1"].shape == runs["0"].shape == (3, 10)
     assert (runs["1"] != runs["0"]).any()
+
+
+def test_a_history_longer_than_the_env_lasts_is_one_line(tmp_path, capsys):
+    argv = ["demo", "--predictor", "constant-velocity", "--beside", "", "--history", "1000000", "--steps", "1", "--out", str(tmp_path)]
+    line = _usage_error(argv, capsys)
+    assert line.startswith("fwm-gym demo: error: The real env ended within") and "lower history m" in line

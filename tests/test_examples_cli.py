@@ -1,3 +1,4 @@
+import json
 import runpy
 import sys
 from pathlib import Path
@@ -14,8 +15,18 @@ def test_demo_writes_real_vs_imagined_picture(tmp_path, capsys):
     assert main(["demo", "--predictor", "constant-velocity", "--steps", "3", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "step  1" in out and "safe=" in out
+    # The real row, then one row per predictor (the pretrained model imagines beside it).
+    assert "constant-velocity predicted" in out and "pretrained predicted" in out and " error " in out
     picture = cv2.imread(str(tmp_path / "real_vs_imagined.png"))
-    assert picture is not None and picture.shape[0] == 200 and picture.shape[1] % 150 == 0
+    assert picture is not None and picture.shape[0] == 300 and picture.shape[1] % 150 == 0
+    record = json.loads((tmp_path / "rollout.json").read_text())
+    assert record["rows"] == ["real", "constant-velocity", "pretrained"]
+    assert all(v is not None and v >= 0 for v in record["mean_error_px"].values())
+
+
+def test_demo_without_a_second_predictor(tmp_path, capsys):
+    assert main(["demo", "--predictor", "constant-velocity", "--beside", "", "--steps", "2", "--out", str(tmp_path)]) == 0
+    assert cv2.imread(str(tmp_path / "real_vs_imagined.png")).shape[0] == 200
 
 
 @pytest.mark.slow

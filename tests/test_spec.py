@@ -62,3 +62,86 @@ def test_unknown_spec_name():
 def test_predicate_spec_is_hashable():
     params = {"object": "r", "others": ["a", "b"], "threshold": 1}
     assert hash(PredicateSpec("min_distance", params)) == hash(PredicateSpec("min_distance", dict(params, threshold=1.0)))
+
+
+def _nested_not(n):
+    p = {"kind": "pole_angle", "params": {"cart": "cart", "pole": "pole", "max_abs_angle": 0.5}}
+    for _ in range(n):
+        p = {"kind": "not", "params": {"predicate": p}}
+    return p
+
+
+def _deep_list(n):
+    v = [0, 0, 0]
+    for _ in range(n):
+        v = [v]
+    return v
+
+
+@pytest.mark.parametrize(
+    "path, value, message",
+    [
+        (("safety", "params", "max_abs_angle"), float("nan"), r"^safety\.params\.max_abs_angle: expected a finite number"),
+        (("safety", "params", "max_abs_angle"), -0.5, r"^safety\.params\.max_abs_angle: expected an angle in \(0, pi\]"),
+        (("safety", "params", "pivot_dy"), float("nan"), r"^safety\.params\.pivot_dy: expected a finite number"),
+        (
+            ("termination", "params", "predicates", 0, "params", "max_abs_angle"),
+            float("inf"),
+            r"^termination\.params\.predicates\[0\]\.params\.max_abs_angle: ",
+        ),
+        (
+            ("termination", "params", "predicates", 1, "params", "high"),
+            -1.0,
+            r"^termination\.params\.predicates\[1\]\.params\.high: expected low < high",
+        ),
+        (("reward", "params", "value"), float("nan"), r"^reward\.params\.value: expected a finite number"),
+        (("max_episode_steps",), 0, r"^max_episode_steps: expected an integer in \[1, "),
+        (("max_episode_steps",), -5, r"^max_episode_steps: "),
+        (("history",), 10**6, r"^history: expected history m"),
+        (("frame_size",), [10**9, 10**9], r"^frame_size: expected a frame size of at least 8x8 and at most 4096x4096"),
+        (("max_step_fraction",), float("nan"), r"^max_step_fraction: expected a finite number"),
+        (("prompt", "action_format"), "{b}", r"^prompt\.action_format: expected only the field \{a\}"),
+        (("prompt", "r2"), "t={t:>999999999}: ", r"^prompt\.r2: expected a plain format spec"),
+        (("prompt", "r3"), "t={", r"^prompt\.r3: expected a format string"),
+        (("prompt", "r3"), "t={t[0]}", r"^prompt\.r3: expected only the field \{t\}"),
+        (("prompt", "action_format"), "a=\n{a}", r"^prompt\.action_format: expected a single-line fragment"),
+        (("objects", 1, "name"), "Pole", r"^objects\[1\]\.name: expected a lower-case identifier \[a-z_\]\[a-z0-9_\]\*"),
+        (("objects", 1, "name"), "pôle", r"^objects\[1\]\.name: "),
+        (("objects", 1, "name"), "cart", r"^objects\[1\]\.name: expected unique object names"),
+        (("objects", 0, "colors", 1), [0, 0, 256], r"^objects\[0\]\.colors\[1\]: expected colour of object 'cart' to be an RGB triple in \[0, 255\]"),
+        (("objects", 0, "colors"), _deep_list(5000), r"^objects\[0\]\.colors(\[0\])+: nested deeper than 32 levels"),
+        (("safety",), _nested_not(200), r"^safety(\.params\.predicate)+(\.params)?: nested deeper"),
+        (("safety",), _nested_not(9), r"^safety(\.params\.predicate)*\.params: predicates nested deeper than 8 levels"),
+        (("constraints", 0, "pivot_dy"), 3.0, r"^constraints\[0\]\.pivot_dy: expected a fraction of the frame height in \[-1, 1\]"),
+    ],
+)
+def test_specs_are_checked_for_sense_and_errors_name_the_path(path, value, message):
+    data = load_spec("cartpole_pymunk").to_dict()
+    node = data
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = value
+    with pytest.raises(ValueError, match=message):
+        WorldSpec.from_dict(data)
+
+
+def test_a_spec_whose_top_level_is_not_an_object_is_a_valueerror(tmp_path):
+    for text in ("[]", "null", "3", '"cartpole"'):
+        (tmp_path / "w.json").write_text(text)
+        with pytest.raises(ValueError, match=r"^\$: expected a JSON object"):
+            load_spec(str(tmp_path / "w.json"))
+    with pytest.raises(ValueError, match=r"^\$: expected a JSON object"):
+        WorldSpec.from_dict([1, 2])  # type: ignore[arg-type]
+
+
+def test_a_lander_reward_needs_extents_above_zero():
+    data = load_spec("gym_lunar_lander").to_dict()
+    data["reward"]["params"]["half_x"] = 0.0
+    with pytest.raises(ValueError, match=r"^reward\.params\.half_x: expected a half extent > 0"):
+        WorldSpec.from_dict(data)
+
+
+def test_every_shipped_spec_loads_and_round_trips():
+    for name in builtin_specs():
+        spec = load_spec(name)
+        assert WorldSpec.from_json(spec.to_json()) == spec

@@ -375,3 +375,35 @@ def test_record_video_on_a_surrogate(tmp_path):
     env.close()
     videos = list((tmp_path / "videos").glob("*.mp4"))
     assert len(videos) == 1 and videos[0].stat().st_size > 1000
+
+
+def test_reset_frames_are_checked_against_m_and_actions_said_plainly(scene):
+    env = FoundationWorldEnv(gym.make("CartPole-v1", render_mode="rgb_array"), predictor="constant-velocity")  # m = 4
+    frames = [scene(cart_x=60.0 + i) for i in range(10)]
+    with pytest.raises(ValueError, match=r"at most m=4 frames in options\['frames'\].*got 10; pass the last 4, or make the env with history=10"):
+        env.reset(options={"frames": frames, "actions": [1] * 9})
+    _, info = env.reset(options={"frames": frames[-4:], "actions": [1] * 3})  # m frames
+    assert info["real_frames"] == 4
+    _, info = env.reset(options={"frames": frames[-2:], "actions": [1]})  # fewer: a shorter history, said in info
+    assert info["real_frames"] == 2
+    with pytest.raises(ValueError, match=r"options\['actions'\] to be the 1 actions between the 2 frames, got None"):
+        env.reset(options={"frames": frames[:2], "actions": None})
+    with pytest.raises(ValueError, match=r"Expected options\['actions'\]: the 1 actions between the 2 frames, got none"):
+        env.reset(options={"frames": frames[:2]})
+    with pytest.raises(ValueError, match=r"options\['actions'\] to be a sequence of 1 actions, got int"):
+        env.reset(options={"frames": frames[:2], "actions": 1})
+    with pytest.raises(ValueError, match=r"Expected options\['frames'\] with options\['actions'\]"):
+        env.reset(options={"actions": [1]})
+    with pytest.raises(ValueError, match=r"options\['frames'\]\[1\]: Expected an \(H, W\)"):
+        env.reset(options={"frames": [frames[0], np.zeros((5, 5, 7), np.uint8)], "actions": [1]})
+    assert env.reset(options={"frames": frames[:1]})[1]["real_frames"] == 1  # one frame needs no actions
+
+
+def test_a_grayscale_reset_frame_says_why_the_objects_are_missing(scene):
+    env = FoundationWorldEnv(gym.make("CartPole-v1", render_mode="rgb_array"), predictor="constant-velocity")
+    gray = scene(cart_x=60.0).mean(axis=2).astype(np.uint8)  # what a gray render gives
+    with pytest.raises(ValueError, match=r"found no \[.*\].*the frame is grayscale \(R = G = B everywhere"):
+        env.reset(options={"frames": [gray]})
+    blank = np.full((100, 150, 3), 255, np.uint8)
+    with pytest.raises(ValueError, match=r"the frame is one colour everywhere \(255, 255, 255\)"):
+        env.reset(options={"frames": [blank]})

@@ -438,7 +438,8 @@ def resolve_predictor(name: str, world: str | World, m: int, **kwargs: Any) -> A
                 f"The {kind} baseline needs trained weights: '{kind}:PATH'; train them with: fwm-gym train --kind {kind} --data DATA --m {m} --out PATH"
             )
         return load_baseline(path.format(m=m), world=get_world(world).name, m=m, kind=kind)
-    return make_predictor(name if kind == "knn" else kind, get_world(world).world_spec, **kwargs)  # knn:DATA keeps its path
+    keep_path = kind in ("knn", "pretrained", "pretrained-sampled")  # knn:DATA, pretrained:WEIGHTS keep their path
+    return make_predictor(name if keep_path else kind, get_world(world).world_spec, **kwargs)
 
 
 def _per_m(name: str) -> bool:

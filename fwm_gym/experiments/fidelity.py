@@ -89,6 +89,8 @@ def check_predictor(name: str) -> str | None:
     from fwm_gym.predict import PREDICTORS
 
     kind, sep, path = name.partition(":")
+    if kind in ("pretrained", "pretrained-sampled"):  # the shipped weights, or pretrained:PATH
+        return None
     if kind in ("mlp", "lstm", "knn"):  # knn:DATA, an experience bank (fwm-gym collect folder)
         return None if path else f"{kind} needs {'an experience bank' if kind == 'knn' else 'trained weights'}: '{kind}:PATH'"
     # LLM modes are further names of make_predictor ("llm-velocity"): passed through, checked
@@ -100,10 +102,10 @@ def check_predictor(name: str) -> str | None:
 
 def is_stochastic(name: str, predictor: Any) -> bool:
     """Whether ``samples`` rollouts per start are run: the LLMs (``llm*``, ``llamacpp``,
-    ``http``), and unseeded predictors."""
+    ``http``), predictors that draw their answers (``sampled``), and unseeded predictors."""
     from fwm_gym.experiments.evaluate import _is_llm
 
-    return _is_llm(name) or not getattr(predictor, "deterministic", True)
+    return _is_llm(name) or bool(getattr(predictor, "sampled", False)) or not getattr(predictor, "deterministic", True)
 
 
 def report_ks(k: int) -> list[int]:

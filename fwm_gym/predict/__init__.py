@@ -36,7 +36,7 @@ __all__ = [
     "make_predictor",
 ]
 
-PREDICTORS = ("llm", *(f"llm-{mode}" for mode in MODES), "llamacpp", "http", *KINDS, "knn")
+PREDICTORS = ("llm", *(f"llm-{mode}" for mode in MODES), "llamacpp", "http", *KINDS, "knn", "pretrained", "pretrained-sampled")
 
 
 def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
@@ -69,6 +69,11 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
       ``on_backend_error``.
     * ``"frozen"``, ``"constant-velocity"``, ``"constant-acceleration"``, ``"linear-fit"``,
       ``"quadratic-fit"`` (least-squares fits over the last frames) — no keywords.
+    * ``"pretrained"`` or ``"pretrained:PATH"`` — the foundation dynamics model pretrained on a
+      universe of simulated object worlds (:class:`~fwm_gym.predict.pretrained.PretrainedPredictor`;
+      default: the shipped weights, or a ``fwm-gym pretrain`` / ``finetune`` file);
+      ``"pretrained-sampled"`` draws each answer from its predicted distribution. Keywords:
+      ``weights`` (unless in the name), ``sample``, ``threads``, ``cache``.
     * ``"knn"`` or ``"knn:PATH"`` — the mean next motion of the nearest real transitions of an
       experience bank (:class:`~fwm_gym.predict.knn.KNNPredictor`). Keywords: ``experience``
       (the folder, unless in the name), ``k``, ``target``.
@@ -88,6 +93,21 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
         if unknown:
             raise ValueError(f"The knn predictor takes k and target, got {sorted(unknown)}")
         return KNNPredictor(path, spec=spec, **kwargs)
+    if name.split(":")[0] in ("pretrained", "pretrained-sampled"):
+        from fwm_gym.predict.pretrained import PretrainedPredictor
+
+        kind, _, path = name.partition(":")
+        kwargs = dict(kwargs)
+        if path and "weights" in kwargs:
+            raise ValueError(f"Give the pretrained predictor's weights once: in the name {name!r} or as weights=, not both")
+        unknown = set(kwargs) - {"weights", "sample", "threads", "cache"}
+        if unknown:
+            raise ValueError(f"The pretrained predictor takes weights, sample, threads and cache, got {sorted(unknown)}")
+        if kind == "pretrained-sampled":
+            kwargs["sample"] = True
+        if path:
+            kwargs["weights"] = path
+        return PretrainedPredictor(spec, **kwargs)
     if name.startswith("llm-"):  # llm-velocity: the embedded LLM in that prompt mode
         return make_predictor("llm", spec, **{"mode": name[len("llm-") :], **kwargs})
     if name in KINDS:
@@ -111,15 +131,13 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
 
             kwargs["experience"] = ExperienceBank.from_dataset(kwargs["experience"], spec)
         lazy = TransformersBackend.from_pretrained(**backend_kwargs)  # the model loads on first use (fork-safe construction)
-        sampling = SamplingConfig(**kwargs.pop("sampling", {}))
-        return LLMPredictor(spec, lazy, sampling=sampling, **kwargs)
+        return LLMPredictor(spec, lazy, sampling=kwargs.pop("sampling", None), **kwargs)  # None / a dict: the mode's defaults
     if name == "llamacpp":
         from fwm_gym.predict.llm.llamacpp_backend import LlamaCppBackend
 
         kwargs = dict(kwargs)
         backend = LlamaCppBackend(**{k: kwargs.pop(k) for k in ("model_path", "n_ctx", "threads") if k in kwargs})
-        sampling = SamplingConfig(**kwargs.pop("sampling", {}))
-        return LLMPredictor(spec, backend, sampling=sampling, **kwargs)
+        return LLMPredictor(spec, backend, sampling=kwargs.pop("sampling", None), **kwargs)
     if name == "http":
         from fwm_gym.predict.llm.http_backend import HTTPBackend
 
@@ -128,8 +146,8 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
             raise ValueError("The http predictor needs base_url, e.g. 'http://127.0.0.1:8000/v1'")
         keys: tuple[str, ...] = ("base_url", "model", "api_key_env", "timeout_s", "retries", "backoff_s", "max_backoff_s", "max_retry_after_s")
         keys += ("max_concurrency", "server", "api", "constrain", "cache_prompt", "system_prompt")
+        keys += ("deadline_s", "max_response_bytes", "breaker_failures", "breaker_cooldown_s")
         http = HTTPBackend(**{k: kwargs.pop(k) for k in keys if k in kwargs})
-        sampling = SamplingConfig(**kwargs.pop("sampling", {}))
         kwargs.setdefault("decoding", "constrained" if http.supports_constrained else "free")  # the server's own grammar where it has one
-        return LLMPredictor(spec, http, sampling=sampling, **kwargs)
+        return LLMPredictor(spec, http, sampling=kwargs.pop("sampling", None), **kwargs)
     raise ValueError(f"Unknown predictor {name!r}; known: {list(PREDICTORS)} (or pass a Predictor instance)")

@@ -25,11 +25,30 @@ trimmed. ``api="auto"`` starts with completions and switches to chat when the se
 
 * One keep-alive HTTP connection per concurrent request is kept and reused (no TCP set-up per
   step); a connection that the server closed while idle is replaced at once, not counted.
-* Every request has a timeout; a failed request (connection error, timeout, HTTP 5xx or 429,
-  a body that is not JSON or not a completion) is retried ``retries`` times with jittered
+* Time is bounded twice: ``timeout_s`` bounds one try as a whole (connecting, sending and
+  reading the whole answer: a server that trickles a byte a second is cut off at
+  ``timeout_s``, not after every byte), and ``deadline_s`` bounds a call with all its tries,
+  backoffs and ``Retry-After`` waits. The LLM predictor also gives each step a deadline (the
+  backend's ``deadline_s`` by default): every request of one step, resamples included, ends
+  by then (:meth:`HTTPBackend.deadline`).
+* A failed try (connection error, timeout, HTTP 5xx or 429, a body that is not JSON or not a
+  completion, an answer over ``max_response_bytes``) is retried ``retries`` times with jittered
   exponential backoff (``backoff_s`` doubling, times a random factor in [0.5, 1.5), at most
   ``max_backoff_s``); a ``Retry-After`` header (seconds or an HTTP date) sets the wait instead,
-  up to ``max_retry_after_s``; then :class:`BackendError` is raised. Retries are logged.
+  up to ``max_retry_after_s``; a wait that would pass the deadline is not waited. Then
+  :class:`BackendError` is raised. Retries are logged.
+* An answer is read up to ``max_response_bytes`` (1 MB by default; a completion of one line
+  is a few hundred bytes): the rest of a larger one is never read (the connection is dropped)
+  and the try fails. The completion text kept (in ``info["predictor"]["answers"]``, in error
+  messages) is cut to :data:`MAX_ANSWER_CHARS` characters. A malformed ``usage`` (NaN, a
+  string, a list, a negative or absurd count) reads as 0 tokens, counted in the answer's
+  ``malformed_usage`` (logged once): it never fails a step.
+* A circuit breaker: after ``breaker_failures`` calls in a row failed (each after its
+  retries), the server is not asked for ``breaker_cooldown_s``: calls fail at once with
+  :class:`CircuitOpenError` (a :class:`BackendError`; counted in ``breaker_skipped``, and in
+  the prediction's ``circuit_open``; logged once per outage). Then one call probes the server:
+  an answer closes the breaker (logged), a failure opens it again. A dead server so costs
+  about two deadlines and a probe per cooldown, not a deadline every step.
 * The API key is read from the environment variable named by ``api_key_env`` (never passed as
   an argument, never logged or shown in ``repr``).
 * ``complete_batch`` / ``generate_numbers_batch`` send the requests of many envs concurrently.
@@ -38,18 +57,22 @@ trimmed. ``api="auto"`` starts with completions and switches to chat when the se
 
 Remote sampling cannot be made deterministic from here (a ``seed`` is sent, which some servers
 honour): rollouts through this backend are not reproducible in general.
+
+The pieces are modules of their own: :mod:`~fwm_gym.predict.llm.http_transport` (kept
+connections, the per-try watchdog, the response-size cap), :mod:`~fwm_gym.predict.llm.http_retry`
+(backoff, ``Retry-After``, the call's and the step's deadlines, the circuit breaker) and
+:mod:`~fwm_gym.predict.llm.http_answers` (reading an answer: its text, its numbers, its ``usage``).
 """
 
 from __future__ import annotations
 
-import email.utils
+import contextlib
 import http.client
 import json
 import logging
+import math
 import os
-import queue
 import random
-import re
 import threading
 import time
 import urllib.parse
@@ -60,12 +83,27 @@ from typing import Any
 import numpy as np
 
 from fwm_gym.predict.llm.backend import BackendBase, BackendError, NumberJob, SamplingConfig
+from fwm_gym.predict.llm.http_answers import MAX_ANSWER_CHARS, completion_text, numbers_in, regex_for, short, trim_echo, usage_counts
+from fwm_gym.predict.llm.http_retry import Breaker, CircuitOpenError, DeadlinePassed, Deadlines, Refused, backoff_delay, retry_after_s
+from fwm_gym.predict.llm.http_transport import Pool, TooLarge, Watchdog, exchange
 from fwm_gym.predict.llm.llamacpp_backend import gbnf_for
 from fwm_gym.predict.llm.prompt import NumberGrammar
 
-__all__ = ["HTTPBackend", "BackendError", "SERVERS", "APIS", "CHAT_SYSTEM_PROMPT", "regex_for", "backoff_delay", "retry_after_s"]
+__all__ = [
+    "HTTPBackend",
+    "BackendError",
+    "CircuitOpenError",
+    "SERVERS",
+    "APIS",
+    "CHAT_SYSTEM_PROMPT",
+    "MAX_ANSWER_CHARS",
+    "regex_for",
+    "backoff_delay",
+    "retry_after_s",
+]
 
 logger = logging.getLogger(__name__)
+_Watchdog = Watchdog  # its name here before the split into modules (tests patch its IDLE_S)
 
 SERVERS = ("auto", "llama.cpp", "vllm", "openai")
 APIS = ("auto", "completions", "chat")
@@ -77,98 +115,6 @@ CHAT_SYSTEM_PROMPT = (
 _OWNERS = {"llamacpp": "llama.cpp", "vllm": "vllm"}
 
 
-class _Refused(Exception):
-    """The server answered a 4xx that a different request may avoid."""
-
-    def __init__(self, code: int, message: str):
-        super().__init__(message)
-        self.code = code
-
-
-def _regex_escape(text: str) -> str:
-    return re.sub(r"([\\.^$|?*+()\[\]{}])", r"\\\1", text)
-
-
-def regex_for(pieces: Sequence[str], grammar: NumberGrammar, lead: str = "") -> str:
-    """The answer's regex for vLLM: ``lead + pieces[0] + number + pieces[1] + number + ...``."""
-    return "".join(_regex_escape((lead if i == 0 else "") + p) + grammar.pattern for i, p in enumerate(pieces))
-
-
-def backoff_delay(attempt: int, base_s: float, cap_s: float, rng: random.Random) -> float:
-    """The wait before retry ``attempt`` (1, 2, ...): ``base_s * 2**(attempt-1)``, capped at
-    ``cap_s``, times a random factor in [0.5, 1.5) so that many clients do not retry in step."""
-    return min(cap_s, base_s * 2 ** (attempt - 1)) * (0.5 + rng.random())
-
-
-def retry_after_s(value: str | None) -> float | None:
-    """A ``Retry-After`` header's wait in seconds (delta seconds or an HTTP date), or ``None``."""
-    if not value:
-        return None
-    try:
-        return max(0.0, float(value))
-    except ValueError:
-        pass
-    try:
-        when = email.utils.parsedate_to_datetime(value)
-    except (TypeError, ValueError):
-        return None
-    return max(0.0, when.timestamp() - time.time())
-
-
-def _completion_text(answer: Any) -> tuple[dict, str]:
-    try:
-        choice = answer["choices"][0]
-        text = choice["message"]["content"] if "message" in choice else choice["text"]
-    except (KeyError, IndexError, TypeError):
-        text = None
-    if not isinstance(text, str):
-        raise ValueError(f"unexpected answer shape {str(answer)[:120]!r}")
-    return answer, text
-
-
-def _numbers_in(text: str, pieces: Sequence[str], grammar: NumberGrammar) -> tuple[list[str], bool]:
-    """The numbers of an answer line, and whether it followed the template exactly. A line that
-    does not is read leniently (the numbers in order); missing numbers are empty strings, which
-    the predictor's parse rejects (resampled, counted)."""
-    exact = re.match("".join(r"\s*" + _regex_escape(p.strip()) + r"\s*(" + grammar.pattern + ")" for p in pieces), text)
-    if exact is not None:
-        return list(exact.groups()), True
-    found = re.findall(grammar.pattern, text.split("\n", 1)[0])[: len(pieces)]
-    return found + [""] * (len(pieces) - len(found)), False
-
-
-class _Pool:
-    """Keep-alive HTTP connections to one host, shared by threads (one per request in flight)."""
-
-    def __init__(self, url: str, timeout_s: float):
-        parts = urllib.parse.urlsplit(url)
-        self.https = parts.scheme == "https"
-        self.host = parts.hostname or "localhost"
-        self.port = parts.port
-        self.timeout_s = timeout_s
-        self._idle: queue.LifoQueue[http.client.HTTPConnection] = queue.LifoQueue()
-        self.opened = 0
-
-    def get(self) -> tuple[http.client.HTTPConnection, bool]:
-        """A connection and whether it was used before."""
-        try:
-            return self._idle.get_nowait(), True
-        except queue.Empty:
-            cls = http.client.HTTPSConnection if self.https else http.client.HTTPConnection
-            self.opened += 1
-            return cls(self.host, self.port, timeout=self.timeout_s), False
-
-    def put(self, conn: http.client.HTTPConnection) -> None:
-        self._idle.put(conn)
-
-    def close(self) -> None:
-        while True:
-            try:
-                self._idle.get_nowait().close()
-            except queue.Empty:
-                return
-
-
 class HTTPBackend(BackendBase):
     """OpenAI-compatible completions / chat backend.
 
@@ -177,7 +123,10 @@ class HTTPBackend(BackendBase):
         model: the model name the server expects (default: the first one ``/models`` lists,
             else ``"default"``).
         api_key_env: name of the environment variable holding the API key (unset: no key sent).
-        timeout_s: per-request timeout.
+        timeout_s: the longest one try may take, all of it (connecting, sending, reading the
+            whole answer).
+        deadline_s: the longest one call may take, with its retries and waits (and the LLM
+            predictor's default deadline of a step).
         retries: extra tries of a failed request.
         backoff_s: first backoff; doubled after each failure, jittered.
         max_backoff_s: the longest backoff.
@@ -192,6 +141,14 @@ class HTTPBackend(BackendBase):
             vLLM's structured outputs).
         cache_prompt: send ``cache_prompt`` (default: to llama.cpp's server only).
         system_prompt: the chat path's system message (default :data:`CHAT_SYSTEM_PROMPT`).
+        max_response_bytes: the largest answer read (larger ones fail the try, unread).
+        breaker_failures: failed calls in a row that open the circuit breaker (0: never).
+        breaker_cooldown_s: how long an open breaker keeps calls from the server before one
+            probe.
+
+    Attributes:
+        breaker_opened, breaker_skipped: how often the circuit breaker opened, and the calls
+            it refused meanwhile.
     """
 
     supports_constrained = False
@@ -203,7 +160,8 @@ class HTTPBackend(BackendBase):
         base_url: str,
         model: str | None = None,
         api_key_env: str = "OPENAI_API_KEY",
-        timeout_s: float = 30.0,
+        timeout_s: float = 10.0,
+        deadline_s: float = 10.0,
         retries: int = 2,
         backoff_s: float = 0.25,
         max_backoff_s: float = 8.0,
@@ -215,14 +173,25 @@ class HTTPBackend(BackendBase):
         constrain: bool = True,
         cache_prompt: bool | None = None,
         system_prompt: str | None = None,
+        max_response_bytes: int = 1_000_000,
+        breaker_failures: int = 2,
+        breaker_cooldown_s: float = 30.0,
     ):
-        if not base_url.startswith(("http://", "https://")):
+        if not isinstance(base_url, str) or not base_url.startswith(("http://", "https://")):
             raise ValueError(f"Expected an http(s) base_url, got {base_url!r}")
-        if timeout_s <= 0 or retries < 0 or backoff_s < 0 or max_backoff_s < 0 or max_retry_after_s < 0 or max_concurrency < 1:
-            raise ValueError(
-                "Expected timeout_s > 0, retries >= 0, backoff_s, max_backoff_s, max_retry_after_s >= 0, max_concurrency >= 1, got "
-                f"{timeout_s}, {retries}, {backoff_s}, {max_backoff_s}, {max_retry_after_s}, {max_concurrency}"
-            )
+        times = {"timeout_s": timeout_s, "deadline_s": deadline_s, "breaker_cooldown_s": breaker_cooldown_s}
+        waits = {"backoff_s": backoff_s, "max_backoff_s": max_backoff_s, "max_retry_after_s": max_retry_after_s}
+        counts = {"retries": (retries, 0), "max_concurrency": (max_concurrency, 1), "max_response_bytes": (max_response_bytes, 1)}
+        counts["breaker_failures"] = (breaker_failures, 0)
+        for name, value in times.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"Expected {name} a finite number of seconds > 0, got {value!r}")
+        for name, value in waits.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+                raise ValueError(f"Expected {name} a finite number of seconds >= 0, got {value!r}")
+        for name, (value, low) in counts.items():
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"Expected {name} an integer >= {low}, got {value!r}")
         if server not in SERVERS:
             raise ValueError(f"Expected server one of {SERVERS}, got {server!r}")
         if api not in APIS:
@@ -231,7 +200,9 @@ class HTTPBackend(BackendBase):
         self._path = urllib.parse.urlsplit(self.base_url).path
         self.model = model or "default"
         self.api_key_env = api_key_env
-        self.timeout_s = timeout_s
+        self.timeout_s = float(timeout_s)
+        self.deadline_s = float(deadline_s)
+        self.max_response_bytes = max_response_bytes
         self.retries = retries
         self.backoff_s = backoff_s
         self.max_backoff_s = max_backoff_s
@@ -244,14 +215,18 @@ class HTTPBackend(BackendBase):
         self._rng = random.Random()
         self._lock = threading.Lock()
         self._pid = os.getpid()
-        self._pool = _Pool(self.base_url, timeout_s)
+        self._pool = Pool(self.base_url, timeout_s)
+        self._watchdog = Watchdog()
+        self._deadlines = Deadlines()  # of the calls of each thread (a step's)
+        self._breaker = Breaker(self.base_url, breaker_failures, float(breaker_cooldown_s))
         self._executor: ThreadPoolExecutor | None = None
         self._warned_outside = False
+        self._warned_usage = False
         self.server = server
         if check:
             try:
-                listing = self._request("GET", "/models", None, retries=0)
-            except _Refused as exc:
+                listing = self._request("GET", "/models", None, retries=0, guarded=False)
+            except Refused as exc:
                 logger.warning(
                     "%s refused GET /models (HTTP %d): assuming an OpenAI-compatible server, model %r", self.base_url, exc.code, self.model
                 )
@@ -283,6 +258,22 @@ class HTTPBackend(BackendBase):
             self._executor.shutdown(wait=False)
             self._executor = None
         self._pool.close()
+        self._watchdog.stop()
+
+    @property
+    def breaker_opened(self) -> int:
+        return self._breaker.opened
+
+    @property
+    def breaker_skipped(self) -> int:
+        return self._breaker.skipped
+
+    def deadline(self, seconds: float | None) -> contextlib.AbstractContextManager[None]:
+        """Every call made in this block (in this thread, and the batch calls' request threads)
+        ends within ``seconds`` from now, its tries and waits included (``None``: only
+        ``deadline_s`` bounds each call). A call with no time left fails at once
+        (:class:`DeadlinePassed`). Nested blocks keep the earlier deadline."""
+        return self._deadlines.within(seconds)
 
     # -- transport ---------------------------------------------------------------------------
     def _headers(self) -> dict[str, str]:
@@ -296,54 +287,82 @@ class HTTPBackend(BackendBase):
         """A forked child must not share its parent's sockets or threads."""
         if os.getpid() != self._pid:
             self._pid = os.getpid()
-            self._pool = _Pool(self.base_url, self.timeout_s)
+            self._pool = Pool(self.base_url, self.timeout_s)
+            self._watchdog = Watchdog()  # its thread did not come along
+            self._breaker = Breaker(self.base_url, self._breaker.failures, self._breaker.cooldown_s)
             self._executor = None
 
-    def _send(self, method: str, path: str, data: bytes | None) -> tuple[int, bytes, str | None]:
-        """One HTTP exchange on a kept connection; a reused connection that the server closed
-        meanwhile is replaced once, at no cost to the retry budget."""
-        for _ in range(2):
-            conn, reused = self._pool.get()
-            try:
-                conn.request(method, self._path + path, body=data, headers=self._headers())
-                resp = conn.getresponse()
-                payload = resp.read()
-            except (http.client.RemoteDisconnected, BrokenPipeError, ConnectionResetError, ConnectionAbortedError):
-                conn.close()
-                if reused:
-                    continue
-                raise
-            except BaseException:
-                conn.close()
-                raise
-            if resp.will_close:
-                conn.close()
-            else:
-                self._pool.put(conn)
-            return resp.status, payload, resp.getheader("Retry-After")
-        raise ConnectionError("the server closed the connection twice")  # pragma: no cover - a reused then a fresh one
+    def _send(self, method: str, path: str, data: bytes | None, end: float) -> tuple[int, bytes, str | None]:
+        """One HTTP exchange on a kept connection, over by ``end`` (``time.monotonic()``: the
+        watchdog cuts it then, whatever the server trickles), its answer read up to
+        ``max_response_bytes`` (:func:`~fwm_gym.predict.llm.http_transport.exchange`)."""
+        return exchange(self._pool, self._watchdog, method, self._path + path, data, self._headers, end, self.max_response_bytes)
 
-    def _request(self, method: str, path: str, body: dict | None, retries: int | None = None, validate=None) -> Any:
+    def _end(self) -> float:
+        """When a call starting now must be over: ``deadline_s`` from now, or the step's
+        deadline (:meth:`deadline`) if sooner."""
+        return self._deadlines.end(self.deadline_s)
+
+    def _request(
+        self, method: str, path: str, body: dict | None, retries: int | None = None, validate=None, end: float | None = None, guarded: bool = True
+    ) -> Any:
         """The JSON answer (passed through ``validate``, which raises ``ValueError`` on a bad
-        shape); failures and bad shapes are retried. A 4xx other than 429 raises
-        :class:`_Refused` (404/405/400/422: the caller may try another request) or
-        :class:`BackendError`."""
+        shape); failures and bad shapes are retried until ``end`` (default :meth:`_end`). A 4xx
+        other than 429 raises :class:`Refused` (404/405/400/422: the caller may try another
+        request) or :class:`BackendError`. ``guarded``: behind the circuit breaker."""
         self._after_fork()
         retries = self.retries if retries is None else retries
+        end = self._end() if end is None else end
+        where = f"{method} {self.base_url}{path}"
+        if end <= time.monotonic():
+            raise DeadlinePassed(f"{where} not sent: the deadline had passed")
+        probe = self._breaker.before() if guarded else False
+        try:
+            answer = self._tries(method, path, body, retries, validate, end, where)
+        except Refused:
+            if guarded:
+                self._breaker.success()  # it answered: not a dead server
+            raise
+        except BackendError:
+            if guarded:
+                self._breaker.failure(probe)
+            raise
+        except BaseException:
+            if probe:
+                self._breaker.failure(probe)
+            raise
+        if guarded:
+            self._breaker.success()
+        return answer
+
+    def _tries(self, method: str, path: str, body: dict | None, retries: int, validate, end: float, where: str) -> Any:
         data = None if body is None else json.dumps(body).encode()
         problem = ""
         wait: float | None = None
+        tries = 0
         for attempt in range(retries + 1):
             if attempt:
                 delay = backoff_delay(attempt, self.backoff_s, self.max_backoff_s, self._rng)
                 if wait is not None:
                     delay = min(wait, self.max_retry_after_s)
-                logger.warning("Retrying %s %s%s in %.2f s (%s; try %d of %d)", method, self.base_url, path, delay, problem, attempt + 1, retries + 1)
+                if time.monotonic() + delay >= end:
+                    if time.monotonic() < end:
+                        problem += f"; no time left for a retry within the deadline ({self.deadline_s:g} s or the step's)"
+                    break
+                logger.warning("Retrying %s in %.2f s (%s; try %d of %d)", where, delay, problem, attempt + 1, retries + 1)
                 time.sleep(delay)
             wait = None
+            try_end = min(time.monotonic() + self.timeout_s, end)
+            tries += 1
             try:
-                status, payload, retry_after = self._send(method, path, data)
-            except (TimeoutError, OSError, http.client.HTTPException) as exc:
+                status, payload, retry_after = self._send(method, path, data, try_end)
+            except TooLarge as exc:
+                problem = f"{exc} over max_response_bytes={self.max_response_bytes} (the rest was not read)"
+                continue
+            except TimeoutError:
+                problem = f"no complete answer within timeout_s={self.timeout_s:g} s" if try_end < end else "no complete answer before the deadline"
+                continue
+            except (OSError, http.client.HTTPException) as exc:
                 problem = f"{type(exc).__name__}: {exc}"
                 continue
             if status >= 400:
@@ -353,16 +372,16 @@ class HTTPBackend(BackendBase):
                     continue
                 message = payload[:200].decode("utf-8", "replace")
                 if status in (400, 404, 405, 422):
-                    raise _Refused(status, f"{method} {self.base_url}{path}: {problem}: {message}")
-                raise BackendError(f"{method} {self.base_url}{path}: {problem}")  # the request itself is wrong
+                    raise Refused(status, f"{where}: {problem}: {message}")
+                raise BackendError(f"{where}: {problem}")  # the request itself is wrong
             try:
                 answer = json.loads(payload)
                 return validate(answer) if validate else answer
-            except (json.JSONDecodeError, UnicodeDecodeError):
+            except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
                 problem = "the answer is not JSON"
             except ValueError as exc:
                 problem = str(exc)
-        raise BackendError(f"{method} {self.base_url}{path} failed {retries + 1} times; last: {problem}")
+        raise BackendError(f"{where} failed {tries} time{'s' if tries != 1 else ''}; last: {problem}")
 
     # -- requests ----------------------------------------------------------------------------
     def _body(self, slot: int, prompt: str, sampling: SamplingConfig, max_tokens: int, constraint: tuple | None) -> tuple[str, dict[str, Any]]:
@@ -394,12 +413,13 @@ class HTTPBackend(BackendBase):
         self, slot: int, prompt: str, sampling: SamplingConfig, max_tokens: int, constraint: tuple | None = None
     ) -> tuple[str, dict[str, Any]]:
         t = time.perf_counter()
+        end = self._end()  # one deadline for the call, whichever requests it takes
         while True:
             path, body = self._body(slot, prompt, sampling, max_tokens, constraint)
             try:
-                out, text = self._request("POST", path, body, validate=_completion_text)
+                out, text = self._request("POST", path, body, validate=completion_text, end=end)
                 break
-            except _Refused as exc:
+            except Refused as exc:
                 if self._auto_api and self.api == "completions" and exc.code in (404, 405):
                     with self._lock:
                         if self.api == "completions":
@@ -420,13 +440,15 @@ class HTTPBackend(BackendBase):
                     continue
                 raise BackendError(str(exc)) from None
         if self.api == "chat":
-            text = _trim_echo(text, prompt)
-        usage = out.get("usage") or {}
-        return text, {
-            "tokens_generated": int(usage.get("completion_tokens", 0) or 0),
-            "tokens_prefilled": int(usage.get("prompt_tokens", 0) or 0),
-            "latency_s": time.perf_counter() - t,
-        }
+            text = trim_echo(text, prompt)
+        generated, prefilled, malformed = usage_counts(out)
+        stats: dict[str, Any] = {"tokens_generated": generated, "tokens_prefilled": prefilled, "latency_s": time.perf_counter() - t}
+        if malformed:
+            stats["malformed_usage"] = 1
+            if not self._warned_usage:
+                self._warned_usage = True
+                logger.warning("%s answered a malformed usage %s: read as 0 tokens, counted (warned once)", self.base_url, short(out.get("usage")))
+        return text, stats
 
     def complete(self, slot: int, prompt: str, sampling: SamplingConfig) -> tuple[str, dict[str, Any]]:
         return self._generate(slot, prompt, sampling, sampling.max_new_tokens)
@@ -450,18 +472,21 @@ class HTTPBackend(BackendBase):
             text, stats = self._generate(slot, stripped, sampling, 16 * len(pieces), (pieces, grammar, lead))
         else:
             text, stats = self.complete(slot, stripped, sampling)
-        numbers, exact = _numbers_in(text, pieces, grammar)
+        numbers, exact = numbers_in(text, pieces, grammar)
         if not exact and self.constrain and not self._warned_outside:
             self._warned_outside = True
             logger.warning("%s answered %r outside its constraint (read leniently; warned once)", self.base_url, text[:80])
         return numbers, stats
 
     def _map(self, fn, jobs: Sequence[Any]) -> list[Any]:
+        until = self._deadlines.until  # the caller's deadline, for the request threads too
+
         def run(job):
-            try:
-                return fn(job)
-            except BackendError as exc:
-                return exc
+            with self._deadlines.at(until):
+                try:
+                    return fn(job)
+                except BackendError as exc:
+                    return exc
 
         self._after_fork()
         if len(jobs) <= 1:
@@ -483,13 +508,3 @@ class HTTPBackend(BackendBase):
             if isinstance(item, BackendError):
                 raise item
         return out
-
-
-def _trim_echo(reply: str, prompt: str) -> str:
-    """A chat reply without the open line's label when the model repeated it
-    (``"t=4: cart x=..."`` -> ``" cart x=..."``)."""
-    text = reply.strip().split("\n", 1)[0]
-    label = prompt.rsplit("\n", 1)[-1].strip()
-    if label and text.startswith(label):
-        text = text[len(label) :]
-    return " " + text.lstrip()

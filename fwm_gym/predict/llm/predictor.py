@@ -27,9 +27,11 @@ steps (each refresh re-reads the whole prompt).
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -44,9 +46,39 @@ from fwm_gym.predict.llm.prompt import Field, ParseError, PromptFormat, format_n
 from fwm_gym.safety import is_safe
 from fwm_gym.spec import WorldSpec
 
-__all__ = ["LLMPredictor", "EXAMPLE_ORDERS"]
+__all__ = ["LLMPredictor", "EXAMPLE_ORDERS", "default_sampling", "resolve_sampling"]
 
 EXAMPLE_ORDERS = ("nearest-last", "nearest-first")
+_PROBLEM_CHARS = 300  # of a problem's message kept in the stats (it may quote a long answer)
+
+
+def _short(text: str) -> str:
+    return text if len(text) <= _PROBLEM_CHARS else text[:_PROBLEM_CHARS] + f"... ({len(text)} characters)"
+
+
+def default_sampling(mode: str | Mode = DEFAULT_MODE) -> SamplingConfig:
+    """The sampling of a mode when none is given, whichever the backend: greedy in the
+    difference modes (a sampled digit of a motion is integrated into every later position),
+    the paper's top-p sampling (temperature 0.7, top-p 0.9) in ``"absolute"``."""
+    mode = get_mode(mode) if isinstance(mode, str) else mode
+    return SamplingConfig() if mode.order == 0 else SamplingConfig(temperature=0.0)
+
+
+def resolve_sampling(sampling: SamplingConfig | Mapping[str, Any] | None, mode: str | Mode = DEFAULT_MODE) -> SamplingConfig:
+    """``sampling`` as given, or the mode's default (:func:`default_sampling`) with the fields a
+    dict gives changed."""
+    if isinstance(sampling, SamplingConfig):
+        return sampling
+    base = default_sampling(mode)
+    if sampling is None:
+        return base
+    if not isinstance(sampling, Mapping):
+        raise ValueError(f"Expected sampling a SamplingConfig or a dict of its fields, got {sampling!r}")
+    unknown = sorted(set(sampling) - {f.name for f in dataclasses.fields(SamplingConfig)})
+    if unknown:
+        raise ValueError(f"Unknown sampling fields {unknown}; expected some of temperature, top_p, max_new_tokens")
+    return dataclasses.replace(base, **sampling)
+
 
 Ask = tuple[PromptFormat, str, list[str]]  # format, prompt, draft
 
@@ -58,9 +90,11 @@ class LLMPredictor(BasePredictor):
         spec: the world (its prompt fragments and safety predicate; what is predicted comes
             with each request).
         backend: the model, e.g. :class:`fwm_gym.predict.llm.transformers_backend.TransformersBackend`.
-        sampling: temperature / top-p (default: greedy in the difference modes, where a sampled
-            digit of a motion is integrated into every later position; the paper's top-p
-            sampling in ``"absolute"``).
+        sampling: temperature / top-p: a :class:`SamplingConfig`, or a dict of some of its
+            fields, the others the mode's defaults (:func:`default_sampling`: greedy in the
+            difference modes, where a sampled digit of a motion is integrated into every later
+            position; the paper's top-p sampling, temperature 0.7 and top-p 0.9, in
+            ``"absolute"``); ``None``: the mode's defaults.
         mode: ``"smooth-velocity"`` (default), ``"absolute"`` (the paper's lines), ``"velocity"``
             or ``"acceleration"`` (see :mod:`fwm_gym.predict.llm.modes` and ``docs/fidelity.md``).
         samples: answers per request (``> 1`` with a temperature above 0: the median is used).
@@ -80,13 +114,19 @@ class LLMPredictor(BasePredictor):
             ``"nearest-first"``.
         refresh: retrieve the examples again every ``refresh`` imagined steps (0: once per
             episode, at its first step).
+        step_deadline_s: the longest one ``predict`` call (one step of every env it answers)
+            may take, resamples included (default: the backend's ``deadline_s``, that of a
+            remote backend, which then ends every request of the step by then; ``None`` on a
+            local backend: unbounded). Past it no new attempt is made: with
+            ``on_backend_error="fallback"`` the guard's constant velocity answers, counted in
+            ``stats["deadline_passed"]``. A local backend's forward pass is not interrupted.
     """
 
     def __init__(
         self,
         spec: WorldSpec,
         backend: LLMBackend,
-        sampling: SamplingConfig | None = None,
+        sampling: SamplingConfig | Mapping[str, Any] | None = None,
         mode: str = DEFAULT_MODE,
         samples: int = 1,
         decoding: str = "constrained",
@@ -98,6 +138,7 @@ class LLMPredictor(BasePredictor):
         example_lines: int = 3,
         example_order: str = "nearest-last",
         refresh: int = 0,
+        step_deadline_s: float | None = None,
     ):
         if decoding not in ("constrained", "free"):
             raise ValueError(f"Expected decoding 'constrained' or 'free', got {decoding!r}")
@@ -113,6 +154,10 @@ class LLMPredictor(BasePredictor):
             raise ValueError(f"Expected example_order among {list(EXAMPLE_ORDERS)}, got {example_order!r}")
         if int(examples) < 1 or int(example_lines) < 1 or int(refresh) < 0:
             raise ValueError(f"Expected examples >= 1, example_lines >= 1 and refresh >= 0, got {examples}, {example_lines}, {refresh}")
+        if step_deadline_s is not None and (
+            isinstance(step_deadline_s, bool) or not isinstance(step_deadline_s, (int, float)) or not step_deadline_s > 0
+        ):
+            raise ValueError(f"Expected step_deadline_s a number of seconds > 0 (or None), got {step_deadline_s!r}")
         super().__init__()
         if isinstance(experience, (str, Path)):
             experience = ExperienceBank.from_dataset(experience, spec)
@@ -126,7 +171,10 @@ class LLMPredictor(BasePredictor):
         self.samples = int(samples)
         self.deterministic = backend.deterministic
         self.batched = backend.batched
-        self.sampling = sampling or (SamplingConfig() if self.mode.order == 0 else SamplingConfig(temperature=0.0))
+        self.sampling = resolve_sampling(sampling, self.mode)
+        own = getattr(backend, "deadline_s", None)  # a remote backend's deadline of a call
+        own = float(own) if isinstance(own, (int, float)) and not isinstance(own, bool) else None
+        self.step_deadline_s: float | None = float(step_deadline_s) if step_deadline_s is not None else own
         self.decoding = decoding
         self.on_backend_error = on_backend_error
         self.max_resamples = max_resamples
@@ -227,7 +275,14 @@ class LLMPredictor(BasePredictor):
     def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
         """Predictions for many envs. The first attempts of all their samples go to the backend
         together (one forward pass for all rows, or one concurrent round of requests, where it
-        batches); resamples go one by one."""
+        batches); resamples go one by one; all of it within ``step_deadline_s``."""
+        seconds = self.step_deadline_s
+        until = None if seconds is None else time.monotonic() + seconds
+        bound = getattr(self.backend, "deadline", None)  # a remote backend ends its requests by then
+        with bound(seconds) if callable(bound) and seconds is not None else contextlib.nullcontext():
+            return self._predict(requests, until)
+
+    def _predict(self, requests: Sequence[PredictionRequest], until: float | None) -> list[Prediction]:
         asks = [self._prepare(r) for r in requests]
         jobs = [(row, r, ask) for r, ask in zip(requests, asks) for row in self._rows(r.slot)]
         first: list[Any] = [None] * len(jobs)
@@ -243,7 +298,7 @@ class LLMPredictor(BasePredictor):
                 answers = None  # each request asks again alone, and its failure is counted there
             if answers is not None:
                 first = [(self._joined(ask[0], texts), st) for (_, _, ask), (texts, st) in zip(jobs, answers)]
-        answered = [self._predict_one(row, r, ask, f) for (row, r, ask), f in zip(jobs, first)]
+        answered = [self._predict_one(row, r, ask, f, until) for (row, r, ask), f in zip(jobs, first)]
         return [self._combine(r, answered[i * self.samples : (i + 1) * self.samples]) for i, r in enumerate(requests)]
 
     def _combine(self, req: PredictionRequest, samples: list[Prediction]) -> Prediction:
@@ -288,12 +343,18 @@ class LLMPredictor(BasePredictor):
         # next word (" cart"), and the model then writes something else.
         return self.backend.complete(row, prompt.rstrip(" "), self.sampling)
 
-    def _predict_one(self, row: int, req: PredictionRequest, ask: Ask, prefetched: Any = None) -> Prediction:
+    def _predict_one(self, row: int, req: PredictionRequest, ask: Ask, prefetched: Any = None, until: float | None = None) -> Prediction:
         fmt, prompt, draft = ask
         last = req.history[-1]
         stats: dict[str, Any] = {"tokens_generated": 0, "tokens_prefilled": 0, "latency_s": 0.0, "answers": []}
         problems = []
+        attempts = 0
         for attempt in range(self.max_resamples + 1):
+            if until is not None and time.monotonic() >= until and not (attempt == 0 and prefetched is not None):
+                stats["deadline_passed"] = 1
+                problems.append(f"the step's deadline of {self.step_deadline_s:g} s passed after {attempt} attempts")
+                break
+            attempts += 1
             t = time.perf_counter()
             try:
                 if attempt == 0 and prefetched is not None:
@@ -306,20 +367,26 @@ class LLMPredictor(BasePredictor):
                 if self.on_backend_error == "raise":
                     raise
                 stats["backend_errors"] = stats.get("backend_errors", 0) + 1
-                problems.append(str(exc))
+                problems.append(_short(str(exc)))
+                if getattr(exc, "circuit_open", False):  # the server is not being asked: no resample
+                    stats["circuit_open"] = stats.get("circuit_open", 0) + 1
+                    break
+                if getattr(exc, "deadline_passed", False):
+                    stats["deadline_passed"] = 1
+                    break
                 continue
             finally:
                 stats["latency_s"] += time.perf_counter() - t
             stats["tokens_generated"] += s.get("tokens_generated", 0)
             stats["tokens_prefilled"] += s.get("tokens_prefilled", 0)
-            for key in ("forward_passes", "draft_accepted", "tokens_shared"):
+            for key in ("forward_passes", "draft_accepted", "tokens_shared", "malformed_usage"):
                 if key in s:
                     stats[key] = stats.get(key, 0) + s[key]
             stats["answers"].append(answer)
             try:
                 parsed = fmt.parse(answer)
             except ParseError as exc:
-                problems.append(str(exc))
+                problems.append(_short(str(exc)))
                 continue
             values = np.zeros_like(last)
             for f, v in zip(fmt.fields, parsed):
@@ -337,6 +404,6 @@ class LLMPredictor(BasePredictor):
                 continue
             stats["attempts"] = attempt + 1
             return Prediction(xy, None if attempt == 0 else "resample", stats)
-        stats["attempts"] = self.max_resamples + 1
+        stats["attempts"] = attempts
         stats["problems"] = problems
         return guarded(req, Prediction(np.full_like(last, np.nan), None, stats))  # the guard's counted fallback

@@ -1,0 +1,164 @@
+"""Adapting the pretrained dynamics model to one world's recorded sequences (``fwm-gym finetune
+--predictor pretrained``).
+
+The real sequences (segmented centroids and actions, from ``fwm-gym collect``) become windows
+as the universe's scenes do (:func:`fwm_gym.foundation.pretrain.training_batch`), with one
+difference: a real sequence has no exact centroids, so the target is the next segmented
+centroid and the rows after a window's cut are the segmented ones, flagged imagined. Training
+starts from the given weights with a small learning rate, holds out a share of the sequences,
+and keeps the weights of the best validation loss.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from fwm_gym.foundation.model import DynamicsTransformer
+from fwm_gym.foundation.pretrain import _losses, load_model, training_batch
+
+__all__ = ["AdaptConfig", "RealSequences", "adapt"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class AdaptConfig:
+    """How the model is adapted.
+
+    Attributes:
+        steps: optimiser steps (at most; the best validation loss is kept).
+        batch: windows per step.
+        lr: AdamW's learning rate (constant).
+        val_frac: the share of sequences held out.
+        eval_every: steps between validations.
+        imagined_fraction: the share of windows cut into observed and imagined rows.
+        seed: split, batches.
+    """
+
+    steps: int = 300
+    batch: int = 32
+    lr: float = 3e-4
+    val_frac: float = 0.1
+    eval_every: int = 50
+    imagined_fraction: float = 0.7
+    seed: int = 0
+
+
+@dataclass
+class RealSequences:
+    """One world's sequences in the layout :func:`~fwm_gym.foundation.pretrain.training_batch`
+    reads (``clean`` is the segmented ``xy`` itself: there are no exact centroids)."""
+
+    xy: np.ndarray
+    clean: np.ndarray
+    n_objects: np.ndarray
+    discrete: np.ndarray
+    continuous: np.ndarray
+    is_discrete: np.ndarray
+    frame_size: np.ndarray
+
+    @classmethod
+    def from_arrays(cls, latents: np.ndarray, actions: np.ndarray, frame_size: tuple[int, int], max_objects: int) -> RealSequences:
+        """``latents`` ``(N, T, n, 2)`` pixels and discrete ``actions`` ``(N, T)``.
+
+        Raises:
+            ValueError: more objects than ``max_objects``, or actions that are not integers.
+        """
+        latents = np.asarray(latents, float)
+        n, t, k, _ = latents.shape
+        if k > max_objects:
+            raise ValueError(f"The pretrained model was trained for at most {max_objects} objects, the sequences have {k}")
+        actions = np.asarray(actions)
+        if not np.issubdtype(actions.dtype, np.integer) or actions.shape != (n, t):
+            raise ValueError(f"Expected integer actions of shape ({n}, {t}), got {actions.dtype} {actions.shape}")
+        xy = np.full((n, t, max_objects, 2), np.nan, np.float32)
+        xy[:, :, :k] = latents
+        return cls(
+            xy=xy,
+            clean=xy,
+            n_objects=np.full(n, k, np.int64),
+            discrete=actions.astype(np.int64),
+            continuous=np.zeros((n, t, 3), np.float32),
+            is_discrete=np.ones(n, bool),
+            frame_size=np.tile(np.asarray(frame_size, np.int64), (n, 1)),
+        )
+
+    def subset(self, idx: np.ndarray) -> RealSequences:
+        return RealSequences(**{k: v[idx] for k, v in vars(self).items()})
+
+    def __len__(self) -> int:
+        return len(self.xy)
+
+
+def _val_loss(model: DynamicsTransformer, val: RealSequences, config: AdaptConfig) -> float:
+    rng = np.random.default_rng(config.seed + 1)  # the same windows at every validation
+    model.eval()
+    with torch.inference_mode():
+        batch = training_batch(val, np.arange(len(val)), rng, model.config, config.imagined_fraction)
+        loss = float(_losses(model, batch)[0])
+    model.train()
+    return loss
+
+
+def adapt(
+    sequences: RealSequences,
+    out: str | Path,
+    weights: str | Path | None = None,
+    config: AdaptConfig | None = None,
+    world: str | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Fine-tune the model at ``weights`` (default: the shipped ones) on ``sequences``; writes
+    ``out`` (a ``.pt`` file loadable as ``pretrained:OUT``) and returns its record."""
+    config = config or AdaptConfig()
+    model, meta = load_model(weights)
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    order = rng.permutation(len(sequences))
+    n_val = int(round(config.val_frac * len(sequences)))
+    if len(sequences) - n_val < 1:
+        raise ValueError(f"Expected at least one training sequence, got {len(sequences)} sequences with val_frac={config.val_frac}")
+    train, val = sequences.subset(order[n_val:]), sequences.subset(order[:n_val]) if n_val else None
+    model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=0.0)
+    base = best = _val_loss(model, val, config) if val is not None else None
+    best_state = {k: v.clone() for k, v in model.state_dict().items()}
+    from tqdm.auto import trange
+
+    t0 = time.perf_counter()
+    for step in trange(config.steps, desc="finetune pretrained", disable=not progress):
+        idx = rng.integers(0, len(train), size=config.batch)
+        nll = _losses(model, training_batch(train, idx, rng, model.config, config.imagined_fraction))[0]
+        opt.zero_grad(set_to_none=True)
+        nll.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        if val is not None and ((step + 1) % config.eval_every == 0 or step + 1 == config.steps):
+            loss = _val_loss(model, val, config)
+            if best is None or loss < best:
+                best, best_state = loss, {k: v.clone() for k, v in model.state_dict().items()}
+    if val is None:
+        best_state = model.state_dict()
+    record = {
+        "adapted_from": str(weights) if weights is not None else "shipped",
+        "world": world,
+        "sequences": {"train": len(train), "val": n_val},
+        "config": asdict(config),
+        "base_val_nll": base,
+        "best_val_nll": best,
+        "train_seconds": time.perf_counter() - t0,
+        "pretrain": meta.get("recipe"),
+    }
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    record = json.loads(json.dumps(record, default=float))
+    torch.save({"format": 1, "config": model.config.to_dict(), "state_dict": best_state, "meta": record}, out)
+    return record
