@@ -422,6 +422,7 @@ def _finetune_pretrained(parser: argparse.ArgumentParser, args: argparse.Namespa
     (``--batch``, ``--lr`` left at the LLM's defaults take the adaptation's)."""
     from fwm_gym.experiments.data import load_dataset
     from fwm_gym.foundation.adapt import AdaptConfig, RealSequences, adapt
+    from fwm_gym.foundation.model import ModelConfig
     from fwm_gym.predict.learned import dataset_latents
 
     if args.threads:
@@ -438,7 +439,7 @@ def _finetune_pretrained(parser: argparse.ArgumentParser, args: argparse.Namespa
     lr = default.lr if args.lr == parser.get_default("lr") else args.lr
     config = AdaptConfig(steps=args.steps or default.steps, batch=batch, lr=lr, val_frac=args.val_frac, seed=args.seed)
     out = args.out if args.out.suffix == ".pt" else args.out / "dynamics.pt"
-    seqs = RealSequences.from_arrays(latents[keep], data.actions[keep], spec.frame_size, 4)
+    seqs = RealSequences.from_arrays(latents[keep], data.actions[keep], spec.frame_size, ModelConfig().max_objects)
     record = adapt(seqs, out, weights=args.weights, config=config, world=world.name, progress=progress(args))
     base, best = record["base_val_nll"], record["best_val_nll"]
     val = f"validation NLL {base:.3f} -> {best:.3f}" if base is not None and best is not None else "no validation split"

@@ -33,10 +33,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["ModelConfig", "Encoded", "DynamicsTransformer", "encode", "action_features", "OBJECT_FEATURES"]
+__all__ = ["ModelConfig", "Encoded", "DynamicsTransformer", "encode", "action_features", "OBJECT_FEATURES", "MOTION_SCALE"]
 
 OBJECT_FEATURES = 9  # present, observed, has motion, x, y, dx, dy, width, height
-_MOTION_SCALE = 4.0  # pixels per unit of the motion features (typical motions are 0.1-6 px a step)
+MOTION_SCALE = 4.0  # pixels per unit of the motion features (typical motions are 0.1-6 px a step)
 _SIZE_SCALE = 256.0  # pixels per unit of the frame-size features
 
 
@@ -154,7 +154,7 @@ def object_features(xy: np.ndarray, observed: np.ndarray, frame_size: tuple[int,
     feats[..., 1] = np.asarray(observed, bool)[..., None]
     feats[..., 2] = has_motion
     feats[..., 3:5] = np.where(known[..., None], ref / wh - 0.5, 0.0)
-    feats[..., 5:7] = np.clip(motion / _MOTION_SCALE, -10.0, 10.0)
+    feats[..., 5:7] = np.clip(motion / MOTION_SCALE, -10.0, 10.0)
     feats[..., 7:9] = np.broadcast_to(wh / _SIZE_SCALE, ref.shape)
     return feats, ref, motion
 
@@ -322,7 +322,7 @@ class DynamicsTransformer(nn.Module):
 
     def _head(self, x: torch.Tensor, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         out = self.head(self.norm(x))
-        motion = features[..., 5:7] * _MOTION_SCALE
+        motion = features[..., 5:7] * MOTION_SCALE
         mean = motion + out[..., :2]
         std = F.softplus(out[..., 2:] + math.log(math.e - 1)) * 0.5 + self.config.min_std
         return mean, std

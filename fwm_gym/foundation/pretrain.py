@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from fwm_gym.foundation.model import DynamicsTransformer, ModelConfig, object_features
+from fwm_gym.foundation.model import MOTION_SCALE, DynamicsTransformer, ModelConfig, object_features
 
 __all__ = ["PretrainConfig", "SHIPPED", "WeightsError", "pretrain", "load_model", "training_batch", "add_arguments", "run"]
 
@@ -119,7 +119,7 @@ def _losses(model: DynamicsTransformer, batch: dict[str, torch.Tensor]) -> tuple
     n = m.sum().clamp(min=1)
     nll = ((0.5 * ((y - mean) / std) ** 2 + torch.log(std)) * m).sum() / n
     mse = (((y - mean) ** 2) * m).sum() / n
-    cv = batch["features"][:, :-1, :, 5:7] * 4.0  # the last motion, px (model._MOTION_SCALE)
+    cv = batch["features"][:, :-1, :, 5:7] * MOTION_SCALE  # the last motion, px
     cv_mse = (((y - cv) ** 2) * m).sum() / n
     return nll, mse, cv_mse
 

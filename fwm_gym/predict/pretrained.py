@@ -196,7 +196,3 @@ class PretrainedPredictor(BasePredictor):
         lead = max(0, start - LOOKBACK)
         size = (int(r.frame_size[0]), int(r.frame_size[1]))
         self._cache[r.slot] = _SlotCache(t, start, lead, r.observed, size, r.history[lead:].copy(), list(r.actions[start:]), keys)
-
-    def describe(self) -> dict[str, Any]:
-        """What a run's record says of this predictor."""
-        return {"weights": self.weights, "sample": self.sample, "model": self.config.to_dict()}
