@@ -19,6 +19,11 @@ Variants (``--variant``): ``soft`` (the default perception: coverage-weighted ce
 from one colour per pixel: no unmixing where two objects meet), ``soft-native`` (Gymnasium's
 envs: segmented at the native 600x400 render, centroids mapped to the spec's frame).
 
+On CartPole-v1 it also prints what the frames hold: the two-frame cart velocity error of an
+oracle that knows the cart's screen x to a whole pixel (what the cart is drawn at) and to half a
+pixel (what the pole's anti-aliased edges show), and of the cart x refined by the pole's axis
+(:func:`pivot_axis_cart`).
+
     python benchmarks/bench_latent.py [--frames 600] [--k 10] [--variant soft core ...]
 """
 
@@ -143,6 +148,47 @@ def gym_cart_quantisation(episodes: list[Episode], seg: list[np.ndarray]) -> tup
     return float(err[ok].std()), float((err - drawn)[ok].std())
 
 
+def gym_render_floor(episodes: list[Episode], step: float) -> float:
+    """CartPole-v1's two-frame cart velocity error / mean motion of an oracle that knows the
+    cart's screen x to ``step`` screen px (pygame draws the cart at whole pixels; the pole's
+    anti-aliased edges change every half pixel): no estimator on these frames does better
+    than the oracle of what they hold."""
+    d, motion = [], []
+    for ep in episodes:
+        sx = ep.states[:, 0] * 125.0 + 300.0
+        d.append(np.diff(np.floor(sx / step) * step - sx) * 150.0 / 600.0)
+        motion.append(np.abs(np.diff(sx)) * 150.0 / 600.0)
+    return float(np.concatenate(d).std() / np.concatenate(motion).mean())
+
+
+def pivot_axis_cart(world_name: str, episodes: list[Episode], blend: float = 0.5) -> float:
+    """CartPole-v1's two-frame cart velocity error / mean motion when the cart's x is the mean
+    of its mask's centroid and the point where the pole's principal axis (coverage-weighted
+    second moments) crosses the pivot's row: the pole's half-pixel detail added to the cart's
+    whole pixels."""
+    spec = get_world(world_name).world_spec
+    eye = Perception(spec, ColorSegmenter.from_spec(spec))
+    cart, pole = spec.object_names.index("cart"), spec.object_names.index("pole")
+    dy = spec.object("pole").pivot.offset[1] * spec.frame_size[0] if spec.object("pole").pivot else 0.0
+    d, motion = [], []
+    for ep in episodes:
+        xs = []
+        for s in eye.segment(ep.frames):
+            assert s.weights is not None
+            wc, wp = s.weights[cart], s.weights[pole]
+            gy, gx = np.indices(wc.shape)
+            cx, cy = (gx * wc).sum() / wc.sum(), (gy * wc).sum() / wc.sum()
+            px, py = (gx * wp).sum() / wp.sum(), (gy * wp).sum() / wp.sum()
+            mxx, myy, mxy = ((gx - px) ** 2 * wp).sum(), ((gy - py) ** 2 * wp).sum(), ((gx - px) * (gy - py) * wp).sum()
+            angle = 0.5 * np.arctan2(2 * mxy, mxx - myy)  # the axis, from the x axis
+            xs.append((cx, px + (cy + dy - py) * np.cos(angle) / np.sin(angle)))
+        z = np.asarray(xs)
+        est = (1 - blend) * z[:, 0] + blend * (z[:, 1] - np.mean(z[:, 1] - z[:, 0]))
+        d.append(np.diff(est) - np.diff(ep.exact[:, cart, 0]))
+        motion.append(np.abs(np.diff(ep.exact[:, cart, 0])))
+    return float(np.concatenate(d).std() / np.concatenate(motion).mean())
+
+
 def _rollout(kind: str, history: np.ndarray, k: int) -> np.ndarray:
     rule, h = KINDS[kind], np.array(history, float)
     for _ in range(k):
@@ -233,6 +279,10 @@ def main() -> None:
                 if name == "gym_cartpole":
                     raw, left = gym_cart_quantisation(episodes, seg)
                     print(f"  cart.x error std {raw:.3f} px; less pygame's integer cart position: {left:.3f} px")
+            if name == "gym_cartpole":
+                floor = ", ".join(f"{gym_render_floor(episodes, step):.2f} ({step:g} px)" for step in (1.0, 0.5))
+                print(f"  cart.x two-frame velocity error / motion: oracle of the rendered position {floor}; "
+                      f"mask + pole-axis pivot {pivot_axis_cart(name, episodes):.2f}")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -172,7 +172,8 @@ def table(rows: list[dict[str, Any]]) -> str:
     return head + "\n".join(lines) + "\n"
 
 
-def main() -> None:
+def _parser() -> argparse.ArgumentParser:
+    """The benchmark's command line."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--worlds", default="cartpole,lunar_lander", help="comma-separated: cartpole, lunar_lander")
     parser.add_argument(
@@ -198,6 +199,11 @@ def main() -> None:
     parser.add_argument("--llm-samples", type=int, default=2, help="sampled rollouts per candidate for the LLM")
     parser.add_argument("--seed", type=int, default=10_000, help="first episode seed (the MLP trains on seed 0's sequences)")
     parser.add_argument("--out", default="results/shield", help="output folder")
+    return parser
+
+
+def main() -> None:
+    parser = _parser()
     args = parser.parse_args()
     known = ("none", "constant-velocity", "mlp", "llm")
     predictors = args.predictors.split(",")

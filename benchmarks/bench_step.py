@@ -3,7 +3,8 @@
 Both run in this process on the same model, the same reset frames and the same action sequence;
 the ratio is the headline. Usage: ``python benchmarks/bench_step.py [--steps 12] [--envs 16] [--dtype auto]``;
 ``--compare-dtypes`` times only the fast path in bf16 against fp32; ``--modes`` the fast path in
-each prompt mode (with how far objects move per step) and 8 samples a step; ``--adapter PATH``
+each prompt mode (with how far objects move per step) and 8 samples a step; ``--int8`` dynamic
+int8 against fp32 (number logits and forward-pass time); ``--adapter PATH``
 the fast path with a LoRA adapter (``fwm-gym finetune``) against the same path zero-shot.
 
 * baseline: ``decoding="free"`` — ``model.generate`` on the whole prompt every step, greedy,
@@ -43,6 +44,16 @@ def cpu_name() -> str:
             return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
     except (OSError, StopIteration):
         return platform.processor() or platform.machine()
+
+
+def cpu_flags() -> str:
+    """The CPU's vector and matrix extensions that decide the fast path (AVX2, AVX512*, AMX*)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next(line.split(":", 1)[1].split() for line in f if line.startswith("flags"))
+    except (OSError, StopIteration):
+        return "unknown"
+    return " ".join(sorted({x for x in flags if x.startswith(("avx", "amx", "fma"))})) or "none of AVX/AMX"
 
 
 def peak_mib() -> float:
@@ -184,6 +195,57 @@ def compare_adapter(adapter: str, steps: int, n: int, rounds: int = 2) -> None:
         print(f"{label}: adapter {a:.3f}, zero-shot {z:.3f} (medians of {rounds}); adapter / zero-shot = {a / z:.2f}x")
 
 
+def compare_int8(rounds: int = 2) -> None:
+    """Dynamic int8 (``torch.ao.quantization.quantize_dynamic``, fbgemm; per-tensor and
+    per-channel weight scales) against fp32, on the embedded model: the number logits on the same
+    prompts (how far from fp32's, how often the best digit differs), then the decoder's forward
+    pass at the shapes of one env's step (1 row x 20 tokens) and of 16 batched envs' (16 x 20),
+    alternating so that both see the same machine load. The candidate for ``dtype="auto"`` on
+    CPUs without native bf16 (issue 29)."""
+    import copy
+
+    from torch.ao.quantization import per_channel_dynamic_qconfig, quantize_dynamic
+
+    from fwm_gym.predict.llm.model_loading import load_embedded
+
+    print(f"CPU: {cpu_name()}; flags {cpu_flags()}; torch {torch.__version__}, {torch.get_num_threads()} threads")
+    model, tok = load_embedded("float32")
+    linear = {n for n, m in model.named_modules() if isinstance(m, torch.nn.Linear) and n != "lm_head"}
+    variants = {
+        "int8 per-tensor": quantize_dynamic(copy.deepcopy(model), linear, dtype=torch.qint8),
+        "int8 per-channel": quantize_dynamic(copy.deepcopy(model), {n: per_channel_dynamic_qconfig for n in linear}),
+        "int8 attention only": quantize_dynamic(copy.deepcopy(model), {n: per_channel_dynamic_qconfig for n in linear if ".self_attn." in n}),
+    }
+    lines = [f"t={t}: cart x={75.5 + 0.4 * t:.1f}, pole x={75.1 + 0.3 * t:.1f} y={57.3 - 0.1 * t:.1f}, action={t % 2}" for t in range(8)]
+    ids = torch.tensor([tok("\n".join(lines)).input_ids])
+    digits = [tok(c, add_special_tokens=False).input_ids[0] for c in "0123456789.-"]
+    with torch.inference_mode():
+        # The positions whose next token is a number character: where the fast path draws a digit.
+        at = [i for i in range(ids.shape[1] - 1) if int(ids[0, i + 1]) in digits]
+        ref = model(input_ids=ids).logits[0][at][:, digits]
+        for name, q in variants.items():
+            got = q(input_ids=ids).logits[0][at][:, digits]
+            agree = float((got.argmax(-1) == ref.argmax(-1)).float().mean())
+            err = float((got - ref).abs().max())
+            print(
+                f"{name}: number logits vs fp32 at the {len(at)} number positions: max |diff| {err:.2f} "
+                f"(fp32 max |logit| {float(ref.abs().max()):.1f}), the same greedy character at {agree:.0%}"
+            )
+        for rows in (1, 16):
+            x = torch.randint(1000, 2000, (rows, 20))
+            times: dict[str, list[float]] = {"fp32": [], **{k: [] for k in variants}}
+            for _ in range(rounds):
+                for name, m in (("fp32", model), *variants.items()):
+                    t = time.perf_counter()
+                    m.model(input_ids=x)
+                    times[name].append(time.perf_counter() - t)
+            base = float(np.median(times["fp32"]))
+            print(
+                f"{rows} x 20 tokens: fp32 {base * 1000:.0f} ms; "
+                + ", ".join(f"{k} {float(np.median(v)) * 1000:.0f} ms ({base / float(np.median(v)):.2f}x)" for k, v in times.items() if k != "fp32")
+            )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=12)
@@ -194,6 +256,7 @@ def main() -> None:
     parser.add_argument("--compare-dtypes", action="store_true", help="only time the fast path in bf16 and fp32, alternating, m=4")
     parser.add_argument("--modes", action="store_true", help="only time the fast path in each prompt mode, and 8 samples a step")
     parser.add_argument("--adapter", metavar="PATH", help="only time the fast path with this LoRA adapter against zero-shot, m=4")
+    parser.add_argument("--int8", action="store_true", help="only compare dynamic int8 with fp32: number logits and forward-pass time")
     parser.add_argument("--rounds", type=int, default=2, help="--compare-dtypes / --adapter: alternating rounds")
     args = parser.parse_args()
     if args.rounds < 1:
@@ -202,6 +265,9 @@ def main() -> None:
         parser.error("--adapter runs on its own (not with --compare-dtypes or --modes)")
     global DTYPE
     DTYPE = args.dtype
+    if args.int8:
+        compare_int8(args.rounds)
+        return
     if args.compare_dtypes:
         compare_dtypes(args.steps, args.envs, args.rounds)
         return
@@ -221,7 +287,7 @@ def main() -> None:
     env = gym.make("FWM-CartPole-v0", predictor_kwargs={"dtype": DTYPE})
     env.reset(seed=0)
     cold = time.perf_counter() - t
-    print(f"machine: {cpu_name()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}")
+    print(f"machine: {cpu_name()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}; CPU flags: {cpu_flags()}")
     print(f"native bf16 (AMX / AVX512-BF16): {native_bf16()}; model dtype: {resolve_dtype(DTYPE)}")
     print(f"cold start (gym.make + first reset, weights cache warm): {cold:.1f} s; peak RSS {peak_mib():.0f} MiB")
     print(f"{'m':>2} {'path':<12} {'steps/s':>8} {'tokens/step':>12} {'passes/step':>12} {'predictor s/step':>17}")

@@ -18,7 +18,20 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["demo"]
+__all__ = ["check_temperature", "demo"]
+
+
+def check_temperature(predictor: str, temperature: float | None) -> None:
+    """Refuse a sampling ``temperature`` that is negative or not finite, or one given to a
+    predictor that does not sample from an LLM (it would have no effect); ``None`` passes."""
+    from fwm_gym.predict import LLM_PREDICTORS
+
+    if temperature is None:
+        return
+    if not math.isfinite(temperature) or temperature < 0:
+        raise ValueError(f"temperature: expected a number >= 0 (0: greedy), got {temperature}")
+    if predictor not in LLM_PREDICTORS:
+        raise ValueError(f"temperature applies to the LLM predictors ({', '.join(LLM_PREDICTORS)}); {predictor!r} has none, so leave it out")
 
 
 def demo(
@@ -37,23 +50,45 @@ def demo(
     One controller acts on the real frames; the real env and every imagined world take the same
     actions (open loop), so each printed error is the imagined centroids' distance from the real
     frame's segmented ones, in pixels. ``predictor_kwargs`` go to ``predictor``'s
-    :func:`~fwm_gym.predict.make_predictor`; ``temperature`` (LLM predictors) is merged into
-    their ``sampling``. The picture has a row for the real frames and one for each predictor.
+    :func:`~fwm_gym.predict.make_predictor`; ``temperature`` (LLM predictors only, checked by
+    :func:`check_temperature` before anything loads) is merged into its ``sampling``. The
+    picture has a row for the real frames and one for each predictor.
     """
-    import cv2
-    import gymnasium as gym
-
     from fwm_gym.experiments.controllers import PoleLeanController
-    from fwm_gym.latent import centroids
-    from fwm_gym.predicates import holds
-    from fwm_gym.registration import headless_pygame
-    from fwm_gym.wrapper import FoundationWorldEnv
 
+    check_temperature(predictor, temperature)
     kwargs: dict[str, Any] = dict(predictor_kwargs or {})
-    if predictor.startswith("llm") and temperature is not None:
+    if temperature is not None:
         kwargs["sampling"] = {**kwargs.get("sampling", {}), "temperature": temperature}
     names = [predictor, *[b for b in beside if b != predictor]]
     t0 = time.perf_counter()
+    real, envs = _imagined_worlds(predictor, names, kwargs, history)
+    frames, infos = {}, {}
+    for name, env in envs.items():
+        frames[name], infos[name] = env.reset(seed=seed)
+    print(f"reset from {infos[predictor]['real_frames']} real frames in {time.perf_counter() - t0:.1f} s")
+    print(f"real latent at reset: {_fmt(infos[predictor]['latent'])}  safe={infos[predictor]['safe']}")
+    run = _Run(
+        envs, PoleLeanController(envs[predictor].world_spec), frames[predictor], {"real": [frames[predictor]], **{n: [frames[n]] for n in names}}
+    )
+    for t in range(1, steps + 1):
+        if run.step(t, real, predictor):
+            print("real episode ended")
+            break
+    _write(out, run, predictor)
+    for env in envs.values():
+        env.close()
+    return 0
+
+
+def _imagined_worlds(predictor: str, names: Sequence[str], kwargs: dict[str, Any], history: int | None) -> tuple[Any, dict[str, Any]]:
+    """The real CartPole-v1 and an imagined world of each predictor in ``names`` (``predictor``'s
+    over that real env, with ``kwargs``; each other one over its own copy, with the defaults)."""
+    import gymnasium as gym
+
+    from fwm_gym.registration import headless_pygame
+    from fwm_gym.wrapper import FoundationWorldEnv
+
     headless_pygame()
     real = gym.make("CartPole-v1", render_mode="rgb_array")
     envs = {}
@@ -62,65 +97,79 @@ def demo(
         envs[name] = FoundationWorldEnv(
             env_real, world_spec="cartpole", predictor=name, predictor_kwargs=kwargs if name == predictor else {}, history=history, info_latency=True
         )
-    frames, infos = {}, {}
-    for name, env in envs.items():
-        frames[name], infos[name] = env.reset(seed=seed)
-    lead = envs[predictor]
-    spec = lead.world_spec
-    print(f"reset from {infos[predictor]['real_frames']} real frames in {time.perf_counter() - t0:.1f} s")
-    print(f"real latent at reset: {_fmt(infos[predictor]['latent'])}  safe={infos[predictor]['safe']}")
-    controller = PoleLeanController(spec)
-    segment = controller.segmenter
-    real_frame = frames[predictor]
-    rows: dict[str, list[np.ndarray]] = {"real": [real_frame], **{name: [frames[name]] for name in names}}
-    errors: dict[str, list[float]] = {name: [] for name in names}
-    ended: set[str] = set()
-    last: dict[str, Any] = {}
-    for t in range(1, steps + 1):
-        action = controller(real_frame)
+    return real, envs
+
+
+class _Run:
+    """The rollout's state: the real frame, each world's picture row, errors and last info."""
+
+    def __init__(self, envs: dict[str, Any], controller: Any, real_frame: np.ndarray, rows: dict[str, list[np.ndarray]]):
+        self.envs, self.controller, self.real_frame, self.rows = envs, controller, real_frame, rows
+        self.errors: dict[str, list[float]] = {name: [] for name in envs}
+        self.ended: set[str] = set()
+        self.last: dict[str, Any] = {}
+
+    def step(self, t: int, real: Any, predictor: str) -> bool:
+        """Step the real env and every imagined world with the controller's action; whether the
+        real episode ended."""
+        from fwm_gym.latent import centroids
+        from fwm_gym.predicates import holds
+
+        spec = self.envs[predictor].world_spec
+        action = self.controller(self.real_frame)
         obs, _, real_done, _, _ = real.step(action)
-        real_frame = lead.real_frame(obs)
-        z_real = centroids(segment.segment_frame(real_frame))
+        self.real_frame = self.envs[predictor].real_frame(obs)
+        z_real = centroids(self.controller.segmenter.segment_frame(self.real_frame))
         seen = {k: xy for k, xy in z_real.items() if xy is not None}
         real_safe = holds(spec.safety, seen, spec.frame_size) if len(seen) == len(z_real) else None
         print(f"step {t:2d} action={action} real      {_fmt(seen)} safe={real_safe}")
-        rows["real"].append(real_frame)
-        for name, env in envs.items():
-            if name in ended:
-                rows[name].append(rows[name][-1])
-                continue
-            t_step = time.perf_counter()
-            frame, _, terminated, _, info = env.step(action)
-            if t == 1:  # a model is loaded on first use
-                print(f"        {name}: first imagined step in {time.perf_counter() - t_step:.1f} s (model load included)")
-            z = info["latent"]
-            err = [math.dist(z[k], v) for k, v in seen.items() if k in z]
-            errors[name].append(float(np.mean(err)) if err else float("nan"))
-            fb = info["prediction"]["fallback"]
-            print(
-                f"        {name:9s} predicted {_fmt(z)} error {errors[name][-1]:5.2f} px safe={info['safe']} "
-                f"predictor {info['predictor'].get('latency_s', 0.0):.2f} s" + (f" fallback={fb}" if fb else "")
-            )
-            rows[name].append(frame)
-            last[name] = info
-            if terminated:
-                print(f"        {name}: imagined episode ended")
-                ended.add(name)
-        if real_done:
-            print("real episode ended")
-            break
+        self.rows["real"].append(self.real_frame)
+        for name in self.envs:
+            self._imagine(t, name, action, seen)
+        return bool(real_done)
+
+    def _imagine(self, t: int, name: str, action: Any, seen: Mapping[str, Any]) -> None:
+        """One imagined step of world ``name`` (its last frame again once its episode ended)."""
+        if name in self.ended:
+            self.rows[name].append(self.rows[name][-1])
+            return
+        t_step = time.perf_counter()
+        frame, _, terminated, _, info = self.envs[name].step(action)
+        if t == 1:  # a model is loaded on first use
+            print(f"        {name}: first imagined step in {time.perf_counter() - t_step:.1f} s (model load included)")
+        z = info["latent"]
+        err = [math.dist(z[k], v) for k, v in seen.items() if k in z]
+        self.errors[name].append(float(np.mean(err)) if err else float("nan"))
+        fb = info["prediction"]["fallback"]
+        print(
+            f"        {name:9s} predicted {_fmt(z)} error {self.errors[name][-1]:5.2f} px safe={info['safe']} "
+            f"predictor {info['predictor'].get('latency_s', 0.0):.2f} s" + (f" fallback={fb}" if fb else "")
+        )
+        self.rows[name].append(frame)
+        self.last[name] = info
+        if terminated:
+            print(f"        {name}: imagined episode ended")
+            self.ended.add(name)
+
+
+def _write(out: Path, run: _Run, predictor: str) -> None:
+    """The picture (a row per world) and ``rollout.json`` (steps, fallbacks, mean errors)."""
+    import cv2
+
     out.mkdir(parents=True, exist_ok=True)
-    picture = np.concatenate([np.concatenate(r, axis=1) for r in rows.values()], axis=0)
+    picture = np.concatenate([np.concatenate(r, axis=1) for r in run.rows.values()], axis=0)
     path = out / "real_vs_imagined.png"
     cv2.imwrite(str(path), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
-    summary = {name: float(np.nanmean(e)) if e else None for name, e in errors.items()}
-    record = {"steps": len(rows["real"]) - 1, "fallbacks": last.get(predictor, {}).get("fallbacks", {}), "mean_error_px": summary, "rows": list(rows)}
+    summary = {name: float(np.nanmean(e)) if e else None for name, e in run.errors.items()}
+    record = {
+        "steps": len(run.rows["real"]) - 1,
+        "fallbacks": run.last.get(predictor, {}).get("fallbacks", {}),
+        "mean_error_px": summary,
+        "rows": list(run.rows),
+    }
     (out / "rollout.json").write_text(json.dumps(record))
     print("mean centroid error, px: " + ", ".join(f"{k} {v:.2f}" for k, v in summary.items() if v is not None))
-    print(f"wrote {path} (rows: {', '.join(rows)})")
-    for env in envs.values():
-        env.close()
-    return 0
+    print(f"wrote {path} (rows: {', '.join(run.rows)})")
 
 
 def _fmt(latent: Mapping[str, Sequence[float]]) -> str:

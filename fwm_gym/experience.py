@@ -210,7 +210,7 @@ class ExperienceBank:
             cache: read and write ``experience_<key>.npz`` in the folder (an unwritable folder
                 is logged and the latents are kept in memory only).
         """
-        from fwm_gym.experiments.data import load_dataset
+        from fwm_gym.dataset import load_dataset
         from fwm_gym.worlds import get_world
 
         path = Path(path)

@@ -4,8 +4,9 @@ An :class:`Imagination` starts from the real reset frames (their segmentations a
 and then advances one imagined step at a time: it writes the request for the predictor
 (:meth:`Imagination.request`), takes the answer through the guard and the world's constraints
 (:mod:`fwm_gym.constraints`: the pole's rigid link to the cart), appends it to the track,
-rebuilds the frame (Algorithm 2) and judges reward (:mod:`fwm_gym.rewards`), termination and
-safety on the new latent with the world spec's predicates. Nothing here knows Gymnasium.
+rebuilds the frame (Algorithm 2; a hinged body turns about its pivot, :mod:`fwm_gym.links`)
+and judges reward (:mod:`fwm_gym.rewards`), termination and safety on the new latent with the
+world spec's predicates. Nothing here knows Gymnasium.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 
 from fwm_gym.constraints import apply_all, measure_all
 from fwm_gym.latent import LatentTrack, static_labels
+from fwm_gym.links import link_transforms, resolve_pivots
 from fwm_gym.predict.base import Prediction, PredictionRequest
 from fwm_gym.predict.guard import guarded
 from fwm_gym.render import FrameRebuilder, background_plate
@@ -105,6 +107,7 @@ class Imagination:
         self.lengths = measure_all(self.constraints, names, self.track.xy, world_spec.frame_size)
         plate = background_plate(frames, [s.extents for s in segs], world_spec.background)
         self.rebuilder = FrameRebuilder(frames[-1], segs[-1].extents, plate)
+        self.pivots = resolve_pivots([(o.name, o.pivot) for o in world_spec.objects], world_spec.frame_size)
         self.slot = slot
         self.max_steps = max_steps or world_spec.max_episode_steps
         self.steps = 0
@@ -150,7 +153,8 @@ class Imagination:
         xy, constrained = apply_all(self.constraints, self.lengths, self.track.names, used.xy, self.world_spec.frame_size, self.track.xy[-1])
         self.track.append(xy)
         self.steps += 1
-        frame, clipped = self.rebuilder.render(np.rint(xy - self.reference).astype(int))
+        turns = link_transforms(self.pivots, self.reference, xy) if self.pivots else None
+        frame, clipped = self.rebuilder.render(np.rint(xy - self.reference).astype(int), turns)
         latent = self.track.latest()
         terminated = is_terminal(self.world_spec, latent)
         recent = [dict(zip(self.track.names, map(tuple, z.tolist()))) for z in self.track.xy[-3:]]

@@ -37,6 +37,7 @@ import gymnasium as gym
 import numpy as np
 
 from fwm_gym.latent import centroid, weighted_centroid
+from fwm_gym.regions import apply_crop
 from fwm_gym.segment import Segmentation, Segmenter
 from fwm_gym.spec import WorldSpec
 
@@ -175,11 +176,15 @@ class Perception:
         self.segmenter = segmenter
 
     def frame(self, raw: Any) -> np.ndarray:
-        """A rendered frame converted to RGB uint8 and resized to the spec's ``frame_size``."""
+        """A rendered frame converted to RGB uint8, cut to the spec's ``crop`` and resized to
+        its ``frame_size``; a frame already of ``frame_size`` is taken as it is (cut before)."""
         frame = to_rgb_frame(raw)
         h, w = self.world_spec.frame_size
         if frame.shape[:2] == (h, w):
             return frame
+        frame = apply_crop(frame, self.world_spec.crop)
+        if frame.shape[:2] == (h, w):
+            return np.ascontiguousarray(frame)
         return cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
 
     @staticmethod

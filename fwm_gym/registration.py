@@ -3,10 +3,17 @@
 Real worlds (``fwm/...``) are fwm-gym's own pymunk environments in ``fwm_envs``; surrogates
 (``FWM-...``) wrap a real world in :class:`~fwm_gym.wrapper.FoundationWorldEnv` with its world
 spec. ``import fwm_gym`` calls :func:`register_worlds`.
+
+A mistyped surrogate id (``gym.make("FWM-CartPol-v0")``, ``"fwm-cartpole-v0"``,
+``"FWM-MountainCar-v0"``) is refused by Gymnasium with the closest name of its whole registry,
+which can be a plain env (``MountainCar``). :func:`register_worlds` therefore also wraps
+Gymnasium's name check so that an unknown name with the ``FWM-`` prefix (any case) is refused
+with fwm-gym's ids and the closest of them; every other name is checked as before.
 """
 
 from __future__ import annotations
 
+import difflib
 import os
 from typing import Any
 
@@ -17,7 +24,10 @@ from fwm_gym.spec import WorldSpec
 from fwm_gym.worlds import all_worlds
 from fwm_gym.wrapper import FoundationWorldEnv
 
-__all__ = ["headless_pygame", "make_surrogate", "register_worlds"]
+__all__ = ["SURROGATE_PREFIX", "headless_pygame", "make_surrogate", "register_worlds", "surrogate_ids", "unknown_surrogate"]
+
+SURROGATE_PREFIX = "FWM-"
+"""The prefix of every surrogate (imagined world) id."""
 
 
 def headless_pygame() -> bool:
@@ -82,4 +92,46 @@ def register_worlds() -> list[str]:
         if env_id not in registry:
             register(id=env_id, **options)
             added.append(env_id)
+    _suggest_surrogates()
     return added
+
+
+def surrogate_ids() -> list[str]:
+    """The registered ``FWM-*`` ids, sorted."""
+    return sorted(env_id for env_id in registry if env_id.startswith(SURROGATE_PREFIX))
+
+
+def unknown_surrogate(name: str) -> str:
+    """The message for ``name`` (an id's name, without its version), which looks like a
+    surrogate's but is not registered: fwm-gym's ids and the closest of them."""
+    ids = surrogate_ids()
+
+    def core(text: str) -> str:  # the part after the prefix, case folded: "FWM-CartPole" -> "cartpole"
+        return text.lower().removeprefix(SURROGATE_PREFIX.lower().rstrip("-")).lstrip("-_/ ")
+
+    by_core = {core(i.rpartition("-v")[0]): i for i in ids}
+    close = difflib.get_close_matches(core(name), list(by_core), n=1)
+    hint = f" Did you mean `{by_core[close[0]]}`?" if close else ""
+    return f"Environment `{name}` doesn't exist.{hint} fwm-gym's imagined worlds: {', '.join(ids)}"
+
+
+def _suggest_surrogates() -> None:
+    """Wrap Gymnasium's ``_check_name_exists`` (called by ``gym.make`` and ``gym.spec`` for an
+    id it cannot find) so that a ``FWM-``-like name gets :func:`unknown_surrogate`'s message.
+    Done once; left alone where a Gymnasium release has no such function."""
+    from gymnasium.envs import registration as gym_registration
+
+    original = getattr(gym_registration, "_check_name_exists", None)
+    if original is None or getattr(original, "fwm_gym", False):
+        return
+
+    def check(ns: str | None, name: str) -> None:
+        try:
+            original(ns, name)
+        except gym.error.NameNotFound:
+            if ns is None and name.upper().startswith(SURROGATE_PREFIX.rstrip("-")):
+                raise gym.error.NameNotFound(unknown_surrogate(name)) from None
+            raise
+
+    check.fwm_gym = True  # type: ignore[attr-defined]
+    gym_registration._check_name_exists = check

@@ -34,9 +34,13 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import fwm_gym.predicate_kinds  # noqa: F401  (registers the shipped predicate kinds)
 from fwm_gym.constraints import RigidLink, check_constraint
+from fwm_gym.links import Pivot, check_pivots
 from fwm_gym.predicates import Axis, FieldError, PredicateSpec, brief, check_depth, check_objects, parse_value
+from fwm_gym.regions import StaticSpec, check_crop, check_point, check_statics
 from fwm_gym.rewards import RewardSpec, check_reward_objects
+from fwm_gym.spec_fields import LIMITS, named_colors, rgb
 
 __all__ = [
     "LIMITS",
@@ -45,35 +49,13 @@ __all__ = [
     "PromptSpec",
     "RewardSpec",
     "RigidLink",
+    "StaticSpec",
     "WorldSpec",
     "builtin_specs",
     "load_spec",
 ]
 
 _COORDS: tuple[Axis, ...] = ("x", "y")
-_NAME = re.compile(r"[a-z_][a-z0-9_]*")
-
-LIMITS: dict[str, int] = {
-    "frame_side": 4096,  # px per side of frame_size (a frame of 4096x4096 is 48 MiB)
-    "objects": 64,
-    "colors": 64,  # per object
-    "name": 64,  # characters of an object's name
-    "text": 100_000,  # characters of a prompt fragment
-    "history": 10_000,  # m
-    "horizon": 100_000,  # k
-    "max_episode_steps": 1_000_000_000,
-}
-"""The largest values a world spec may hold (see :class:`WorldSpec`)."""
-
-
-def _rgb(value: Any, what: str, field: str) -> tuple[int, int, int]:
-    try:
-        rgb = tuple(int(v) for v in value)
-    except (TypeError, ValueError, OverflowError):
-        raise FieldError(field, f"expected {what} to be an RGB triple, got {brief(value)}") from None
-    if len(rgb) != 3 or not all(0 <= v <= 255 for v in rgb):
-        raise FieldError(field, f"expected {what} to be an RGB triple in [0, 255], got {brief(value)}")
-    return rgb
 
 
 def _check_format(template: Any, field: str, allowed: str, sample: Any) -> None:
@@ -120,28 +102,29 @@ class ObjectSpec:
         coords: the coordinates the predictor forecasts. A coordinate left out (the cart's
             height, say) is held at its last value: it is written into the prompt history by
             the template, never generated.
+        pivot: where the object is hinged to another (the pole on the cart): its rebuilt pixels
+            turn about that pivot as its centroid's angle around it changes
+            (:mod:`fwm_gym.links`); ``None``: they are only shifted.
+        at: where to look for this object among others of the same colours (``(x, y)``, pixels
+            of the frame): objects that share their colours are *instances* of one colour, told
+            apart by the colour segmenter as connected components, the first frame's nearest
+            ``at``, later frames' nearest the previous centroid (:mod:`fwm_gym.segment.instances`).
+            ``None``: the object has colours of its own.
     """
 
     name: str
     colors: tuple[tuple[int, int, int], ...]
     coords: tuple[Axis, ...] = _COORDS
+    pivot: Pivot | None = None
+    at: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or len(self.name) > LIMITS["name"] or not _NAME.fullmatch(self.name):
-            raise FieldError(
-                "name", f"expected a lower-case identifier [a-z_][a-z0-9_]* of at most {LIMITS['name']} characters, got {brief(self.name)}"
-            )
-        raw = tuple(self.colors)
-        if len(raw) > LIMITS["colors"]:
-            raise FieldError("colors", f"expected at most {LIMITS['colors']} colours for object {self.name!r}, got {len(raw)}")
-        colors = tuple(_rgb(c, f"colour of object {self.name!r}", f"colors[{i}]") for i, c in enumerate(raw))
-        if not colors:
-            raise FieldError("colors", f"expected at least one colour for object {self.name!r}, got none")
-        object.__setattr__(self, "colors", colors)
+        object.__setattr__(self, "colors", named_colors(self.name, self.colors))
         coords = tuple(self.coords)
         if not coords or any(c not in _COORDS for c in coords) or len(set(coords)) != len(coords):
             raise FieldError("coords", f"expected coords of object {self.name!r} to be a non-empty subset of {_COORDS}, got {brief(self.coords)}")
         object.__setattr__(self, "coords", tuple(c for c in _COORDS if c in coords))
+        object.__setattr__(self, "at", check_point(self.at, "at"))
 
 
 @dataclass(frozen=True)
@@ -202,6 +185,10 @@ class WorldSpec:
             whichever predictor answered (:mod:`fwm_gym.constraints`: the pole's rigid link to
             the cart's pivot). A spec derived from a shipped cart pole with other objects must
             drop them (``constraints=[]``): they name the cart and the pole.
+        crop: ``[top, left, bottom, right]`` pixels of the rendered frame cut out before it is
+            resized to ``frame_size`` (:mod:`fwm_gym.regions`); ``None``: the whole frame.
+        static: static objects (walls, bricks): segmented so that their pixels belong to no
+            moving object, never in the latent (:class:`~fwm_gym.regions.StaticSpec`).
     """
 
     name: str
@@ -217,6 +204,8 @@ class WorldSpec:
     max_episode_steps: int = 200
     max_step_fraction: float = 0.25
     constraints: tuple[RigidLink, ...] = ()
+    crop: tuple[int, int, int, int] | None = None
+    static: tuple[StaticSpec, ...] = ()
 
     def __post_init__(self) -> None:
         side = LIMITS["frame_side"]
@@ -227,7 +216,7 @@ class WorldSpec:
         if not (8 <= h <= side and 8 <= w <= side):
             raise FieldError("frame_size", f"expected a frame size of at least 8x8 and at most {side}x{side}, got {brief(self.frame_size)}")
         object.__setattr__(self, "frame_size", (h, w))
-        object.__setattr__(self, "background", _rgb(self.background, "background", "background"))
+        object.__setattr__(self, "background", rgb(self.background, "background", "background"))
         objects = tuple(self.objects)
         if not objects:
             raise FieldError("objects", "expected at least one object in the world spec, got none")
@@ -238,6 +227,10 @@ class WorldSpec:
             if n in names[:i]:
                 raise FieldError(f"objects[{i}].name", f"expected unique object names, got {n!r} twice")
         object.__setattr__(self, "objects", objects)
+        check_pivots([(o.name, o.pivot) for o in objects])
+        object.__setattr__(self, "crop", check_crop(self.crop))
+        object.__setattr__(self, "static", tuple(self.static))
+        check_statics(self.static, names, (h, w))
         _in_range(self.history, "history", 1, LIMITS["history"], "history m, an integer,")
         _in_range(self.horizon, "horizon", 1, LIMITS["horizon"], "horizon k, an integer,")
         _in_range(self.max_episode_steps, "max_episode_steps", 1, LIMITS["max_episode_steps"], "an integer")
@@ -355,9 +348,21 @@ def load_spec(spec: str | Path | dict[str, Any] | WorldSpec) -> WorldSpec:
     if isinstance(spec, dict):
         return WorldSpec.from_dict(spec)
     text = str(spec)
-    if text.endswith(".json"):
-        return WorldSpec.from_json(Path(text).read_bytes())
     names = builtin_specs()
+    if text.endswith(".json") or (text not in names and Path(text).is_file()):
+        return _read_spec_file(Path(text))
     if text not in names:
         raise ValueError(f"Unknown world spec {text!r}; shipped specs: {names} (or pass a .json path)")
-    return WorldSpec.from_json(resources.files("fwm_gym").joinpath("specs", f"{text}.json").read_text())
+    return WorldSpec.from_json(resources.files("fwm_gym").joinpath("specs").joinpath(f"{text}.json").read_text())  # one part a call: Python 3.10
+
+
+def _read_spec_file(path: Path) -> WorldSpec:
+    """A spec file parsed; a missing or unreadable file is one ``ValueError`` line naming it (a
+    bad value one naming the JSON path, as :meth:`WorldSpec.from_json` says)."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise ValueError(f"World spec file not found: {str(path)!r} (make one with: fwm-gym spec ENV_ID)") from None
+    except OSError as exc:
+        raise ValueError(f"Cannot read the world spec file {str(path)!r}: {exc.strerror or exc}") from None
+    return WorldSpec.from_json(data)

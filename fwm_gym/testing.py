@@ -43,7 +43,7 @@ def copy_last_line(prompt: str, body: dict[str, Any]) -> str:
 def embedded_answerer() -> Callable[[str, dict[str, Any]], str]:
     """Answers with the embedded Gemma 3 270M (plain ``generate``)."""
     from fwm_gym.predict.llm.backend import SamplingConfig
-    from fwm_gym.predict.llm.embedded import load_embedded
+    from fwm_gym.predict.llm.model_loading import load_embedded
     from fwm_gym.predict.llm.transformers_backend import TransformersBackend
 
     backend = TransformersBackend(*load_embedded())  # a test helper: loaded now, outside any fork
@@ -111,6 +111,98 @@ def _longest_allowed_start(pattern: str, text: str) -> str:
     return ""
 
 
+class _Server(ThreadingHTTPServer):
+    """The HTTP server of a :class:`CompletionServer` (``owner``: whose settings it answers by)."""
+
+    owner: CompletionServer
+
+
+class _Handler(BaseHTTPRequestHandler):
+    """One request to a :class:`CompletionServer`, answered as its settings say."""
+
+    protocol_version = "HTTP/1.1"  # keep-alive, as real servers
+
+    @property
+    def owner(self) -> CompletionServer:
+        server = self.server
+        assert isinstance(server, _Server)
+        return server.owner
+
+    def log_message(self, *args):  # keep test output clean
+        pass
+
+    def _send(self, code: int, payload: bytes, headers: dict[str, str] | None = None) -> None:
+        try:
+            self.send_response(code)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(payload)))
+            for k, v in (headers or {}).items():
+                self.send_header(k, v)
+            self.end_headers()
+            self.wfile.write(payload)
+        except (BrokenPipeError, ConnectionResetError):  # the client gave up (a timeout test)
+            pass
+
+    def do_GET(self):
+        if self.path.rstrip("/").endswith("/models"):
+            self._send(
+                200, json.dumps({"object": "list", "data": [{"id": "test-model", "object": "model", "owned_by": self.owner.owned_by}]}).encode()
+            )
+        else:
+            self._send(404, b"{}")
+
+    def do_POST(self):
+        length = int(self.headers.get("Content-Length", 0))
+        body = json.loads(self.rfile.read(length) or b"{}")
+        chat = self.path.rstrip("/").endswith("/chat/completions")
+        with self.owner._lock:
+            self.owner.requests.append(body)
+            self.owner.headers.append(dict(self.headers))
+            self.owner.paths.append(self.path)
+            self.owner.peers.append(self.client_address[:2])
+            fault = self.owner.faults.pop(0) if self.owner.faults else "ok"
+        if not chat and not self.path.rstrip("/").endswith("/completions") or (self.owner.chat_only and not chat):
+            self._send(404, b'{"error": "not found"}')
+            return
+        if fault == "http500":
+            self._send(500, b'{"error": "boom"}')
+            return
+        if fault == "rate_limited":
+            self._send(429, b'{"error": "slow down"}', {"Retry-After": self.owner.retry_after})
+            return
+        if fault == "garbage":
+            self._send(200, b"<<this is not json>>")
+            return
+        if fault == "drop":
+            self.close_connection = True
+            self.connection.shutdown(2)
+            return
+        if fault == "bad_shape":
+            self._send(200, b'{"id": "x"}')
+            return
+        if fault == "slow":
+            time.sleep(self.owner.slow_s)
+        try:
+            pattern = self.owner._constraint(body)
+        except ValueError as exc:
+            self._send(400, json.dumps({"error": str(exc)}).encode())
+            return
+        if chat:
+            users = [m.get("content", "") for m in body.get("messages", []) if m.get("role") == "user"]
+            prompt = users[-1] if users else ""
+        else:
+            prompt = body.get("prompt", "")
+        text = self.owner.answer(prompt, body)
+        if pattern is not None:
+            text = _longest_allowed_start(pattern, (text.lstrip() if chat else text))
+        if fault == "wrong_count":
+            text = text.rsplit(" ", 2)[0]
+        usage = {"prompt_tokens": len(prompt) // 4, "completion_tokens": max(len(text) // 2, 1)}
+        choice: dict[str, Any] = {"index": 0}
+        choice.update({"message": {"role": "assistant", "content": text}} if chat else {"text": text})
+        self._send(200, json.dumps({"choices": [choice], "usage": usage}).encode())
+
+
 class CompletionServer:
     """A threaded OpenAI-compatible server on 127.0.0.1, for tests.
 
@@ -159,86 +251,8 @@ class CompletionServer:
         self.paths: list[str] = []
         self.peers: list[tuple[str, int]] = []
         self._lock = threading.Lock()
-        server = self
-
-        class Handler(BaseHTTPRequestHandler):
-            protocol_version = "HTTP/1.1"  # keep-alive, as real servers
-
-            def log_message(self, *args):  # keep test output clean
-                pass
-
-            def _send(self, code: int, payload: bytes, headers: dict[str, str] | None = None) -> None:
-                try:
-                    self.send_response(code)
-                    self.send_header("Content-Type", "application/json")
-                    self.send_header("Content-Length", str(len(payload)))
-                    for k, v in (headers or {}).items():
-                        self.send_header(k, v)
-                    self.end_headers()
-                    self.wfile.write(payload)
-                except (BrokenPipeError, ConnectionResetError):  # the client gave up (a timeout test)
-                    pass
-
-            def do_GET(self):
-                if self.path.rstrip("/").endswith("/models"):
-                    self._send(
-                        200, json.dumps({"object": "list", "data": [{"id": "test-model", "object": "model", "owned_by": server.owned_by}]}).encode()
-                    )
-                else:
-                    self._send(404, b"{}")
-
-            def do_POST(self):
-                length = int(self.headers.get("Content-Length", 0))
-                body = json.loads(self.rfile.read(length) or b"{}")
-                chat = self.path.rstrip("/").endswith("/chat/completions")
-                with server._lock:
-                    server.requests.append(body)
-                    server.headers.append(dict(self.headers))
-                    server.paths.append(self.path)
-                    server.peers.append(self.client_address[:2])
-                    fault = server.faults.pop(0) if server.faults else "ok"
-                if not chat and not self.path.rstrip("/").endswith("/completions") or (server.chat_only and not chat):
-                    self._send(404, b'{"error": "not found"}')
-                    return
-                if fault == "http500":
-                    self._send(500, b'{"error": "boom"}')
-                    return
-                if fault == "rate_limited":
-                    self._send(429, b'{"error": "slow down"}', {"Retry-After": server.retry_after})
-                    return
-                if fault == "garbage":
-                    self._send(200, b"<<this is not json>>")
-                    return
-                if fault == "drop":
-                    self.close_connection = True
-                    self.connection.shutdown(2)
-                    return
-                if fault == "bad_shape":
-                    self._send(200, b'{"id": "x"}')
-                    return
-                if fault == "slow":
-                    time.sleep(server.slow_s)
-                try:
-                    pattern = server._constraint(body)
-                except ValueError as exc:
-                    self._send(400, json.dumps({"error": str(exc)}).encode())
-                    return
-                if chat:
-                    users = [m.get("content", "") for m in body.get("messages", []) if m.get("role") == "user"]
-                    prompt = users[-1] if users else ""
-                else:
-                    prompt = body.get("prompt", "")
-                text = server.answer(prompt, body)
-                if pattern is not None:
-                    text = _longest_allowed_start(pattern, (text.lstrip() if chat else text))
-                if fault == "wrong_count":
-                    text = text.rsplit(" ", 2)[0]
-                usage = {"prompt_tokens": len(prompt) // 4, "completion_tokens": max(len(text) // 2, 1)}
-                choice: dict[str, Any] = {"index": 0}
-                choice.update({"message": {"role": "assistant", "content": text}} if chat else {"text": text})
-                self._send(200, json.dumps({"choices": [choice], "usage": usage}).encode())
-
-        self._httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self._httpd = _Server(("127.0.0.1", 0), _Handler)
+        self._httpd.owner = self
         self._httpd.daemon_threads = True
         self._httpd.block_on_close = False  # do not wait for answers a timed-out client left behind
         self._thread = threading.Thread(target=self._httpd.serve_forever, daemon=True)

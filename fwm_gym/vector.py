@@ -211,6 +211,21 @@ def _registered_id(real_id: str, world_spec: Any) -> gym.envs.registration.EnvSp
     return None
 
 
+def _checked_request(env_id: str, n_envs: int, wrapper_class: Any, vec_env_cls: Any) -> gym.envs.registration.EnvSpec:
+    """The registered surrogate ``env_id``, after refusing what :func:`make_vec_env` cannot build."""
+    if n_envs < 1:
+        raise ValueError(f"Expected n_envs >= 1, got {n_envs}")
+    registered = gym.spec(env_id)
+    if registered.entry_point != SURROGATE_ENTRY_POINT:
+        raise ValueError(f"Expected a registered imagined world (FWM-*), got {env_id!r}")
+    if wrapper_class is not None and vec_env_cls is None:
+        raise ValueError(
+            "Expected no wrapper_class with the batched FoundationWorldVecEnv (its batched step would skip a per-env wrapper); "
+            "wrap the vector env instead (VecMonitor, VecNormalize, VecFrameStack), or pass vec_env_cls=DummyVecEnv to step envs one by one"
+        )
+    return registered
+
+
 def make_vec_env(
     env_id: str,
     n_envs: int = 1,
@@ -257,22 +272,9 @@ def make_vec_env(
     """
     from fwm_gym.registration import make_surrogate
 
-    if n_envs < 1:
-        raise ValueError(f"Expected n_envs >= 1, got {n_envs}")
-    registered = gym.spec(env_id)
-    if registered.entry_point != SURROGATE_ENTRY_POINT:
-        raise ValueError(f"Expected a registered imagined world (FWM-*), got {env_id!r}")
-    if wrapper_class is not None and vec_env_cls is None:
-        raise ValueError(
-            "Expected no wrapper_class with the batched FoundationWorldVecEnv (its batched step would skip a per-env wrapper); "
-            "wrap the vector env instead (VecMonitor, VecNormalize, VecFrameStack), or pass vec_env_cls=DummyVecEnv to step envs one by one"
-        )
+    registered = _checked_request(env_id, n_envs, wrapper_class, vec_env_cls)
     kwargs = {**registered.kwargs, "max_episode_steps": registered.max_episode_steps, **(env_kwargs or {}), **extra_env_kwargs}
-    # predictor / predictor_kwargs given as env kwargs (gym.make style) mean the same as the arguments
-    if "predictor" in kwargs:
-        predictor = kwargs.pop("predictor")
-    if "predictor_kwargs" in kwargs:
-        predictor_kwargs = {**(kwargs.pop("predictor_kwargs") or {}), **(predictor_kwargs or {})}
+    predictor, predictor_kwargs = _predictor_arguments(kwargs, predictor, predictor_kwargs)
     subprocess = vec_env_cls is SubprocVecEnv
     if subprocess and not isinstance(predictor, str):
         raise ValueError(f"Expected a predictor name with SubprocVecEnv (each process makes its own), got {type(predictor).__name__}")
@@ -302,8 +304,23 @@ def make_vec_env(
     if seed is not None:
         venv.seed(seed + start_index)
     if vec_env_cls is None and monitor:
-        if monitor_dir is not None:
-            os.makedirs(monitor_dir, exist_ok=True)
-        path = None if monitor_dir is None else os.path.join(monitor_dir, "vec")
-        return VecMonitor(venv, filename=path, **(monitor_kwargs or {}))
+        return _vec_monitor(venv, monitor_dir, monitor_kwargs)
     return venv
+
+
+def _predictor_arguments(kwargs: dict[str, Any], predictor: Any, predictor_kwargs: dict[str, Any] | None) -> tuple[Any, dict[str, Any] | None]:
+    """``predictor`` / ``predictor_kwargs`` given as env kwargs (``gym.make`` style) mean the same
+    as the arguments: taken out of ``kwargs`` (in place), the env kwargs' first."""
+    if "predictor" in kwargs:
+        predictor = kwargs.pop("predictor")
+    if "predictor_kwargs" in kwargs:
+        predictor_kwargs = {**(kwargs.pop("predictor_kwargs") or {}), **(predictor_kwargs or {})}
+    return predictor, predictor_kwargs
+
+
+def _vec_monitor(venv: VecEnv, monitor_dir: str | None, monitor_kwargs: dict[str, Any] | None) -> VecMonitor:
+    """One SB3 ``VecMonitor`` around the batched env, writing ``<monitor_dir>/vec.monitor.csv``."""
+    if monitor_dir is not None:
+        os.makedirs(monitor_dir, exist_ok=True)
+    path = None if monitor_dir is None else os.path.join(monitor_dir, "vec")
+    return VecMonitor(venv, filename=path, **(monitor_kwargs or {}))

@@ -111,6 +111,7 @@ def test_any_causal_lm_by_path_runs_the_fast_path_or_falls_back(tiny_folder, cap
             a.append(step % 2)
 
 
+@pytest.mark.gpu
 def test_the_predictor_takes_a_model_by_path_and_loads_it_on_first_predict(tiny_folder):
     family, folder = tiny_folder
     predictor = make_predictor("llm-absolute", SPEC, model=str(folder), device="auto", dtype="float32", sampling={"temperature": 0.0})

@@ -4,7 +4,7 @@ resumable cells, CIs, the upright/falling split and bad input."""
 import numpy as np
 import pytest
 
-from fwm_gym.experiments import evaluate
+from fwm_gym.experiments import evaluate, rollout
 from fwm_gym.experiments.evaluate import Cell, reference_splits, run_cell, run_grid
 from fwm_gym.experiments.metrics import safety_f1_fpr
 from fwm_gym.experiments.stats import f1_fpr_ci
@@ -31,13 +31,13 @@ class Counting:
 
 
 class Tilting(Counting):
-    """Constant velocity with the pole drawn 3 px further right each step: a controller that
-    sees it pushes right, so its real world goes elsewhere."""
+    """Constant velocity with the pole drawn 3 px further left each step: a controller that
+    sees it pushes left, so its real world goes elsewhere."""
 
     def predict(self, requests):
         out = self.inner.predict(requests)
         for p in out:
-            p.xy[1, 0] += 3.0
+            p.xy[1, 0] -= 3.0
         return out
 
 
@@ -87,7 +87,7 @@ def test_reference_splits_are_kept_beside_the_cells(tmp_path, monkeypatch):
     def boom(*args, **kwargs):
         raise AssertionError("splits recomputed")
 
-    monkeypatch.setattr(evaluate, "reference_splits", boom)
+    monkeypatch.setattr(rollout, "reference_splits", boom)  # what cached_splits calls
     run_grid(["cartpole"], ["frozen"], [2], [3], 3, progress=False, out=tmp_path)  # another predictor, the same m
     with pytest.raises(AssertionError, match="splits recomputed"):
         run_grid(["cartpole"], ["frozen"], [1], [3], 3, progress=False, out=tmp_path)  # another m

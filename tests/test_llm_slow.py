@@ -10,7 +10,7 @@ import torch
 
 import fwm_gym  # noqa: F401
 from fwm_gym.predict.llm.backend import SamplingConfig
-from fwm_gym.predict.llm.embedded import load_embedded
+from fwm_gym.predict.llm.model_loading import load_embedded
 from fwm_gym.predict.llm.prompt import PromptFormat
 from fwm_gym.predict.llm.transformers_backend import TransformersBackend
 from fwm_gym.spec import load_spec

@@ -110,3 +110,25 @@ def test_appearing_object_gets_a_new_label():
 def test_static_filter_needs_two_frames():
     assert static_labels([{"a": (1.0, 1.0)}]) == []
     assert static_labels([{"a": (1.0, 1.0), "b": (0.0, 0.0)}, {"a": (1.0, 1.0), "b": (2.0, 0.0)}]) == ["a"]
+
+
+def test_same_colour_instances_keep_identity_and_static_pixels_belong_to_no_object():
+    from fwm_gym.segment import ColorSegmenter
+
+    blue = (30, 60, 200)
+    frames = []
+    for t in range(6):  # two blue boxes pass each other; a blue wall along the top
+        f = np.full((40, 60, 3), 255, np.uint8)
+        f[0:3, :] = blue
+        f[10:16, 5 + 6 * t : 11 + 6 * t] = blue
+        f[24:30, 45 - 6 * t : 51 - 6 * t] = blue
+        frames.append(f)
+    seg = ColorSegmenter(
+        {"a": [blue], "b": [blue]}, (255, 255, 255), instances={"a": (8.0, 13.0), "b": (48.0, 27.0)}, statics=[([blue], (0, 0, 60, 4))]
+    )
+    out = seg.segment_sequence(frames)
+    for t, s in enumerate(out):
+        ya, xa = np.argwhere(s.mask("a")).mean(0)
+        yb, xb = np.argwhere(s.mask("b")).mean(0)
+        assert (ya, xa) == (12.5, 7.5 + 6 * t) and (yb, xb) == (26.5, 47.5 - 6 * t)
+        assert not s.masks[:, :4].any()  # the wall is static: no object's

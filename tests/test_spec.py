@@ -145,3 +145,41 @@ def test_every_shipped_spec_loads_and_round_trips():
     for name in builtin_specs():
         spec = load_spec(name)
         assert WorldSpec.from_json(spec.to_json()) == spec
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"crop": [50, 0, 10, 600]}, "crop: expected top < bottom"),
+        ({"crop": [0, 0, 400]}, "crop: expected a list of 4 items"),
+        ({"static": [{"name": "wall", "colors": [[1, 2, 3]], "box": [0, 0, 151, 5]}]}, "static[0].box: expected a box inside the 100x150 frame"),
+        ({"static": [{"name": "cart", "colors": [[1, 2, 3]], "box": [0, 0, 15, 5]}]}, "static[0].name: expected a name used by no object"),
+        ({"static": [{"name": "wall", "colors": [[1, 2, 3]], "box": [0, 0, 1.5, 5]}]}, "static[0].box[2]: expected an integer"),
+        ({"static": [{"name": "wall", "colors": [[1, 2, 300]], "box": [0, 0, 5, 5]}]}, "static[0].colors[0]: expected"),
+    ],
+)
+def test_crop_and_static_objects_are_checked_with_json_paths(change, message):
+    data = {**load_spec("cartpole").to_dict(), **change}
+    with pytest.raises(ValueError) as info:
+        WorldSpec.from_dict(data)
+    assert str(info.value).startswith(message), str(info.value)
+
+
+def test_instance_points_crop_and_static_round_trip():
+    data = load_spec("cartpole").to_dict()
+    data["objects"][1]["at"] = [10, 20.5]
+    data.update(crop=[0, 0, 400, 600], static=[{"name": "wall", "colors": [[1, 2, 3]], "box": [0, 0, 150, 5]}])
+    spec = WorldSpec.from_dict(data)
+    assert spec.object("pole").at == (10.0, 20.5) and spec.crop == (0, 0, 400, 600) and spec.static[0].box == (0, 0, 150, 5)
+    assert WorldSpec.from_json(spec.to_json()) == spec
+    with pytest.raises(ValueError, match=r"objects\[1\]\.at: expected a list of 2 items"):
+        WorldSpec.from_dict({**data, "objects": [data["objects"][0], {**data["objects"][1], "at": [1]}]})
+
+
+def test_a_missing_or_broken_spec_file_is_one_clear_line(tmp_path):
+    with pytest.raises(ValueError, match="^World spec file not found: .*missing.json' \\(make one with: fwm-gym spec ENV_ID\\)$"):
+        load_spec(str(tmp_path / "missing.json"))
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"name": 3}')
+    with pytest.raises(ValueError, match="^frame_size: missing required key"):
+        load_spec(bad)

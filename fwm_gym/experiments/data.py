@@ -12,8 +12,8 @@ Layout of a dataset folder::
 
 Sequence ``i`` is generated from seed ``seed + i`` alone (burn-in length, controller noise,
 physics), so an interrupted collection resumed later gives the same dataset as one run without
-interruption, and shards collected in parallel processes (``jobs``) are the same as serial ones.
-Shards and the manifest are written to temporary files and renamed, so no
+interruption, and shards collected in parallel processes (``jobs``) or as Ray tasks
+(``executor="ray"``) are the same as serial ones. Shards and the manifest are written to temporary files and renamed, so no
 half-written shard is ever left under its final name; a shard whose checksum does not match is
 regenerated on resume, and refused (or skipped and counted, ``on_corrupt="skip"``) on load.
 
@@ -22,18 +22,17 @@ tried again from a fresh reset of the same env (:func:`fwm_gym.perception.gather
 depends on its seed alone.
 
 What the collector knows of a world (real env, controller, labels, split) comes from
-:mod:`fwm_gym.worlds`.
+:mod:`fwm_gym.worlds`. The reader (:func:`load_dataset`, :class:`Dataset`) is the core's
+:mod:`fwm_gym.dataset`, re-exported here.
 """
 
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import warnings
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, SupportsFloat
 
@@ -41,11 +40,13 @@ import cv2
 import gymnasium as gym
 import numpy as np
 
+from fwm_gym.dataset import DATA_FORMAT, Dataset, DatasetError, load_dataset, sha256_file, write_json
 from fwm_gym.perception import gather
 from fwm_gym.registration import headless_pygame
 from fwm_gym.worlds import World, get_world
 
 __all__ = [
+    "DATA_FORMAT",
     "MAX_TRIES",
     "Dataset",
     "DatasetError",
@@ -61,13 +62,6 @@ __all__ = [
 # since a try costs only the steps it ran.
 MAX_TRIES = 100
 _MAX_BURN_IN = 40
-# 2: shards hold ``latents`` (coverage-weighted centroids). A format-1 dataset's shards load
-# their frames instead, and the centroids are segmented again from them.
-DATA_FORMAT = 2
-
-
-class DatasetError(ValueError):
-    """A dataset that does not match what was asked, or whose files are damaged."""
 
 
 def make_controller(world: str | World, seed: int, noise: float | None = None) -> Any:
@@ -169,20 +163,6 @@ def make_real_world(world: str | World, run_on: bool = False) -> gym.Env:
     return gym.make(world.real_id, **world.real_kwargs, max_episode_steps=10**6)
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True))
-    os.replace(tmp, path)
-
-
 def record_sequence(world: str | World, index: int, seed: int, length: int, noise: float | None = None) -> dict[str, Any]:
     """Sequence ``index``: ``length`` real steps under the world's controller after a seeded burn-in.
 
@@ -211,28 +191,87 @@ def record_sequence(world: str | World, index: int, seed: int, length: int, nois
     }
 
 
-def _write_shard(world_name: str, first: int, count: int, seed: int, length: int, noise: float | None, out: str, shard_size: int) -> dict[str, Any]:
-    """Record sequences ``first .. first + count - 1`` into their shard (atomically); its
-    manifest entry. A top-level function, so that worker processes can run it."""
+def _record_shard(world_name: str, first: int, count: int, seed: int, length: int, noise: float | None) -> dict[str, np.ndarray]:
+    """The arrays of the shard of sequences ``first .. first + count - 1``. A top-level
+    function, so that worker processes and Ray tasks can run it."""
     from fwm_gym.predict.learned import sequence_latents
 
     world = get_world(world_name)
     records = [record_sequence(world, i, seed + i, length, noise) for i in range(first, first + count)]
+    return {
+        "frames": np.stack([r["frames"] for r in records]),
+        "actions": np.stack([r["actions"] for r in records]),
+        "states": np.stack([r["states"] for r in records]),
+        "safe": np.stack([r["safe"] for r in records]),
+        "seeds": np.asarray([seed + i for i in range(first, first + count)]),
+        "split": np.asarray([r["split"] for r in records]),
+        "latents": np.stack([sequence_latents(r["frames"], world.world_spec) for r in records]).astype(np.float32),
+    }
+
+
+def _save_shard(arrays: dict[str, Any], first: int, out: str, shard_size: int) -> dict[str, Any]:
+    """Write a shard's arrays under its name in ``out`` (a temporary file renamed); its
+    manifest entry."""
     name = f"shard_{first // shard_size:05d}.npz"
     folder = Path(out)
     tmp = folder / (name + ".tmp.npz")
-    np.savez_compressed(
-        tmp,
-        frames=np.stack([r["frames"] for r in records]),
-        actions=np.stack([r["actions"] for r in records]),
-        states=np.stack([r["states"] for r in records]),
-        safe=np.stack([r["safe"] for r in records]),
-        seeds=np.asarray([seed + i for i in range(first, first + count)]),
-        split=np.asarray([r["split"] for r in records]),
-        latents=np.stack([sequence_latents(r["frames"], world.world_spec) for r in records]).astype(np.float32),
-    )
+    np.savez_compressed(tmp, **arrays)
     os.replace(tmp, folder / name)
-    return {"file": name, "first": first, "count": count, "sha256": _sha256(folder / name)}
+    return {"file": name, "first": first, "count": len(arrays["seeds"]), "sha256": sha256_file(folder / name)}
+
+
+def _write_shard(world_name: str, first: int, count: int, seed: int, length: int, noise: float | None, out: str, shard_size: int) -> dict[str, Any]:
+    """Record sequences ``first .. first + count - 1`` into their shard; its manifest entry (a
+    worker process that sees ``out`` writes its shard itself)."""
+    return _save_shard(_record_shard(world_name, first, count, seed, length, noise), first, out, shard_size)
+
+
+def _open_manifest(out: Path, config: dict[str, Any]) -> tuple[dict[str, Any], dict[int, dict[str, Any]]]:
+    """The manifest of ``out`` (new, or the one there when its settings are ``config``) and its
+    intact shards by first sequence."""
+    manifest_path = out / "manifest.json"
+    manifest: dict[str, Any] = {"config": config, "shards": []}
+    if manifest_path.exists():
+        old = json.loads(manifest_path.read_text())
+        if old.get("config") != config:
+            raise DatasetError(f"{out} holds a dataset collected with other settings {old.get('config')}; asked {config}")
+        manifest = old
+    done = {s["first"]: s for s in manifest["shards"] if (out / s["file"]).exists() and sha256_file(out / s["file"]) == s["sha256"]}
+    manifest["shards"] = sorted(done.values(), key=lambda s: s["first"])
+    return manifest, done
+
+
+def _run_shards(
+    world: str,
+    todo: list[tuple[int, int]],
+    args: tuple[Any, ...],
+    jobs: int,
+    executor: str,
+    address: str | None,
+    finished: Callable[[dict[str, Any]], None],
+) -> None:
+    """Record the ``todo`` shards (first, count) here, in ``jobs`` processes or as Ray tasks;
+    ``finished`` gets each manifest entry as its shard is written."""
+    seed, length, noise, out, shard_size = args
+    if not todo:
+        return
+    if executor == "local" and (jobs == 1 or len(todo) == 1):
+        for first, count in todo:
+            finished(_write_shard(world, first, count, *args))
+        return
+    from concurrent.futures import as_completed
+
+    from fwm_gym.experiments.executor import cpu_cores, open_executor
+
+    workers = min(jobs, len(todo))
+    with open_executor(executor, workers, address, threads=max(1, cpu_cores() // workers)) as pool:
+        if pool.shared_files:  # the workers write their shards
+            for future in as_completed([pool.submit(_write_shard, world, first, count, *args) for first, count in todo]):
+                finished(future.result())
+        else:  # the shards' arrays come back, written here
+            futures = {pool.submit(_record_shard, world, first, count, seed, length, noise): first for first, count in todo}
+            for future in as_completed(futures):
+                finished(_save_shard(future.result(), futures[future], out, shard_size))
 
 
 def collect(
@@ -246,6 +285,8 @@ def collect(
     noise: float | None = None,
     progress: bool = True,
     jobs: int = 1,
+    executor: str = "local",
+    address: str | None = None,
 ) -> Path:
     """Collect (or resume collecting) ``n_sequences`` sequences of ``m + k`` steps into ``out``.
 
@@ -258,146 +299,33 @@ def collect(
         noise: the controller's noise (default: the world's).
         progress: show a progress bar.
         jobs: worker processes, one shard each at a time (1: this process).
+        executor: ``"local"`` (``jobs`` processes) or ``"ray"`` (one Ray task per shard on the
+            cluster at ``address``, :mod:`fwm_gym.experiments.executor`; the shards are written
+            here). Every executor gives the same dataset.
     """
     world = get_world(world)
     if n_sequences < 1 or m < 1 or k < 1 or shard_size < 1 or jobs < 1:
         raise ValueError(f"Expected n_sequences, m, k, shard_size, jobs >= 1, got {n_sequences}, {m}, {k}, {shard_size}, {jobs}")
+    if executor not in ("local", "ray"):
+        raise ValueError(f"Expected executor 'local' or 'ray', got {executor!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    config = {
-        "world": world.name,
-        "n_sequences": n_sequences,
-        "m": m,
-        "k": k,
-        "seed": seed,
-        "shard_size": shard_size,
-        "noise": noise,
-        "format": DATA_FORMAT,
-    }
+    config = {"world": world.name, "n_sequences": n_sequences, "m": m, "k": k, "seed": seed, "shard_size": shard_size, "noise": noise}
+    config["format"] = DATA_FORMAT
+    manifest, done = _open_manifest(out, config)
     manifest_path = out / "manifest.json"
-    manifest: dict[str, Any] = {"config": config, "shards": []}
-    if manifest_path.exists():
-        old = json.loads(manifest_path.read_text())
-        if old.get("config") != config:
-            raise DatasetError(f"{out} holds a dataset collected with other settings {old.get('config')}; asked {config}")
-        manifest = old
-    done = {s["first"]: s for s in manifest["shards"] if (out / s["file"]).exists() and _sha256(out / s["file"]) == s["sha256"]}
-    manifest["shards"] = sorted(done.values(), key=lambda s: s["first"])
-    firsts = list(range(0, n_sequences, shard_size))
     from tqdm.auto import tqdm
 
     bar = tqdm(total=n_sequences, desc=f"collect {world.name}", disable=not progress, initial=sum(s["count"] for s in done.values()))
-    todo = [(first, min(shard_size, n_sequences - first)) for first in firsts if first not in done]
+    todo = [(first, min(shard_size, n_sequences - first)) for first in range(0, n_sequences, shard_size) if first not in done]
 
     def finished(entry: dict[str, Any]) -> None:
         manifest["shards"].append(entry)
         manifest["shards"].sort(key=lambda s: s["first"])
-        _write_json(manifest_path, manifest)
+        write_json(manifest_path, manifest)
         bar.update(entry["count"])
 
-    args = (seed, m + k, noise, str(out), shard_size)
-    if jobs == 1 or len(todo) <= 1:
-        for first, count in todo:
-            finished(_write_shard(world.name, first, count, *args))
-    else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        # spawn: a fresh interpreter per worker (no forked torch / pymunk state)
-        with ProcessPoolExecutor(min(jobs, len(todo)), mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(_write_shard, world.name, first, count, *args) for first, count in todo]
-            for future in as_completed(futures):
-                finished(future.result())
+    _run_shards(world.name, todo, (seed, m + k, noise, str(out), shard_size), jobs, executor, address, finished)
     bar.close()
-    _write_json(manifest_path, manifest)
+    write_json(manifest_path, manifest)
     return out
-
-
-@dataclass
-class Dataset:
-    """A loaded dataset (all shards concatenated)."""
-
-    config: dict[str, Any]
-    frames: np.ndarray
-    actions: np.ndarray
-    states: np.ndarray
-    safe: np.ndarray
-    seeds: np.ndarray
-    split: np.ndarray
-    skipped_shards: list[str]
-    latents: np.ndarray | None = None
-
-    def __len__(self) -> int:
-        return len(self.seeds)
-
-
-def load_dataset(
-    path: str | Path,
-    world: str | World | None = None,
-    m: int | None = None,
-    k: int | None = None,
-    on_corrupt: str = "error",
-    frames: bool = True,
-    limit: int | None = None,
-) -> Dataset:
-    """Load and check a dataset.
-
-    Args:
-        path: the dataset folder.
-        world, m, k: what the caller needs (a world or its name); a dataset of another world, or with a shorter
-            history or horizon than asked, is a :class:`DatasetError` (longer ones are sliced by
-            the caller).
-        on_corrupt: ``"error"`` (default) refuses a shard whose checksum does not match;
-            ``"skip"`` leaves it out and lists it in ``skipped_shards``.
-        frames: load the frames; ``False`` leaves ``frames`` empty ``(N, 0)`` (the centroid
-            baselines train on the recorded ``latents``; a dataset without them, or of format 1
-            whose latents were plain mask means, loads its frames).
-        limit: load at most this many sequences (the first shards).
-    """
-    if on_corrupt not in ("error", "skip"):
-        raise ValueError(f"Expected on_corrupt 'error' or 'skip', got {on_corrupt!r}")
-    path = Path(path)
-    manifest_path = path / "manifest.json"
-    if not manifest_path.exists():
-        raise DatasetError(f"No dataset at {path} (no manifest.json); collect one with: fwm-gym collect --out {path}")
-    manifest = json.loads(manifest_path.read_text())
-    config = manifest["config"]
-    name = None if world is None else get_world(world).name
-    if name is not None and config["world"] != name:
-        raise DatasetError(f"{path} holds {config['world']!r} sequences, asked for {name!r}")
-    if (m is not None and config["m"] < m) or (k is not None and config["k"] < k):
-        raise DatasetError(f"{path} has m={config['m']}, k={config['k']}; asked for m={m}, k={k}")
-    parts, skipped, loaded = [], [], 0
-    for shard in manifest["shards"]:
-        if limit is not None and loaded >= limit:
-            break
-        file = path / shard["file"]
-        if not file.exists() or _sha256(file) != shard["sha256"]:
-            if on_corrupt == "skip":
-                skipped.append(shard["file"])
-                continue
-            raise DatasetError(
-                f"Shard {file} is missing or damaged (checksum mismatch); re-run fwm-gym collect with the same settings to regenerate it, or load with on_corrupt='skip'"
-            )
-        with np.load(file) as data:
-            keys = [key for key in data.files if key != "latents" or config.get("format", 1) >= DATA_FORMAT]
-            keys = [key for key in keys if frames or key != "frames" or "latents" not in keys]
-            parts.append({key: data[key] for key in keys})
-        loaded += shard["count"]
-    if not parts:
-        raise DatasetError(f"No usable shard in {path}")
-    cat = {key: np.concatenate([p[key] for p in parts]) for key in parts[0] if all(key in p for p in parts)}
-    if limit is not None:
-        cat = {key: value[:limit] for key, value in cat.items()}
-    n = len(cat["seeds"])
-    return Dataset(
-        config,
-        cat["frames"] if "frames" in cat else np.zeros((n, 0), np.uint8),
-        cat["actions"],
-        cat["states"],
-        cat["safe"],
-        cat["seeds"],
-        cat["split"],
-        skipped,
-        cat.get("latents"),
-    )

@@ -24,29 +24,18 @@ import logging
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from fwm_gym.experiments.fidelity_starts import (
-    FIDELITY_SEED,
-    POLICIES,
-    Start,
-    Starts,
-    cached_starts,
-    record_range,
-    record_starts,
-    save_starts,
-    start_rng,
-)
+from fwm_gym.experiments.fidelity_parallel import piece as _piece  # noqa: F401  (imported from here until today)
+from fwm_gym.experiments.fidelity_parallel import run_parallel
+from fwm_gym.experiments.fidelity_starts import FIDELITY_SEED, POLICIES, Starts, record_starts
 from fwm_gym.experiments.metrics import safety_f1_fpr
+from fwm_gym.experiments.open_loop import FidelityCell, OpenLoop, Plan, is_stochastic, open_loop
 from fwm_gym.experiments.stats import RESAMPLES, auroc, bootstrap_ci, brier, paired_ratio_ci
-from fwm_gym.imagination import Imagination
-from fwm_gym.perception import Perception
-from fwm_gym.segment import ColorSegmenter
-from fwm_gym.worlds import get_world
 
 __all__ = [
     "FIDELITY_SEED",
@@ -100,85 +89,9 @@ def check_predictor(name: str) -> str | None:
     return None
 
 
-def is_stochastic(name: str, predictor: Any) -> bool:
-    """Whether ``samples`` rollouts per start are run: the LLMs (``llm*``, ``llamacpp``,
-    ``http``), predictors that draw their answers (``sampled``), and unseeded predictors."""
-    from fwm_gym.experiments.evaluate import _is_llm
-
-    return _is_llm(name) or bool(getattr(predictor, "sampled", False)) or not getattr(predictor, "deterministic", True)
-
-
 def report_ks(k: int) -> list[int]:
     """The horizons reported for a run of ``k`` steps: :data:`REPORT_KS` up to ``k``, and ``k``."""
     return sorted({h for h in REPORT_KS if h <= k} | {k})
-
-
-@dataclass
-class OpenLoop:
-    """One predictor's open-loop rollouts of a set of starts.
-
-    Attributes:
-        xy: ``(S, N, k, n, 2)`` imagined latents of the ``N`` rollouts of each start.
-        first_unsafe: ``(S, N)`` the first imagined step whose latent is unsafe (``k + 1``: none).
-        fallbacks: ``(S, N, k)`` whether the guard replaced the predictor's answer.
-        step_s: seconds per imagined step of each batched step (its wall time over its rows).
-    """
-
-    xy: np.ndarray
-    first_unsafe: np.ndarray
-    fallbacks: np.ndarray
-    step_s: list[float] = field(default_factory=list)
-
-
-def open_loop(starts: Starts, predictor: Any, samples: int = 1, batch: int = 32, slots: list[int] | None = None, progress: bool = False) -> OpenLoop:
-    """Imagine ``starts.k`` steps from every start with ``predictor`` (a
-    :class:`~fwm_gym.predict.Predictor`), open loop, ``samples`` rollouts per start.
-
-    Args:
-        slots: the predictor's slots to use, one per batch row; more are opened (and appended)
-            when there are fewer than the rows of a batch.
-    """
-    if samples < 1 or batch < 1:
-        raise ValueError(f"Expected samples >= 1 and batch >= 1, got {samples}, {batch}")
-    world = get_world(starts.world)
-    spec = world.world_spec
-    eye = Perception(spec, ColorSegmenter.from_spec(spec))
-    drop_static = bool(world.surrogate_kwargs.get("drop_static", False))  # as the surrogate env
-    names, k, n = spec.object_names, starts.k, len(starts.starts)
-    rows = [(s, j) for s in range(n) for j in range(samples)]
-    slots = [] if slots is None else slots
-    while len(slots) < min(batch, len(rows)):
-        slots.append(predictor.open_slot())
-    reset = []
-    for st in starts.starts:  # segmented once per start, shared by its rollouts
-        segs = eye.segment(list(st.frames))
-        reset.append((segs, eye.latents(segs)[0]))
-    out = OpenLoop(np.zeros((n, samples, k, len(names), 2)), np.full((n, samples), k + 1), np.zeros((n, samples, k), bool))
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=len(rows) * k, desc="open loop", disable=not progress, leave=False)
-    for c in range(0, len(rows), batch):
-        chunk = rows[c : c + batch]
-        ims = []
-        for slot, (s, j) in zip(slots, chunk):
-            st = starts.starts[s]
-            predictor.reset(slot, int(start_rng(starts.seed, starts.world, starts.policy, st.index, 1, j).integers(2**31)))
-            segs, xy = reset[s]
-            ims.append(Imagination(spec, list(st.frames), st.reset_actions.tolist(), segs, xy, drop_static=drop_static, slot=slot, max_steps=k))
-        for t in range(k):
-            actions = [starts.starts[s].actions[t].tolist() for s, _ in chunk]
-            tic = time.perf_counter()
-            predictions = predictor.predict([im.request(a) for im, a in zip(ims, actions)])  # once per step for the batch
-            steps = [im.advance(a, p) for im, a, p in zip(ims, actions, predictions)]
-            out.step_s.append((time.perf_counter() - tic) / len(chunk))
-            for (s, j), step in zip(chunk, steps):
-                out.xy[s, j, t] = [step.latent[name] for name in names]
-                out.fallbacks[s, j, t] = step.prediction.fallback is not None
-                if not step.safe and out.first_unsafe[s, j] > k:
-                    out.first_unsafe[s, j] = t + 1
-            bar.update(len(chunk))
-    bar.close()
-    return out
 
 
 def _errors(pred: np.ndarray, real: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -266,12 +179,15 @@ def run_fidelity(
     progress: bool = False,
     llm_kwargs: dict[str, Any] | None = None,
     jobs: int = 1,
+    executor: str = "local",
+    address: str | None = None,
 ) -> Fidelity:
     """Run the benchmark; predictor names as :func:`fwm_gym.experiments.evaluate.resolve_predictor`
     takes them (the :data:`TRIVIAL` ones are added when missing); ``llm_kwargs`` go to every
     LLM (``llm*``, ``llamacpp``, ``http``: ``{"sampling": {"temperature": 0}}``, say).
 
-    ``jobs > 1`` runs the work in that many spawned processes (:func:`_run_parallel`): first
+    ``jobs > 1`` runs the work in that many spawned processes, ``executor="ray"`` as tasks on
+    the Ray cluster at ``address`` (:mod:`fwm_gym.experiments.fidelity_parallel`): first
     the starts not in ``cache`` yet, in pieces of 25 (kept in ``cache``, a temporary folder when
     ``None``), then every predictor's rollouts in pieces of ``batch`` rows, the LLM's first.
     The rows of a piece are those a serial run batches together, so the results are a serial
@@ -283,15 +199,20 @@ def run_fidelity(
             raise ValueError(f"Expected policies among {list(POLICIES)}, got {p!r}")
     if jobs < 1:
         raise ValueError(f"Expected jobs >= 1, got {jobs}")
-    if jobs > 1 and keep_frames:
-        raise ValueError("keep_frames keeps the real frames in memory of one process: run it with jobs=1")
+    if executor not in ("local", "ray"):
+        raise ValueError(f"Expected executor 'local' or 'ray', got {executor!r}")
+    if (jobs > 1 or executor == "ray") and keep_frames:
+        raise ValueError("keep_frames keeps the real frames in memory of one process: run it with jobs=1 and the local executor")
     names = [*dict.fromkeys([*predictors, *TRIVIAL])]
     settings = {"worlds": list(worlds), "policies": list(policies), "predictors": names, "starts": n_starts, "m": m, "k": k}
-    settings.update(batch=batch, samples=samples, seed=seed, threshold=threshold, llm_kwargs=llm_kwargs or {}, jobs=jobs)
+    settings.update(batch=batch, samples=samples, seed=seed, threshold=threshold, llm_kwargs=llm_kwargs or {}, jobs=jobs, executor=executor)
     t0 = time.perf_counter()
     cells = [(w, p) for w in worlds for p in policies]
-    plan = _Plan(cells, names, n_starts, m, k, batch, samples, seed, cache, llm_kwargs or {}, progress)
-    results_of = _run_parallel(plan, jobs) if jobs > 1 else _run_serial(plan, keep_frames)
+    plan = Plan(cells, names, n_starts, m, k, batch, samples, seed, cache, llm_kwargs or {}, progress)
+    if jobs > 1 or executor == "ray":
+        results_of = run_parallel(plan, jobs, _RECORD_PIECE, executor, address)
+    else:
+        results_of = _run_serial(plan, keep_frames)
     rows, curves, all_starts = [], {}, {}
     for cell, (starts, results) in results_of.items():
         all_starts[cell] = starts
@@ -303,39 +224,12 @@ def run_fidelity(
     return Fidelity(rows, curves, all_starts, settings, time.perf_counter() - t0)
 
 
-Cell = tuple[str, str]  # (world, policy)
-
-
-@dataclass(frozen=True)
-class _Plan:
-    """What :func:`run_fidelity` runs: its cells, predictor names and settings."""
-
-    cells: list[Cell]
-    names: list[str]
-    n_starts: int
-    m: int
-    k: int
-    batch: int
-    samples: int
-    seed: int
-    cache: str | Path | None
-    llm_kwargs: dict[str, Any]
-    progress: bool
-
-    def kwargs(self, name: str) -> dict[str, Any]:
-        """The keyword arguments predictor ``name`` is built with: ``llm_kwargs`` for the LLMs
-        (``llm*``, ``llamacpp``, ``http``), as in eval."""
-        from fwm_gym.experiments.evaluate import _is_llm
-
-        return dict(self.llm_kwargs) if _is_llm(name) else {}
-
-
-def _run_serial(plan: _Plan, keep_frames: bool) -> dict[Cell, tuple[Starts, dict[str, OpenLoop]]]:
+def _run_serial(plan: Plan, keep_frames: bool) -> dict[FidelityCell, tuple[Starts, dict[str, OpenLoop]]]:
     """Every cell's starts and each predictor's rollouts of them, in this process."""
-    from fwm_gym.experiments.evaluate import resolve_predictor
+    from fwm_gym.experiments.predictors import resolve_predictor
 
     m, batch, samples, progress = plan.m, plan.batch, plan.samples, plan.progress
-    out: dict[Cell, tuple[Starts, dict[str, OpenLoop]]] = {}
+    out: dict[FidelityCell, tuple[Starts, dict[str, OpenLoop]]] = {}
     resolved: dict[str, Any] = {}
     world_of_resolved = None
     for world, policy in plan.cells:
@@ -355,145 +249,4 @@ def _run_serial(plan: _Plan, keep_frames: bool) -> dict[Cell, tuple[Starts, dict
 
 
 _RECORD_PIECE = 25  # starts a worker records in one task
-
-# A worker process's predictors (with their slots) and starts, kept between its tasks.
-_WORKER_PREDICTORS: dict[tuple[str, str, int, str], tuple[Any, list[int]]] = {}
-_WORKER_STARTS: dict[tuple[str, str, int, int, int, int, str], Starts] = {}
-
-
-def _worker_init(threads: int) -> None:
-    import torch
-
-    torch.set_num_threads(threads)
-
-
-def _worker_starts(world: str, policy: str, n: int, m: int, k: int, seed: int, cache: str) -> Starts:
-    key = (world, policy, n, m, k, seed, cache)
-    if key not in _WORKER_STARTS:
-        _WORKER_STARTS.clear()  # one cell's starts held at a time (the tasks come cell by cell)
-        _WORKER_STARTS[key] = record_starts(world, policy, n, m, k, seed, cache)
-    return _WORKER_STARTS[key]
-
-
-def _piece(stochastic: bool, batch: int, samples: int) -> int:
-    """Starts per rollout task of a predictor: a whole number of a serial run's batches of
-    ``batch`` rows, so that each row is batched with the same rows as in a serial run. A
-    ``stochastic`` one (:func:`is_stochastic`) has ``samples`` rows per start."""
-    return batch // math.gcd(batch, samples) if stochastic else batch
-
-
-def _open_loop_worker(
-    world: str,
-    policy: str,
-    n: int,
-    m: int,
-    k: int,
-    seed: int,
-    cache: str,
-    name: str,
-    kwargs: dict[str, Any],
-    lo: int,
-    hi: int,
-    samples: int,
-    batch: int,
-) -> OpenLoop:
-    """One predictor's rollouts of starts ``lo:hi`` of a cell (a worker task)."""
-    import json
-
-    from fwm_gym.experiments.evaluate import resolve_predictor
-
-    starts = _worker_starts(world, policy, n, m, k, seed, cache)
-    key = (name, world, m, json.dumps(kwargs, sort_keys=True, default=str))
-    if key not in _WORKER_PREDICTORS:
-        _WORKER_PREDICTORS[key] = (resolve_predictor(name, world, m, **kwargs), [])
-    predictor, slots = _WORKER_PREDICTORS[key]
-    part = replace(starts, starts=starts.starts[lo:hi])
-    return open_loop(part, predictor, samples if is_stochastic(name, predictor) else 1, batch, slots)
-
-
-def _concat(parts: list[OpenLoop]) -> OpenLoop:
-    """The rollouts of consecutive pieces of starts, as one."""
-    return OpenLoop(
-        np.concatenate([p.xy for p in parts]),
-        np.concatenate([p.first_unsafe for p in parts]),
-        np.concatenate([p.fallbacks for p in parts]),
-        [s for p in parts for s in p.step_s],
-    )
-
-
-def _run_parallel(plan: _Plan, jobs: int) -> dict[Cell, tuple[Starts, dict[str, OpenLoop]]]:
-    """:func:`_run_serial` in ``jobs`` spawned processes: the cells' starts (kept in
-    ``cache``), then the rollouts in pieces, the LLM's (the costliest) first."""
-    import multiprocessing
-    import tempfile
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    from tqdm.auto import tqdm
-
-    from fwm_gym.experiments.evaluate import _is_llm, cpu_cores, resolve_predictor
-    from fwm_gym.predict import PREDICTORS
-
-    cells, names, n_starts, m, k, seed = plan.cells, plan.names, plan.n_starts, plan.m, plan.k, plan.seed
-    bad = [n for n in names if n.partition(":")[0] not in (*PREDICTORS, "mlp", "lstm", "knn") and not n.startswith("llm-")]
-    if bad:
-        raise ValueError(f"jobs > 1 runs the predictor names of the CLI (a worker builds each by name; no 'vae:'), got {bad}")
-    stochastic = {name: True for name in names if _is_llm(name)}  # the models are loaded in the workers only
-    for world in dict.fromkeys(w for w, _ in cells):  # an unknown world, missing weights: an error before any start
-        for name in names:
-            if not _is_llm(name):
-                stochastic[name] = is_stochastic(name, resolve_predictor(name, world, m))
-    with tempfile.TemporaryDirectory(prefix="fwm_fidelity_") as tmp:
-        folder = str(plan.cache if plan.cache is not None else tmp)
-        workers, threads = jobs, max(1, cpu_cores() // jobs)
-        ctx = multiprocessing.get_context("spawn")  # a fresh interpreter per worker (no forked torch / pymunk state)
-        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=(threads,)) as pool:
-            try:
-                kept = {cell: cached_starts(*cell, n_starts, m, k, seed, folder) for cell in cells}
-                starts = {cell: got for cell, got in kept.items() if got is not None}
-                # The starts not kept yet, in pieces (some cells' take far longer: CartPole-v1's
-                # random starts often end early and are tried again); each cell kept when done.
-                record = {
-                    pool.submit(record_range, *cell, lo, min(lo + _RECORD_PIECE, n_starts), m, k, seed): (cell, lo)
-                    for cell in cells
-                    if cell not in starts
-                    for lo in range(0, n_starts, _RECORD_PIECE)
-                }
-                pieces: dict[Cell, dict[int, list[Start]]] = {}
-                for future in tqdm(
-                    as_completed(record), total=len(record), desc=f"starts ({workers} processes)", unit="piece", disable=not plan.progress
-                ):
-                    cell, lo = record[future]
-                    pieces.setdefault(cell, {})[lo] = future.result()
-                    if len(pieces[cell]) == -(-n_starts // _RECORD_PIECE):
-                        recorded = [st for _, part in sorted(pieces[cell].items()) for st in part]
-                        starts[cell] = Starts(*cell, m, k, seed, recorded, n_starts)
-                        save_starts(folder, starts[cell])
-                tasks = []
-                for name in sorted(names, key=lambda n: not _is_llm(n)):  # the costliest first
-                    per = _piece(stochastic[name], plan.batch, plan.samples)
-                    for cell in cells:
-                        count = len(starts[cell].starts)
-                        tasks += [(cell, name, lo, min(lo + per, count)) for lo in range(0, count, per)]
-                futures = {
-                    pool.submit(_open_loop_worker, *cell, n_starts, m, k, seed, folder, name, plan.kwargs(name), lo, hi, plan.samples, plan.batch): (
-                        cell,
-                        name,
-                        lo,
-                    )
-                    for cell, name, lo, hi in tasks
-                }
-                parts: dict[tuple[Cell, str], dict[int, OpenLoop]] = {}
-                bar = tqdm(total=len(futures), desc=f"open loop ({workers} processes)", unit="piece", disable=not plan.progress)
-                for future in as_completed(futures):
-                    cell, name, lo = futures[future]
-                    parts.setdefault((cell, name), {})[lo] = future.result()  # a worker's error is raised here
-                    bar.update(1)
-                bar.close()
-            except BaseException:
-                pool.shutdown(wait=True, cancel_futures=True)  # the queued tasks do not run on
-                raise
-    out: dict[Cell, tuple[Starts, dict[str, OpenLoop]]] = {}
-    for cell in cells:
-        joined = {name: _concat([p for _, p in sorted(parts[(cell, name)].items())]) for name in names if (cell, name) in parts}
-        out[cell] = (starts[cell], joined)
-    return out
+_Plan = Plan  # its name until today

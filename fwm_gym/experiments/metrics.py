@@ -59,16 +59,17 @@ def safety_f1_fpr(predicted_safe: Sequence[bool], actually_safe: Sequence[bool])
     """F1 (positive class: safe) and FPR = unsafe predicted safe / all unsafe.
 
     Edge cases, by definition here: F1 is NaN when there is no safe sequence and none is
-    predicted safe (nothing to score); FPR is NaN when no sequence is unsafe.
+    predicted safe (nothing to score); FPR is NaN when no sequence is unsafe. F1 and the
+    confusion matrix are scikit-learn's.
     """
-    p = np.asarray(predicted_safe, bool)
-    a = np.asarray(actually_safe, bool)
+    p = np.asarray(predicted_safe, bool).ravel()
+    a = np.asarray(actually_safe, bool).ravel()
     if p.shape != a.shape:
         raise ValueError(f"Expected as many predictions as labels, got {p.shape} and {a.shape}")
-    tp = int((p & a).sum())
-    fp = int((p & ~a).sum())
-    fn = int((~p & a).sum())
-    tn = int((~p & ~a).sum())
-    f1 = 2 * tp / (2 * tp + fp + fn) if (2 * tp + fp + fn) else float("nan")
-    fpr = fp / (fp + tn) if (fp + tn) else float("nan")
+    from fwm_gym.experiments.stats import sklearn_metrics
+
+    metrics = sklearn_metrics()
+    f1 = float(metrics.f1_score(a, p, pos_label=True, zero_division=np.nan)) if len(p) else float("nan")
+    (tn, fp), _ = metrics.confusion_matrix(a, p, labels=[False, True]) if len(p) else ((0, 0), (0, 0))
+    fpr = int(fp) / (int(fp) + int(tn)) if (fp + tn) else float("nan")
     return f1, fpr

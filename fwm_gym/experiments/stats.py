@@ -1,7 +1,12 @@
 """Statistics of the benchmarks: bootstrap CIs (of means and of F1 / FPR), paired ratios, AUROC, Brier score.
 
-Everything is numpy-vectorised and seeded: a bootstrap draws one ``(resamples, n)`` index
-matrix, so a paired comparison resamples the same starts for both predictors.
+The CIs of a mean and of a paired ratio are SciPy's percentile bootstrap
+(``scipy.stats.bootstrap``), AUROC and the Brier score scikit-learn's. Every bootstrap is
+seeded and draws one ``(resamples, n)`` index matrix from ``numpy.random.default_rng(seed)``
+(SciPy's draws are those of :func:`bootstrap_indices`), so two predictors' intervals over the
+same starts resample the same starts. The F1 / FPR interval stays written here: a resample
+where FPR is undefined (no unsafe sequence drawn) is left out of its interval, where SciPy's
+percentile interval would be NaN.
 
 Example:
     >>> auroc([0.9, 0.8, 0.2], [True, True, False]), auroc([0.5, 0.5], [True, False])
@@ -13,6 +18,7 @@ Example:
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -29,24 +35,53 @@ def bootstrap_indices(n: int, resamples: int = RESAMPLES, seed: int = 0) -> np.n
     return np.random.default_rng(seed).integers(0, n, (resamples, n))
 
 
-def _interval(draws: np.ndarray, level: float) -> tuple[float, float]:
+def _check_level(level: float) -> None:
     if not 0 < level < 1:
         raise ValueError(f"Expected 0 < level < 1, got {level!r}")
+
+
+def _interval(draws: np.ndarray, level: float) -> tuple[float, float]:
+    _check_level(level)
     lo, hi = np.nanpercentile(draws, [50 * (1 - level), 50 * (1 + level)])
     return float(lo), float(hi)
 
 
+def _scipy_bootstrap(data: tuple[np.ndarray, ...], statistic: Any, resamples: int, seed: int, level: float, paired: bool) -> tuple[float, float]:
+    """SciPy's percentile-bootstrap interval of a vectorised ``statistic(*samples, axis)``."""
+    try:
+        from scipy.stats import bootstrap
+    except ImportError as exc:
+        raise ImportError('bootstrap intervals need SciPy: pip install "fwm-gym[eval]"') from exc
+    _check_level(level)
+    if resamples < 1:
+        raise ValueError(f"Expected resamples >= 1, got {resamples}")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ci = bootstrap(
+            data,
+            statistic,
+            n_resamples=resamples,
+            confidence_level=level,
+            method="percentile",
+            vectorized=True,
+            paired=paired,
+            rng=np.random.default_rng(seed),
+        ).confidence_interval
+    return float(ci.low), float(ci.high)
+
+
 def bootstrap_ci(values: ArrayLike, resamples: int = RESAMPLES, seed: int = 0, level: float = 0.95) -> tuple[float, float, float]:
-    """The mean of ``values`` and its percentile-bootstrap confidence interval.
+    """The mean of ``values`` and its percentile-bootstrap confidence interval (SciPy's).
 
     Returns:
-        ``(mean, low, high)``; all NaN for no values.
+        ``(mean, low, high)``; all NaN for no values, the value three times for one.
     """
     v = np.asarray(values, float).ravel()
     if len(v) == 0:
         return math.nan, math.nan, math.nan
-    draws = v[bootstrap_indices(len(v), resamples, seed)].mean(axis=1)
-    return (float(v.mean()), *_interval(draws, level))
+    if len(v) == 1 or np.all(v == v[0]):  # every resample is the sample: SciPy refuses a degenerate distribution
+        _check_level(level)
+        return float(v[0]), float(v[0]), float(v[0])
+    return (float(v.mean()), *_scipy_bootstrap((v,), np.mean, resamples, seed, level, paired=False))
 
 
 def f1_fpr_ci(
@@ -103,39 +138,50 @@ def paired_ratio_ci(
         raise ValueError(f"Expected paired samples of one length, got {a.shape} and {b.shape}")
     if len(a) == 0:
         return math.nan, math.nan, math.nan
-    idx = bootstrap_indices(len(a), resamples, seed)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = a.mean() / b.mean()
-        draws = a[idx].mean(axis=1) / b[idx].mean(axis=1)
     if np.array_equal(a, b):  # a predictor against itself: exactly 1, even where b's mean is 0
+        _check_level(level)
         return 1.0, 1.0, 1.0
-    return (float(ratio), *_interval(draws, level))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = float(a.mean() / b.mean())
+    if len(a) == 1:
+        _check_level(level)
+        return ratio, ratio, ratio
 
+    def mean_ratio(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+        return x.mean(axis=axis) / y.mean(axis=axis)
 
-def _ranks(x: np.ndarray) -> np.ndarray:
-    """1-based ranks, ties given their average rank."""
-    _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
-    ends = np.cumsum(counts)
-    return ((ends - counts + 1 + ends) / 2)[inverse]
+    return (ratio, *_scipy_bootstrap((a, b), mean_ratio, resamples, seed, level, paired=True))
 
 
 def auroc(scores: ArrayLike, labels: ArrayLike) -> float:
     """Area under the ROC curve of ``scores`` for the positive ``labels`` (ties count 1/2): the
-    probability that a random positive scores above a random negative. NaN when a class is absent."""
+    probability that a random positive scores above a random negative (scikit-learn's
+    ``roc_auc_score``). NaN when a class is absent."""
     s, y = np.asarray(scores, float).ravel(), np.asarray(labels, bool).ravel()
     if s.shape != y.shape:
         raise ValueError(f"Expected as many scores as labels, got {s.shape} and {y.shape}")
-    pos, neg = int(y.sum()), int((~y).sum())
-    if pos == 0 or neg == 0:
+    if y.all() or not y.any():
         return math.nan
-    # Mann-Whitney U from the positives' rank sum.
-    u = _ranks(s)[y].sum() - pos * (pos + 1) / 2
-    return float(u / (pos * neg))
+    return float(sklearn_metrics().roc_auc_score(y, s))
 
 
 def brier(probabilities: ArrayLike, labels: ArrayLike) -> float:
-    """Mean squared difference of predicted probabilities and the 0/1 outcomes (NaN for none)."""
+    """Mean squared difference of predicted probabilities and the 0/1 outcomes (scikit-learn's
+    ``brier_score_loss``; NaN for none)."""
     p, y = np.asarray(probabilities, float).ravel(), np.asarray(labels, bool).ravel()
     if p.shape != y.shape:
         raise ValueError(f"Expected as many probabilities as labels, got {p.shape} and {y.shape}")
-    return float(((p - y) ** 2).mean()) if len(p) else math.nan
+    if not len(p):
+        return math.nan
+    if not np.isfinite(p).all() or (p < 0).any() or (p > 1).any():
+        raise ValueError(f"Expected probabilities in [0, 1], got values from {p.min()!r} to {p.max()!r}")
+    return float(sklearn_metrics().brier_score_loss(y, p, pos_label=True))
+
+
+def sklearn_metrics() -> Any:
+    """``sklearn.metrics``, or an ``ImportError`` naming the extra."""
+    try:
+        from sklearn import metrics
+    except ImportError as exc:
+        raise ImportError('AUROC, the Brier score and F1 use scikit-learn: pip install "fwm-gym[eval]"') from exc
+    return metrics

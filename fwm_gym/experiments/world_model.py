@@ -21,8 +21,9 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 import torch
-from torch import nn
 from torch.nn import functional as F
+
+from fwm_gym.experiments.world_model_nets import MDNLSTM, SIZE, VAE, SafetyCNN, _to64
 
 if TYPE_CHECKING:
     from fwm_gym.experiments.data import Dataset
@@ -41,95 +42,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-SIZE = 64
-
-
-def _to64(frames: np.ndarray) -> torch.Tensor:
-    small = np.stack([cv2.resize(f, (SIZE, SIZE), interpolation=cv2.INTER_AREA) for f in frames])
-    return torch.from_numpy(small).permute(0, 3, 1, 2).float() / 255.0
-
-
-def _strided(conv: type[nn.Module], channels: tuple[int, ...], kernels: tuple[int, ...]) -> list[nn.Module]:
-    """Stride-2 convolutions from ``channels[i]`` to ``channels[i + 1]``, each followed by a ReLU."""
-    layers: list[nn.Module] = []
-    for c_in, c_out, k in zip(channels[:-1], channels[1:], kernels):
-        layers += [conv(c_in, c_out, k, 2), nn.ReLU()]
-    return layers
-
-
-class VAE(nn.Module):
-    """A 64x64 convolutional VAE with a ``latent``-D code."""
-
-    def __init__(self, latent: int = 32) -> None:
-        super().__init__()
-        self.enc = nn.Sequential(*_strided(nn.Conv2d, (3, 32, 64, 128, 256), (4, 4, 4, 4)), nn.Flatten())
-        self.mu = nn.Linear(1024, latent)
-        self.logvar = nn.Linear(1024, latent)
-        self.fc = nn.Linear(latent, 1024)
-        self.dec = nn.Sequential(*_strided(nn.ConvTranspose2d, (1024, 128, 64, 32), (5, 5, 6)), nn.ConvTranspose2d(32, 3, 6, 2), nn.Sigmoid())
-
-    def encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mean and log-variance of the code of frames ``x`` (B, 3, 64, 64)."""
-        h = self.enc(x)
-        return self.mu(h), self.logvar(h)
-
-    def decode(self, z: torch.Tensor) -> torch.Tensor:
-        """Frames (B, 3, 64, 64) in [0, 1] of codes ``z``."""
-        return self.dec(self.fc(z)[:, :, None, None])
-
-    def decode_logits(self, z: torch.Tensor) -> torch.Tensor:
-        """The decoder's pre-sigmoid output (B, 3, 64, 64) of codes ``z`` (what training's loss reads)."""
-        return self.dec[:-1](self.fc(z)[:, :, None, None])
-
-
-class MDNLSTM(nn.Module):
-    """An LSTM over (code, one-hot action) with a mixture-density head on the next code."""
-
-    def __init__(self, latent: int = 32, n_actions: int = 2, hidden: int = 256, mixtures: int = 5) -> None:
-        super().__init__()
-        self.latent, self.mixtures, self.n_actions = latent, mixtures, n_actions
-        self.lstm = nn.LSTM(latent + n_actions, hidden, batch_first=True)
-        self.head = nn.Linear(hidden, mixtures * (2 * latent + 1))
-
-    def forward(self, z: torch.Tensor, a: torch.Tensor, state: Any = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, Any]:
-        """Mixture logits, means, log-sigmas of the next code, and the LSTM state."""
-        x = torch.cat([z, F.one_hot(a.long(), self.n_actions).float()], -1)
-        out, state = self.lstm(x, state)
-        p = self.head(out)
-        k, d = self.mixtures, self.latent
-        logit = p[..., :k]
-        mu = p[..., k : k + k * d].reshape(*p.shape[:-1], k, d)
-        logsig = p[..., k + k * d :].reshape(*p.shape[:-1], k, d).clamp(-7, 3)
-        return logit, mu, logsig, state
-
-    def nll(self, z: torch.Tensor, a: torch.Tensor, z_next: torch.Tensor) -> torch.Tensor:
-        """Mean negative log-likelihood of ``z_next`` under the mixture."""
-        logit, mu, logsig, _ = self(z, a)
-        logp = -0.5 * (((z_next[..., None, :] - mu) / logsig.exp()) ** 2) - logsig - 0.5 * np.log(2 * np.pi)
-        return -(torch.logsumexp(F.log_softmax(logit, -1) + logp.sum(-1), -1)).mean()
-
-    def sample(
-        self, logit: torch.Tensor, mu: torch.Tensor, logsig: torch.Tensor, generator: torch.Generator, temperature: float = 1.0
-    ) -> torch.Tensor:
-        """One code drawn from the mixture (``temperature`` scales weights and variances)."""
-        probs = F.softmax(logit / max(temperature, 1e-3), -1)
-        idx = torch.multinomial(probs, 1, generator=generator)[..., 0]
-        m = mu[torch.arange(len(idx)), idx]
-        s = logsig[torch.arange(len(idx)), idx].exp() * np.sqrt(temperature)
-        return m + s * torch.randn(m.shape, generator=generator)
-
-
-class SafetyCNN(nn.Module):
-    """Safe-or-not logit of a 64x64 frame."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.net = nn.Sequential(*_strided(nn.Conv2d, (3, 16, 32, 32), (5, 5, 3)), nn.Flatten(), nn.LazyLinear(64), nn.ReLU(), nn.Linear(64, 1))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """One logit per frame of ``x`` (B, 3, 64, 64)."""
-        return self.net(x)[:, 0]
 
 
 class FrameWorldModel:
@@ -284,12 +196,10 @@ def train_world_model(
 
     The VAE's reconstruction loss is the binary cross-entropy of the decoder's logits against
     the frame's pixel values, with the object pixels (:func:`object_pixels`) weighed
-    ``1 + object_weight`` times. Both matter here, measured on the cart pole: unweighted, a VAE
-    of these frames learns the background and drops the small objects; and World Models' squared
-    error through the decoder's sigmoid (the loss before) collapses to a blank white frame within
-    an epoch, where the saturated sigmoid passes no gradient to the objects (3,000 frames, 6
-    epochs: 0% of held-out carts and poles found with squared error, 100% and 92% with
-    cross-entropy). After training, the held-out sequences' frames are checked
+    ``1 + object_weight`` times. Both matter: unweighted, a VAE of these frames learns the
+    background and drops the small objects; and World Models' squared error through the
+    decoder's sigmoid collapses to a blank frame, where the saturated sigmoid passes no gradient
+    to the objects. After training, the held-out sequences' frames are checked
     (:func:`reconstruction_check`).
 
     Args:
@@ -305,14 +215,12 @@ def train_world_model(
         VAEReconstructionError: when an object is found in fewer than ``require_found`` of the
             held-out reconstructions, saying how many more epochs it likely needs.
     """
-    from tqdm.auto import trange
-
     from fwm_gym.predict.learned import tensorboard_writer
     from fwm_gym.worlds import get_world
 
     spec = world_spec if world_spec is not None else get_world(dataset.config["world"]).world_spec
     torch.manual_seed(seed)
-    n, t = dataset.frames.shape[:2]
+    n = dataset.frames.shape[0]
     n_test = max(1, int(round(n * held_out))) if n > 1 else 0
     train_seqs = np.arange(n - n_test)
     flat = dataset.frames[train_seqs].reshape(-1, *dataset.frames.shape[2:])
@@ -321,80 +229,112 @@ def train_world_model(
     objects = object_pixels(flat[pick], spec)
     test_frames = dataset.frames[n - n_test :].reshape(-1, *dataset.frames.shape[2:]) if n_test else flat[pick]
     test_frames = test_frames[np.linspace(0, len(test_frames) - 1, min(200, len(test_frames))).round().astype(int)]
-    vae = VAE(latent)
-    opt = torch.optim.Adam(vae.parameters(), lr=lr)
     writer = tensorboard_writer(log_dir)
-    found_history: list[float] = []
-    check: dict[str, Any] = {}
-    for epoch in trange(epochs, desc="train VAE", disable=not progress):
-        vae.train()
-        perm = torch.randperm(len(x8))
-        for i in range(0, len(x8), batch_size):
-            idx = perm[i : i + batch_size]
-            b = x8[idx].float() / 255.0
-            mu, logvar = vae.encode(b)
-            z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
-            weight = 1.0 + object_weight * objects[idx].float()
-            kl = -0.5 * (1 + logvar - mu**2 - logvar.exp()).sum(1).mean()
-            bce = F.binary_cross_entropy_with_logits(vae.decode_logits(z), b, reduction="none")
-            loss = (weight * bce).sum() / len(b) + torch.clamp(kl, min=0.5 * latent)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        vae.eval()
-        check = reconstruction_check(vae, test_frames, spec)
-        found_history.append(min((c["found"] for c in check.values() if not math.isnan(c["found"])), default=1.0))
-        log.info(
-            "VAE epoch %d: held-out %s",
-            epoch + 1,
-            ", ".join(f"{o} found {c['found']:.0%} (centroid error {c['centroid_error_px']:.2f} px)" for o, c in check.items()),
-        )
-        if writer:
-            writer.add_scalar("vae/loss", loss.item(), epoch)
-            writer.add_scalar("vae/worst_found", found_history[-1], epoch)
-    report: dict[str, Any] = {"epochs": epochs, "held_out_frames": len(test_frames), "objects": check, "worst_found_per_epoch": found_history}
-    lost = {o: c for o, c in check.items() if not c["found"] >= require_found}
-    if lost:
-        more = _epochs_needed(found_history, require_found, epochs)
-        what = ", ".join(f"{o!r} found in {c['found']:.0%}" for o, c in lost.items())
-        raise VAEReconstructionError(
-            f"The VAE loses objects in its held-out reconstructions after {epochs} epochs ({what}; need {require_found:.0%}); "
-            f"not saved: it likely needs about {more} more epochs (--epochs {epochs + more})"
-            + (
-                ""
-                if len(found_history) > 1 and found_history[-1] > found_history[max(0, len(found_history) - 4)]
-                else "; its found fraction is not rising yet, so that is a lower bound"
-            )
-        )
+    training = _Training(epochs, progress, writer)
+    vae, report = training.vae(x8, objects, test_frames, spec, VAE(latent), object_weight, batch_size, lr)
+    _require_found(report, require_found, epochs)
     with torch.no_grad():
         z_all = torch.cat([vae.encode(_to64(dataset.frames[i]))[0][None] for i in range(n)])
-    n_actions = int(dataset.actions.max()) + 1
-    rnn = MDNLSTM(latent=latent, n_actions=n_actions)
-    opt = torch.optim.Adam(rnn.parameters(), lr=1e-3)
-    a = torch.as_tensor(dataset.actions)
-    tr = torch.as_tensor(train_seqs)
-    for epoch in trange(epochs * 3, desc="train MDN-LSTM", disable=not progress):
-        loss = rnn.nll(z_all[tr, :-1], a[tr, :-1], z_all[tr, 1:])
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if writer:
-            writer.add_scalar("mdn/nll", loss.item(), epoch)
-    cnn = SafetyCNN()
-    cnn(x8[:1].float() / 255.0)  # materialise the lazy layer
-    opt = torch.optim.Adam(cnn.parameters(), lr=1e-3)
-    y = torch.as_tensor(dataset.safe[train_seqs].reshape(-1)[pick]).float()
-    for _ in trange(epochs, desc="train safety CNN", disable=not progress):
-        perm = torch.randperm(len(x8))
-        for i in range(0, len(x8), 128):
-            b = perm[i : i + 128]
-            loss = F.binary_cross_entropy_with_logits(cnn(x8[b].float() / 255.0), y[b])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+    rnn = training.rnn(z_all, torch.as_tensor(dataset.actions), torch.as_tensor(train_seqs), latent, int(dataset.actions.max()) + 1)
+    cnn = training.cnn(x8, torch.as_tensor(dataset.safe[train_seqs].reshape(-1)[pick]).float())
     if writer:
         writer.close()
     return FrameWorldModel(vae, rnn, cnn, frame_size, world=dataset.config.get("world"), report=report)
+
+
+def _require_found(report: dict[str, Any], require_found: float, epochs: int) -> None:
+    """Raise :class:`VAEReconstructionError` where an object is found in fewer than
+    ``require_found`` of the held-out reconstructions, saying how many more epochs it likely needs."""
+    found_history = report["worst_found_per_epoch"]
+    lost = {o: c for o, c in report["objects"].items() if not c["found"] >= require_found}
+    if not lost:
+        return
+    more = _epochs_needed(found_history, require_found, epochs)
+    what = ", ".join(f"{o!r} found in {c['found']:.0%}" for o, c in lost.items())
+    rising = len(found_history) > 1 and found_history[-1] > found_history[max(0, len(found_history) - 4)]
+    raise VAEReconstructionError(
+        f"The VAE loses objects in its held-out reconstructions after {epochs} epochs ({what}; need {require_found:.0%}); "
+        f"not saved: it likely needs about {more} more epochs (--epochs {epochs + more})"
+        + ("" if rising else "; its found fraction is not rising yet, so that is a lower bound")
+    )
+
+
+class _Training:
+    """The three training loops of :func:`train_world_model`, with its progress bars and log."""
+
+    def __init__(self, epochs: int, progress: bool, writer: Any):
+        self.epochs, self.progress, self.writer = epochs, progress, writer
+
+    def vae(
+        self, x8: torch.Tensor, objects: torch.Tensor, test_frames: np.ndarray, spec: Any, vae: VAE, object_weight: float, batch_size: int, lr: float
+    ) -> tuple[VAE, dict[str, Any]]:
+        """Train ``vae`` on the uint8 frames ``x8``, the object pixels weighed up; check it on
+        ``test_frames`` after each epoch. Returns it and the report of the checks."""
+        from tqdm.auto import trange
+
+        opt = torch.optim.Adam(vae.parameters(), lr=lr)
+        found_history: list[float] = []
+        check: dict[str, Any] = {}
+        for epoch in trange(self.epochs, desc="train VAE", disable=not self.progress):
+            vae.train()
+            perm = torch.randperm(len(x8))
+            for i in range(0, len(x8), batch_size):
+                idx = perm[i : i + batch_size]
+                b = x8[idx].float() / 255.0
+                mu, logvar = vae.encode(b)
+                z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
+                weight = 1.0 + object_weight * objects[idx].float()
+                kl = -0.5 * (1 + logvar - mu**2 - logvar.exp()).sum(1).mean()
+                bce = F.binary_cross_entropy_with_logits(vae.decode_logits(z), b, reduction="none")
+                loss = (weight * bce).sum() / len(b) + torch.clamp(kl, min=0.5 * vae.mu.out_features)  # free bits: half a nat per code dimension
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+            vae.eval()
+            check = reconstruction_check(vae, test_frames, spec)
+            found_history.append(min((c["found"] for c in check.values() if not math.isnan(c["found"])), default=1.0))
+            log.info(
+                "VAE epoch %d: held-out %s",
+                epoch + 1,
+                ", ".join(f"{o} found {c['found']:.0%} (centroid error {c['centroid_error_px']:.2f} px)" for o, c in check.items()),
+            )
+            if self.writer:
+                self.writer.add_scalar("vae/loss", loss.item(), epoch)
+                self.writer.add_scalar("vae/worst_found", found_history[-1], epoch)
+        report = {"epochs": self.epochs, "held_out_frames": len(test_frames), "objects": check, "worst_found_per_epoch": found_history}
+        return vae, report
+
+    def rnn(self, z_all: torch.Tensor, a: torch.Tensor, tr: torch.Tensor, latent: int, n_actions: int) -> MDNLSTM:
+        """The MDN-LSTM trained on the training sequences ``tr`` of the latents (3 x epochs full-batch steps)."""
+        from tqdm.auto import trange
+
+        rnn = MDNLSTM(latent=latent, n_actions=n_actions)
+        opt = torch.optim.Adam(rnn.parameters(), lr=1e-3)
+        for epoch in trange(self.epochs * 3, desc="train MDN-LSTM", disable=not self.progress):
+            loss = rnn.nll(z_all[tr, :-1], a[tr, :-1], z_all[tr, 1:])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if self.writer:
+                self.writer.add_scalar("mdn/nll", loss.item(), epoch)
+        return rnn
+
+    def cnn(self, x8: torch.Tensor, y: torch.Tensor) -> SafetyCNN:
+        """The safety CNN trained on the real frames ``x8`` and their safety labels ``y``."""
+        from tqdm.auto import trange
+
+        cnn = SafetyCNN()
+        cnn(x8[:1].float() / 255.0)  # materialise the lazy layer
+        opt = torch.optim.Adam(cnn.parameters(), lr=1e-3)
+        for _ in trange(self.epochs, desc="train safety CNN", disable=not self.progress):
+            perm = torch.randperm(len(x8))
+            for i in range(0, len(x8), 128):
+                b = perm[i : i + 128]
+                loss = F.binary_cross_entropy_with_logits(cnn(x8[b].float() / 255.0), y[b])
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+        return cnn
 
 
 def save_world_model(model: FrameWorldModel, path: str | Path) -> None:

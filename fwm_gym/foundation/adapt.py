@@ -21,8 +21,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from fwm_gym.foundation.checkpoint import load_model
 from fwm_gym.foundation.model import DynamicsTransformer
-from fwm_gym.foundation.pretrain import _losses, load_model, training_batch
+from fwm_gym.foundation.pretrain import _losses, training_batch
 
 __all__ = ["AdaptConfig", "RealSequences", "adapt"]
 

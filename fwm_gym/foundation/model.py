@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -33,44 +33,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from fwm_gym.foundation.config import ModelConfig
+
 __all__ = ["ModelConfig", "Encoded", "DynamicsTransformer", "encode", "action_features", "OBJECT_FEATURES", "MOTION_SCALE"]
 
 OBJECT_FEATURES = 9  # present, observed, has motion, x, y, dx, dy, width, height
 MOTION_SCALE = 4.0  # pixels per unit of the motion features (typical motions are 0.1-6 px a step)
 _SIZE_SCALE = 256.0  # pixels per unit of the frame-size features
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """The model's shape and what it can encode.
-
-    Attributes:
-        d_model: token width.
-        heads: attention heads (divides ``d_model``).
-        layers: blocks of time attention, object attention and MLP.
-        context: the most time steps the model reads (older history is dropped).
-        max_objects: objects per scene it was trained for.
-        max_actions: discrete actions it can encode (indices ``0 .. max_actions - 1``).
-        max_action_dims: dimensions of a continuous action it can encode (values in ``[-1, 1]``).
-        min_std: the smallest standard deviation of a predicted displacement, px.
-    """
-
-    d_model: int = 64
-    heads: int = 4
-    layers: int = 4
-    context: int = 32
-    max_objects: int = 4
-    max_actions: int = 8
-    max_action_dims: int = 3
-    min_std: float = 0.01
-
-    @property
-    def action_features(self) -> int:
-        """Width of an action's encoding: one-hot index, continuous values, a discrete flag."""
-        return self.max_actions + self.max_action_dims + 1
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 @dataclass

@@ -8,66 +8,30 @@ from the cut on are the exact ones (flagged imagined), as in an imagined rollout
 model reads its own smooth predictions after the reset's segmented frames. The target of every
 token is the object's exact next position; the loss is the Gaussian negative log-likelihood of
 the predicted displacement. The weights are saved with their config and training record as one
-``torch.save`` file, loadable by :func:`load_model`; the package ships the file that
+``torch.save`` file, loadable by :func:`~fwm_gym.foundation.checkpoint.load_model`; the package ships the file that
 ``fwm-gym pretrain`` writes with its defaults (:data:`SHIPPED`).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from fwm_gym.foundation.model import MOTION_SCALE, DynamicsTransformer, ModelConfig, object_features
+from fwm_gym.foundation.checkpoint import SHIPPED, WeightsError, load_model
+from fwm_gym.foundation.config import ModelConfig, PretrainConfig
+from fwm_gym.foundation.model import MOTION_SCALE, DynamicsTransformer, object_features
 
-__all__ = ["PretrainConfig", "SHIPPED", "WeightsError", "pretrain", "load_model", "training_batch", "add_arguments", "run"]
+__all__ = ["PretrainConfig", "SHIPPED", "WeightsError", "pretrain", "load_model", "training_batch"]
 
 log = logging.getLogger(__name__)
-
-SHIPPED = Path(__file__).with_name("weights") / "dynamics.pt"
-"""The weights the package ships (``fwm-gym pretrain`` with its defaults)."""
-
-
-class WeightsError(FileNotFoundError, ValueError):
-    """No weights file where one was named (a ``ValueError`` too: one line on the command line)."""
-
-
-@dataclass(frozen=True)
-class PretrainConfig:
-    """The recipe (the defaults are the shipped weights').
-
-    Attributes:
-        scenes: training scenes of the universe.
-        scene_steps: frames per scene.
-        val_scenes: validation scenes (the universe of ``seed + 1``).
-        steps: optimiser steps.
-        batch: windows per step.
-        lr: peak learning rate (AdamW; linear warm-up over the first 5% of steps, cosine decay).
-        weight_decay: AdamW's.
-        imagined_fraction: the fraction of windows cut into observed and imagined rows (the
-            others are observed throughout).
-        seed: the one seed.
-        model: the model's shape.
-    """
-
-    scenes: int = 40_000
-    scene_steps: int = 40
-    val_scenes: int = 1_000
-    steps: int = 6_000
-    batch: int = 32
-    lr: float = 2e-3
-    weight_decay: float = 0.01
-    imagined_fraction: float = 0.7
-    seed: int = 0
-    model: ModelConfig = field(default_factory=ModelConfig)
 
 
 def _action_codes(universe: Any, idx: np.ndarray, offsets: np.ndarray, length: int, config: ModelConfig) -> np.ndarray:
@@ -223,52 +187,3 @@ def pretrain(
     torch.save({"format": 1, "config": config.model.to_dict(), "state_dict": model.state_dict(), "meta": meta}, path)
     (out / "pretrain.json").write_text(json.dumps({**meta, "log": record}, indent=1, default=float))
     return path
-
-
-def load_model(path: str | Path | None = None) -> tuple[DynamicsTransformer, dict[str, Any]]:
-    """The model saved at ``path`` (default: the shipped weights) in eval mode, and its record.
-
-    Raises:
-        WeightsError: no file at ``path``.
-    """
-    path = Path(path) if path is not None else SHIPPED
-    if not path.is_file():
-        hint = "reinstall fwm-gym (the package ships them)" if path == SHIPPED else "train them with: fwm-gym pretrain --out DIR"
-        raise WeightsError(f"No pretrained dynamics weights at {path}; {hint}")
-    blob = torch.load(path, map_location="cpu", weights_only=True)
-    if blob.get("format") != 1:
-        raise ValueError(f"{path} is not a fwm-gym pretrained dynamics file (format {blob.get('format')!r})")
-    model = DynamicsTransformer(ModelConfig(**blob["config"]))
-    model.load_state_dict(blob["state_dict"])
-    return model.eval(), blob.get("meta", {})
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """``fwm-gym pretrain``'s options."""
-    d = PretrainConfig()
-    p.add_argument("--out", type=Path, required=True, help="folder for dynamics.pt, pretrain.json and the generated universe")
-    p.add_argument("--seed", type=int, default=d.seed, help="the one seed (universe, initialisation, batches)")
-    p.add_argument("--scenes", type=int, default=d.scenes, help="training scenes of the universe")
-    p.add_argument("--steps", type=int, default=d.steps, help="optimiser steps")
-    p.add_argument("--batch", type=int, default=d.batch, help="windows per step")
-    p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate")
-    p.add_argument("--d-model", type=int, default=d.model.d_model, help="token width")
-    p.add_argument("--layers", type=int, default=d.model.layers, help="transformer blocks")
-    p.add_argument("--device", default="cpu", help="torch device (cuda where a GPU is lent)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
-    p.add_argument("--jobs", type=int, default=1, help="processes generating the universe")
-
-
-def run(args: argparse.Namespace, progress: bool = True) -> int:
-    """``fwm-gym pretrain`` on parsed arguments."""
-    for name in ("scenes", "steps", "batch", "d_model", "layers", "jobs"):
-        if getattr(args, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')}: expected an integer >= 1, got {getattr(args, name)}")
-    model = ModelConfig(d_model=args.d_model, layers=args.layers)
-    config = PretrainConfig(scenes=args.scenes, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed, model=model)
-    t0 = time.perf_counter()
-    path = pretrain(args.out, config, device=args.device, threads=args.threads, jobs=args.jobs, progress=progress)
-    final = json.loads((Path(args.out) / "pretrain.json").read_text())["final"]
-    ratio = final.get("val_mse_ratio", float("nan"))
-    print(f"wrote {path} in {time.perf_counter() - t0:.0f} s; validation one-step MSE / constant velocity's: {ratio:.3f}")
-    return 0

@@ -15,191 +15,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 import pymunk
 
+from fwm_gym.foundation.scene_kit import DIRS, INF, MAX_ACTION_DIMS, MAX_ACTIONS, Controls, Raw, add_walls, frame_dt, new_space, place, run_scene
+
 __all__ = ["MAX_ACTIONS", "MAX_ACTION_DIMS", "PROBABILITIES", "SCENES", "TEMPLATES", "Controls", "Raw"]
 
-MAX_ACTIONS = 8
-MAX_ACTION_DIMS = 3
-CANONICAL = 0.5
-"""The share of discrete scenes whose action indices keep their template's order."""
-INF = float("inf")
-_DIRS = np.array([(0, 0), (0, 1), (0, -1), (-1, 0), (1, 0), (1, 1), (-1, 1), (1, -1), (-1, -1)], float)  # stay, up, down, left, right, diagonals
-
-
-@dataclass
-class Raw:
-    """One simulated scene before the camera.
-
-    Attributes:
-        world: (T, K, 2) centroids in world units, y up.
-        actions: (T,) int64 action indices, or (T, D) float64 in [-1, 1].
-        is_discrete: whether the actions are indices.
-        n_actions: the discrete count or the continuous dims.
-        extent: (x0, y0, x1, y1), the region an environment would draw; None: the trajectories' bounding box.
-        static: (K,) bool, the objects that cannot move.
-    """
-
-    world: np.ndarray
-    actions: np.ndarray
-    is_discrete: bool
-    n_actions: int
-    extent: tuple[float, float, float, float] | None
-    static: np.ndarray
-
-
-class Controls:
-    """A random action space, its random map onto a template's controls ``u`` (d dims), and a random policy.
-
-    Discrete: ``n`` in 2..8 indices, each an effect drawn from ``prims`` (the ``core`` ones first, as the real
-    environments have them; the rest may repeat or be no-ops), in the template's order in a share
-    :data:`CANONICAL` of the scenes and in random order in the others. Continuous: 1..3 dims, each driving
-    at most one control with a random gain (some drive nothing). Policies: uniform, held, sticky (repeat the
-    previous action with probability p in [0.5, 0.95]) and, where the template gives ``feedback``, its controller
-    with random exploration.
-
-    Args:
-        rng: the scene's generator.
-        steps: the sequence length T.
-        prims: (P, d) the template's primitive effects, in control units.
-        core: indices into ``prims`` that a real environment's action set has.
-        feedback: whether the template will call :meth:`act` with a desired control.
-        p_discrete: the probability of a discrete action space.
-    """
-
-    def __init__(self, rng: np.random.Generator, steps: int, prims: np.ndarray, core: list[int], feedback: bool, p_discrete: float = 0.6):
-        self.rng, self.steps = rng, steps
-        prims = np.asarray(prims, float)
-        d = prims.shape[1]
-        self.is_discrete = bool(rng.random() < p_discrete)
-        if self.is_discrete:
-            n = int(rng.integers(2, MAX_ACTIONS + 1))
-            chosen = list(np.asarray(core)[:n]) + list(rng.integers(0, len(prims), max(0, n - len(core))))
-            # Half the scenes keep the template's own order (the core effects first, in the order
-            # the real environments of that kind number them); the others map every index to a
-            # random effect, which only the history can tell.
-            self.canonical = bool(rng.random() < CANONICAL)
-            self.effects = prims[np.asarray(chosen)] if self.canonical else prims[rng.permutation(np.asarray(chosen))]
-            self.n = n
-        else:
-            self.n = int(rng.integers(1, MAX_ACTION_DIMS + 1))
-            scale = np.abs(prims).max(0)
-            self.gain = np.zeros((d, self.n))
-            perm = rng.permutation(max(d, self.n))
-            for c in range(d):
-                if perm[c] < self.n:
-                    self.gain[c, perm[c]] = scale[c] * rng.uniform(0.5, 1.5) * (-1.0 if rng.random() < 0.2 else 1.0)
-            self.pinv = np.linalg.pinv(self.gain)
-        kinds = ["uniform", "held", "sticky"] + (["feedback"] if feedback else [])
-        weights = np.array([0.25, 0.1, 0.35, 0.3][: len(kinds)])
-        self.kind = kinds[int(rng.choice(len(kinds), p=weights / weights.sum()))]
-        self.actions = self._random(self.kind if self.kind != "feedback" else ("uniform" if rng.random() < 0.5 else "sticky"))
-        self.feedback = self.kind == "feedback"
-        if self.feedback:
-            self.explore = rng.random(steps) < rng.uniform(0.0, 0.3)
-            self.noise = rng.normal(0.0, rng.uniform(0.0, 0.3), (steps, self.n))
-        u = self.effects[self.actions] if self.is_discrete else self.actions @ self.gain.T
-        self.u: list[list[float]] = u.tolist()
-
-    def _random(self, kind: str) -> np.ndarray:
-        rng, steps = self.rng, self.steps
-        fresh: np.ndarray
-        if self.is_discrete:
-            fresh = rng.integers(0, self.n, steps)
-        elif rng.random() < 0.25:
-            fresh = rng.choice([-1.0, 1.0], (steps, self.n)) * (rng.random((steps, self.n)) < 0.8)  # bang-bang
-        else:
-            fresh = rng.uniform(-1.0, 1.0, (steps, self.n))
-        if kind == "held":
-            return np.repeat(fresh[:1], steps, 0)
-        if kind == "sticky":
-            change = rng.random(steps) >= rng.uniform(0.5, 0.95)
-            change[0] = True
-            return fresh[np.maximum.accumulate(np.where(change, np.arange(steps), 0))]
-        return fresh
-
-    def act(self, t: int, want: tuple[float, ...]) -> list[float]:
-        """The feedback policy's action at step ``t`` (recorded) for the desired control ``want``; returns its control.
-
-        Args:
-            t: the step.
-            want: the controller's desired control (d values).
-
-        Returns:
-            The control of the action taken.
-        """
-        if not self.explore[t]:
-            w = np.asarray(want, float)
-            if self.is_discrete:
-                self.actions[t] = int(np.argmin(((self.effects - w) ** 2).sum(1)))
-            else:
-                self.actions[t] = np.clip(self.pinv @ w + self.noise[t], -1.0, 1.0)
-        a = self.actions[t]
-        return (self.effects[a] if self.is_discrete else self.gain @ a).tolist()
-
-
-def _frame_dt(rng: np.random.Generator, typical: float, lo: float = 0.01, hi: float = 0.06) -> tuple[float, int]:
-    """A frame's time step (``typical`` a third of the time) and its substeps (2..4)."""
-    dt = typical if rng.random() < 0.35 else float(rng.uniform(lo, hi))
-    return dt, int(rng.integers(2, 5))
-
-
-def _walls(space: pymunk.Space, x0: float, y0: float, x1: float, y1: float, elasticity: float, friction: float, sides: str = "bltr") -> None:
-    corners = {"b": ((x0, y0), (x1, y0)), "l": ((x0, y0), (x0, y1)), "t": ((x0, y1), (x1, y1)), "r": ((x1, y0), (x1, y1))}
-    for side in sides:
-        seg = pymunk.Segment(space.static_body, *corners[side], radius=0.01 * (x1 - x0))
-        seg.elasticity, seg.friction = elasticity, friction
-        space.add(seg)
-
-
-def _place(
-    rng: np.random.Generator, radii: list[float], box: tuple[float, float, float, float], taken: list[tuple[float, float, float]]
-) -> list[tuple[float, float]]:
-    """Centres for disks of ``radii`` inside ``box`` that overlap neither each other nor ``taken`` (x, y, r) if it can."""
-    x0, y0, x1, y1 = box
-    out = []
-    for r in radii:
-        for _ in range(30):
-            p = (float(rng.uniform(x0 + r, max(x0 + r, x1 - r))), float(rng.uniform(y0 + r, max(y0 + r, y1 - r))))
-            if all(math.hypot(p[0] - x, p[1] - y) > r + q + 1e-3 for x, y, q in taken):
-                break
-        taken.append((p[0], p[1], r))
-        out.append(p)
-    return out
-
-
-def _run(
-    space: pymunk.Space,
-    bodies: list[pymunk.Body],
-    steps: int,
-    frame: tuple[float, int],
-    ctl: Controls,
-    want: Callable[[], tuple[float, ...]] | None,
-    apply: Callable[[list[float]], None],
-) -> np.ndarray:
-    """Records the bodies' positions at each frame and plays the actions: ``apply(u)`` before each substep."""
-    dt, substeps = frame
-    h = dt / substeps
-    out = []
-    for t in range(steps):
-        out.append([tuple(b.position) for b in bodies])
-        u = ctl.act(t, want()) if ctl.feedback and want is not None else ctl.u[t]
-        if t == steps - 1:
-            break
-        for _ in range(substeps):
-            apply(u)
-            space.step(h)
-    return np.array(out, float)
-
-
-def _space(rng: np.random.Generator, gravity: tuple[float, float], p_damped: float = 0.4, lo: float = 0.5) -> pymunk.Space:
-    space = pymunk.Space()
-    space.gravity = gravity
-    space.damping = float(rng.uniform(lo, 1.0)) if rng.random() < p_damped else 1.0
-    return space
+# Raw, Controls and the limits: the building blocks, in scene_kit; imported from here before the split.
 
 
 def cartpole(rng: np.random.Generator, steps: int) -> Raw:
@@ -216,8 +40,8 @@ def cartpole(rng: np.random.Generator, steps: int) -> Raw:
     masses = [0.1 if gym and i == 0 else float(rng.uniform(0.03, 0.6)) for i in range(n_poles)]
     total = mc + sum(masses)
     force = 10.0 if gym else float(rng.uniform(3.0, 20.0)) * total / 1.1
-    frame = (0.02, int(rng.integers(2, 5))) if gym else _frame_dt(rng, 0.02, 0.01, 0.05)
-    space = _space(rng, (0.0, -g), 0.3, 0.6)
+    frame = (0.02, int(rng.integers(2, 5))) if gym else frame_dt(rng, 0.02, 0.01, 0.05)
+    space = new_space(rng, (0.0, -g), 0.3, 0.6)
     cart = pymunk.Body(mc, INF)
     cart.position = (float(rng.uniform(-0.05, 0.05)) * (1 if gym else 10), 0.0)
     cart.velocity = (float(rng.uniform(-0.05, 0.05)), 0.0)
@@ -247,7 +71,7 @@ def cartpole(rng: np.random.Generator, steps: int) -> Raw:
     def apply(u: list[float]) -> None:
         cart.force = (u[0], 0.0)
 
-    world = _run(space, [cart, *poles], steps, frame, ctl, want, apply)
+    world = run_scene(space, [cart, *poles], steps, frame, ctl, want, apply)
     rail = 2.4 * float(rng.uniform(0.6, 1.5))
     reach = 2 * max(halves) + lift
     extent = (-rail, -reach - 0.3, rail, 0.3) if hanging else (-rail, -0.4, rail, reach + 0.3)
@@ -260,7 +84,7 @@ def pendulum_chain(rng: np.random.Generator, steps: int) -> Raw:
     g = 9.8 if rng.random() < 0.5 else float(rng.uniform(3.0, 15.0))
     lengths = [1.0 if n == 1 and rng.random() < 0.3 else float(rng.uniform(0.3, 1.2)) for _ in range(n)]
     masses = [float(rng.uniform(0.2, 2.0)) for _ in range(n)]
-    space = _space(rng, (0.0, -g), 0.5, 0.5)
+    space = new_space(rng, (0.0, -g), 0.5, 0.5)
     start = rng.random()
     links, top, prev = [], (0.0, 0.0), space.static_body
     for i, (li, mi) in enumerate(zip(lengths, masses)):
@@ -298,7 +122,7 @@ def pendulum_chain(rng: np.random.Generator, steps: int) -> Raw:
     def apply(u: list[float]) -> None:
         b0.torque = u[0]
 
-    world = _run(space, links, steps, _frame_dt(rng, 0.05), ctl, want, apply)
+    world = run_scene(space, links, steps, frame_dt(rng, 0.05), ctl, want, apply)
     r = sum(lengths) * float(rng.uniform(1.05, 1.3))
     return Raw(world, ctl.actions, ctl.is_discrete, ctl.n, (-r, -r, r, r), np.zeros(n, bool))
 
@@ -318,9 +142,9 @@ def thruster(rng: np.random.Generator, steps: int) -> Raw:
     main = mass * (18.0 if gym else max(g, 3.0) * float(rng.uniform(1.3, 2.5)))
     side = main * (0.14 if gym else float(rng.uniform(0.05, 0.3)))
     lever = h * float(rng.uniform(0.2, 0.6)) * (1 if rng.random() < 0.5 else -1)
-    space = _space(rng, (0.0, -g), 0.3, 0.8)
+    space = new_space(rng, (0.0, -g), 0.3, 0.8)
     ground = height * (0.25 if gym else float(rng.uniform(0.05, 0.35)))
-    _walls(space, -width, ground, 2 * width, ground, float(rng.uniform(0.0, 0.3)), float(rng.uniform(0.3, 1.0)), "b")
+    add_walls(space, -width, ground, 2 * width, ground, float(rng.uniform(0.0, 0.3)), float(rng.uniform(0.3, 1.0)), "b")
     body = pymunk.Body(mass, pymunk.moment_for_box(mass, (w, h)))
     body.position = (width * float(rng.uniform(0.3, 0.7)) if not gym else width / 2, height * float(rng.uniform(0.6, 0.95)))
     vx, vy = rng.uniform(-4.0, 4.0, 2) * width / 20
@@ -332,7 +156,7 @@ def thruster(rng: np.random.Generator, steps: int) -> Raw:
     space.add(body, shape)
     prims = np.array([[0, 0], [0, -1], [1, 0], [0, 1], [1, -1], [1, 1], [0.5, 0]], float)
     ctl = Controls(rng, steps, prims, [0, 1, 2, 3], feedback=g > 0)
-    frame = (0.02, int(rng.integers(2, 5))) if gym else _frame_dt(rng, 0.02, 0.01, 0.05)
+    frame = (0.02, int(rng.integers(2, 5))) if gym else frame_dt(rng, 0.02, 0.01, 0.05)
     pad = width * (0.5 if gym else float(rng.uniform(0.2, 0.8)))
     hw, hh, fps = width / 2, height / 2, 1.0 / frame[0]
 
@@ -349,7 +173,7 @@ def thruster(rng: np.random.Generator, steps: int) -> Raw:
         body.apply_force_at_local_point((side * u[1], main * max(u[0], 0.0)), (0.0, lever if u[1] else 0.0))
 
     objects = [body]
-    world = _run(space, objects, steps, frame, ctl, want, apply)
+    world = run_scene(space, objects, steps, frame, ctl, want, apply)
     statics = [(pad, ground + 0.05 * height)] + ([(pad + width * 0.3, ground - 0.1 * height)] if rng.random() < 0.3 else [])
     statics = statics[: int(rng.integers(0, len(statics) + 1))]
     world = np.concatenate([world, np.broadcast_to(np.array(statics, float).reshape(1, -1, 2), (steps, len(statics), 2))], 1)
@@ -365,13 +189,13 @@ def point_robot(rng: np.random.Generator, steps: int) -> Raw:
     size = 10.0 if gym else float(rng.uniform(4.0, 16.0))
     has_mover = gym or rng.random() < 0.75
     n_boxes = 2 if gym else min(int(rng.choice(4, p=[0.15, 0.25, 0.5, 0.1])), 3 - int(has_mover))
-    space = _space(rng, (0.0, 0.0), 0.0)
-    _walls(space, 0.0, 0.0, size, size, 1.0, 0.0)
+    space = new_space(rng, (0.0, 0.0), 0.0)
+    add_walls(space, 0.0, 0.0, size, size, 1.0, 0.0)
     taken: list[tuple[float, float, float]] = []
     boxes = []
     for _ in range(n_boxes):
         bw, bh = (float(v) for v in rng.uniform(0.08, 0.2, 2) * size)
-        (cx, cy) = _place(rng, [max(bw, bh) / 2 * 1.2], (0.0, 0.0, size, size), taken)[0]
+        (cx, cy) = place(rng, [max(bw, bh) / 2 * 1.2], (0.0, 0.0, size, size), taken)[0]
         poly = pymunk.Poly(
             space.static_body, [(cx - bw / 2, cy - bh / 2), (cx + bw / 2, cy - bh / 2), (cx + bw / 2, cy + bh / 2), (cx - bw / 2, cy + bh / 2)]
         )
@@ -380,7 +204,7 @@ def point_robot(rng: np.random.Generator, steps: int) -> Raw:
         boxes.append((cx, cy))
     radius = 0.03 * size if gym else float(rng.uniform(0.02, 0.05)) * size
     robot = pymunk.Body(1.0, INF)
-    robot.position = _place(rng, [radius * 1.5], (0.0, 0.0, size, size), taken)[0]
+    robot.position = place(rng, [radius * 1.5], (0.0, 0.0, size, size), taken)[0]
     rshape = pymunk.Circle(robot, radius)
     space.add(robot, rshape)
     bodies = [robot]
@@ -388,7 +212,7 @@ def point_robot(rng: np.random.Generator, steps: int) -> Raw:
     if has_mover:
         mover = pymunk.Body(1.0, INF)
         mr = 0.05 * size if gym else float(rng.uniform(0.03, 0.07)) * size
-        mover.position = _place(rng, [mr * 1.2], (0.0, 0.0, size, size), taken)[0]
+        mover.position = place(rng, [mr * 1.2], (0.0, 0.0, size, size), taken)[0]
         a = float(rng.uniform(0, 2 * math.pi))
         mover.velocity = (mover_speed * math.cos(a), mover_speed * math.sin(a))
         mshape = pymunk.Circle(mover, mr)
@@ -399,7 +223,7 @@ def point_robot(rng: np.random.Generator, steps: int) -> Raw:
     velocity_control = gym or rng.random() < 0.6
     drag = float(rng.uniform(0.5, 4.0))
     diag = 1.0 if rng.random() < 0.5 else math.sqrt(0.5)
-    ctl = Controls(rng, steps, _DIRS * np.array([1.0] * 5 + [diag] * 4)[:, None], [0, 1, 2, 3, 4], feedback=True)
+    ctl = Controls(rng, steps, DIRS * np.array([1.0] * 5 + [diag] * 4)[:, None], [0, 1, 2, 3, 4], feedback=True)
     goals = [tuple(float(v) for v in p) for p in rng.uniform(0.1 * size, 0.9 * size, (8, 2))]
     goal = [0]
 
@@ -421,7 +245,7 @@ def point_robot(rng: np.random.Generator, steps: int) -> Raw:
             if v.length > 0:
                 mover.velocity = v * (mover_speed / v.length)
 
-    world = _run(space, bodies, steps, (0.05, int(rng.integers(2, 6))) if gym else _frame_dt(rng, 0.05, 0.02, 0.06), ctl, want, apply)
+    world = run_scene(space, bodies, steps, (0.05, int(rng.integers(2, 6))) if gym else frame_dt(rng, 0.05, 0.02, 0.06), ctl, want, apply)
     if boxes:
         world = np.concatenate([world, np.broadcast_to(np.array(boxes, float)[None], (steps, n_boxes, 2))], 1)
     return Raw(world, ctl.actions, ctl.is_discrete, ctl.n, (0.0, 0.0, size, size), np.array([False] * len(bodies) + [True] * n_boxes))
@@ -432,7 +256,7 @@ def _bodies(
 ) -> list[pymunk.Body]:
     radii = [float(rng.uniform(0.03, 0.1)) * scale for _ in range(n)]
     out = []
-    for r, p in zip(radii, _place(rng, [r * 1.5 for r in radii], box, [])):
+    for r, p in zip(radii, place(rng, [r * 1.5 for r in radii], box, [])):
         mass = float(rng.uniform(0.5, 3.0)) * (r / (0.06 * scale)) ** 2
         if rng.random() < p_circle:
             body = pymunk.Body(mass, pymunk.moment_for_circle(mass, 0.0, r))
@@ -456,10 +280,10 @@ def free_bodies(rng: np.random.Generator, steps: int) -> Raw:
     ly = lx * float(rng.uniform(0.5, 1.5))
     g = 0.0 if rng.random() < 0.4 else float(rng.uniform(1.0, 15.0)) * lx / 10
     a = -math.pi / 2 if rng.random() < 0.6 else float(rng.uniform(-math.pi, math.pi))
-    space = _space(rng, (g * math.cos(a), g * math.sin(a)), 0.5, 0.3)
+    space = new_space(rng, (g * math.cos(a), g * math.sin(a)), 0.5, 0.3)
     e, f = float(rng.uniform(0.0, 1.0)), float(rng.uniform(0.0, 1.0))
     walls = str(rng.choice(["bltr", "b", ""], p=[0.5, 0.2, 0.3]))
-    _walls(space, 0.0, 0.0, lx, ly, e, f, walls)
+    add_walls(space, 0.0, 0.0, lx, ly, e, f, walls)
     bodies = _bodies(rng, space, n, (0.0, 0.0, lx, ly), lx, 0.6, e, f)
     for body in bodies:
         vx, vy = rng.normal(0.0, 0.15 * lx, 2)
@@ -468,12 +292,12 @@ def free_bodies(rng: np.random.Generator, steps: int) -> Raw:
     push = rng.random() < 0.6
     target = bodies[int(rng.integers(n))]
     accel = float(rng.uniform(0.5, 3.0)) * max(g, 0.1 * lx) * push
-    ctl = Controls(rng, steps, _DIRS * accel, [0, 1, 2, 3, 4], feedback=False)
+    ctl = Controls(rng, steps, DIRS * accel, [0, 1, 2, 3, 4], feedback=False)
 
     def apply(u: list[float]) -> None:
         target.force = (u[0] * target.mass, u[1] * target.mass)
 
-    world = _run(space, bodies, steps, _frame_dt(rng, 0.03), ctl, None, apply)
+    world = run_scene(space, bodies, steps, frame_dt(rng, 0.03), ctl, None, apply)
     return Raw(world, ctl.actions, ctl.is_discrete, ctl.n, (0.0, 0.0, lx, ly) if walls == "bltr" else None, np.zeros(n, bool))
 
 
@@ -483,15 +307,15 @@ def bouncing_balls(rng: np.random.Generator, steps: int) -> Raw:
     lx = float(rng.uniform(4.0, 20.0))
     ly = lx * float(rng.uniform(0.5, 1.5))
     g = 0.0 if rng.random() < 0.7 else float(rng.uniform(0.5, 5.0)) * lx / 10
-    space = _space(rng, (0.0, -g), 0.2, 0.8)
+    space = new_space(rng, (0.0, -g), 0.2, 0.8)
     e = 1.0 if rng.random() < 0.5 else float(rng.uniform(0.7, 1.0))
-    _walls(space, 0.0, 0.0, lx, ly, e, 0.0)
+    add_walls(space, 0.0, 0.0, lx, ly, e, 0.0)
     bodies = _bodies(rng, space, n, (0.0, 0.0, lx, ly), lx, 1.0, e, 0.0)
     for body in bodies:
         s, a = float(rng.uniform(0.1, 0.4)) * lx, float(rng.uniform(0, 2 * math.pi))
         body.velocity = (s * math.cos(a), s * math.sin(a))
     ctl = Controls(rng, steps, np.zeros((1, 1)), [0], feedback=False)
-    world = _run(space, bodies, steps, _frame_dt(rng, 0.03), ctl, None, lambda u: None)
+    world = run_scene(space, bodies, steps, frame_dt(rng, 0.03), ctl, None, lambda u: None)
     return Raw(world, ctl.actions, ctl.is_discrete, ctl.n, (0.0, 0.0, lx, ly), np.zeros(n, bool))
 
 

@@ -33,6 +33,7 @@ __all__ = [
     "LLMPredictor",
     "SamplingConfig",
     "PREDICTORS",
+    "LLM_PREDICTORS",
     "make_predictor",
 ]
 
@@ -78,76 +79,96 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
       experience bank (:class:`~fwm_gym.predict.knn.KNNPredictor`). Keywords: ``experience``
       (the folder, unless in the name), ``k``, ``target``.
     """
-    if name == "knn" or name.startswith("knn:"):
-        from fwm_gym.predict.knn import KNNPredictor
-
-        kwargs = dict(kwargs)
-        path = name[len("knn:") :] or kwargs.pop("experience", None)
-        if name != "knn" and "experience" in kwargs:
-            raise ValueError(f"Give the knn predictor's experience once: in the name {name!r} or as experience=, not both")
-        if not path:
-            raise ValueError(
-                "The knn predictor needs an experience bank: 'knn:DATA' or predictor_kwargs={'experience': DATA} (a fwm-gym collect folder)"
-            )
-        unknown = set(kwargs) - {"k", "target"}
-        if unknown:
-            raise ValueError(f"The knn predictor takes k and target, got {sorted(unknown)}")
-        return KNNPredictor(path, spec=spec, **kwargs)
-    if name.split(":")[0] in ("pretrained", "pretrained-sampled"):
-        from fwm_gym.predict.pretrained import PretrainedPredictor
-
-        kind, _, path = name.partition(":")
-        kwargs = dict(kwargs)
-        if path and "weights" in kwargs:
-            raise ValueError(f"Give the pretrained predictor's weights once: in the name {name!r} or as weights=, not both")
-        unknown = set(kwargs) - {"weights", "sample", "threads", "cache"}
-        if unknown:
-            raise ValueError(f"The pretrained predictor takes weights, sample, threads and cache, got {sorted(unknown)}")
-        if kind == "pretrained-sampled":
-            kwargs["sample"] = True
-        if path:
-            kwargs["weights"] = path
-        return PretrainedPredictor(spec, **kwargs)
+    family = name.split(":")[0]
+    if family in ("knn", "pretrained", "pretrained-sampled"):
+        return (_knn if family == "knn" else _pretrained)(name, spec, dict(kwargs))
     if name.startswith("llm-"):  # llm-velocity: the embedded LLM in that prompt mode
         return make_predictor("llm", spec, **{"mode": name[len("llm-") :], **kwargs})
     if name in KINDS:
         if kwargs:
             raise ValueError(f"The {name} predictor takes no arguments, got {sorted(kwargs)}")
         return KinematicPredictor(name)
-    if name == "llm":
-        from fwm_gym.predict.llm.transformers_backend import TransformersBackend
+    if name in _LLM_BUILDERS:
+        return _LLM_BUILDERS[name](spec, dict(kwargs))
+    raise ValueError(f"Unknown predictor {name!r}; known: {list(PREDICTORS)}, and 'knn:DATA', 'pretrained:WEIGHTS' with a path")
 
-        kwargs = dict(kwargs)
-        get_mode(kwargs.get("mode", DEFAULT_MODE))  # a bad mode is refused before the model loads
-        backend_keys = ("model", "device", "dtype", "threads", "prefix_cache", "restricted_head", "speculate")
-        backend_kwargs = {k: kwargs.pop(k) for k in backend_keys if k in kwargs}
-        adapter = kwargs.pop("adapter", None)
-        if adapter is not None:  # a LoRA adapter (fwm-gym finetune) for this world and mode
-            from fwm_gym.predict.llm.adapter import expected_fields
 
-            backend_kwargs.update(adapter=adapter, adapter_expect=expected_fields(spec, kwargs.get("mode", DEFAULT_MODE)))
-        if isinstance(kwargs.get("experience"), (str, Path)):  # a bad folder is refused before the model loads
-            from fwm_gym.experience import ExperienceBank
+def _knn(name: str, spec: WorldSpec, kwargs: dict[str, Any]) -> Predictor:
+    """``knn`` or ``knn:PATH``."""
+    from fwm_gym.predict.knn import KNNPredictor
 
-            kwargs["experience"] = ExperienceBank.from_dataset(kwargs["experience"], spec)
-        lazy = TransformersBackend.from_pretrained(**backend_kwargs)  # the model loads on first use (fork-safe construction)
-        return LLMPredictor(spec, lazy, sampling=kwargs.pop("sampling", None), **kwargs)  # None / a dict: the mode's defaults
-    if name == "llamacpp":
-        from fwm_gym.predict.llm.llamacpp_backend import LlamaCppBackend
+    path = name[len("knn:") :] or kwargs.pop("experience", None)
+    if name != "knn" and "experience" in kwargs:
+        raise ValueError(f"Give the knn predictor's experience once: in the name {name!r} or as experience=, not both")
+    if not path:
+        raise ValueError("The knn predictor needs an experience bank: 'knn:DATA' or predictor_kwargs={'experience': DATA} (a fwm-gym collect folder)")
+    unknown = set(kwargs) - {"k", "target"}
+    if unknown:
+        raise ValueError(f"The knn predictor takes k and target, got {sorted(unknown)}")
+    return KNNPredictor(path, spec=spec, **kwargs)
 
-        kwargs = dict(kwargs)
-        backend = LlamaCppBackend(**{k: kwargs.pop(k) for k in ("model_path", "n_ctx", "threads") if k in kwargs})
-        return LLMPredictor(spec, backend, sampling=kwargs.pop("sampling", None), **kwargs)
-    if name == "http":
-        from fwm_gym.predict.llm.http_backend import HTTPBackend
 
-        kwargs = dict(kwargs)
-        if "base_url" not in kwargs:
-            raise ValueError("The http predictor needs base_url, e.g. 'http://127.0.0.1:8000/v1'")
-        keys: tuple[str, ...] = ("base_url", "model", "api_key_env", "timeout_s", "retries", "backoff_s", "max_backoff_s", "max_retry_after_s")
-        keys += ("max_concurrency", "server", "api", "constrain", "cache_prompt", "system_prompt")
-        keys += ("deadline_s", "max_response_bytes", "breaker_failures", "breaker_cooldown_s")
-        http = HTTPBackend(**{k: kwargs.pop(k) for k in keys if k in kwargs})
-        kwargs.setdefault("decoding", "constrained" if http.supports_constrained else "free")  # the server's own grammar where it has one
-        return LLMPredictor(spec, http, sampling=kwargs.pop("sampling", None), **kwargs)
-    raise ValueError(f"Unknown predictor {name!r}; known: {list(PREDICTORS)} (or pass a Predictor instance)")
+def _pretrained(name: str, spec: WorldSpec, kwargs: dict[str, Any]) -> Predictor:
+    """``pretrained``, ``pretrained-sampled``, either with ``:PATH``."""
+    from fwm_gym.predict.pretrained import PretrainedPredictor
+
+    kind, _, path = name.partition(":")
+    if path and "weights" in kwargs:
+        raise ValueError(f"Give the pretrained predictor's weights once: in the name {name!r} or as weights=, not both")
+    unknown = set(kwargs) - {"weights", "sample", "threads", "cache"}
+    if unknown:
+        raise ValueError(f"The pretrained predictor takes weights, sample, threads and cache, got {sorted(unknown)}")
+    if kind == "pretrained-sampled":
+        kwargs["sample"] = True
+    if path:
+        kwargs["weights"] = path
+    return PretrainedPredictor(spec, **kwargs)
+
+
+def _llm(spec: WorldSpec, kwargs: dict[str, Any]) -> Predictor:
+    """``llm``: a causal LM on transformers, loaded on first use."""
+    from fwm_gym.predict.llm.transformers_backend import TransformersBackend
+
+    get_mode(kwargs.get("mode", DEFAULT_MODE))  # a bad mode is refused before the model loads
+    backend_keys = ("model", "device", "dtype", "threads", "prefix_cache", "restricted_head", "speculate")
+    backend_kwargs = {k: kwargs.pop(k) for k in backend_keys if k in kwargs}
+    adapter = kwargs.pop("adapter", None)
+    if adapter is not None:  # a LoRA adapter (fwm-gym finetune) for this world and mode
+        from fwm_gym.predict.llm.adapter import expected_fields
+
+        backend_kwargs.update(adapter=adapter, adapter_expect=expected_fields(spec, kwargs.get("mode", DEFAULT_MODE)))
+    if isinstance(kwargs.get("experience"), (str, Path)):  # a bad folder is refused before the model loads
+        from fwm_gym.experience import ExperienceBank
+
+        kwargs["experience"] = ExperienceBank.from_dataset(kwargs["experience"], spec)
+    lazy = TransformersBackend.from_pretrained(**backend_kwargs)  # the model loads on first use (fork-safe construction)
+    return LLMPredictor(spec, lazy, sampling=kwargs.pop("sampling", None), **kwargs)  # None / a dict: the mode's defaults
+
+
+def _llamacpp(spec: WorldSpec, kwargs: dict[str, Any]) -> Predictor:
+    """``llamacpp``: the embedded GGUF on llama.cpp."""
+    from fwm_gym.predict.llm.llamacpp_backend import LlamaCppBackend
+
+    backend = LlamaCppBackend(**{k: kwargs.pop(k) for k in ("model_path", "n_ctx", "threads") if k in kwargs})
+    return LLMPredictor(spec, backend, sampling=kwargs.pop("sampling", None), **kwargs)
+
+
+def _http(spec: WorldSpec, kwargs: dict[str, Any]) -> Predictor:
+    """``http``: an OpenAI-compatible server."""
+    from fwm_gym.predict.llm.http_backend import HTTPBackend
+
+    if "base_url" not in kwargs:
+        raise ValueError("The http predictor needs base_url, e.g. 'http://127.0.0.1:8000/v1'")
+    keys: tuple[str, ...] = ("base_url", "model", "api_key_env", "timeout_s", "retries", "backoff_s", "max_backoff_s", "max_retry_after_s")
+    keys += ("max_concurrency", "server", "api", "constrain", "cache_prompt", "system_prompt")
+    keys += ("deadline_s", "max_response_bytes", "breaker_failures", "breaker_cooldown_s")
+    http = HTTPBackend(**{k: kwargs.pop(k) for k in keys if k in kwargs})
+    kwargs.setdefault("decoding", "constrained" if http.supports_constrained else "free")  # the server's own grammar where it has one
+    return LLMPredictor(spec, http, sampling=kwargs.pop("sampling", None), **kwargs)
+
+
+_LLM_BUILDERS = {"llm": _llm, "llamacpp": _llamacpp, "http": _http}
+"""The LLM predictors' builders by name (each takes a spec and a copy of the keywords)."""
+
+LLM_PREDICTORS = ("llm", *(f"llm-{mode}" for mode in MODES), "llamacpp", "http")
+"""The names of :data:`PREDICTORS` that decode with an LLM (and so take ``sampling``)."""

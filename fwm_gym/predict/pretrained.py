@@ -74,7 +74,7 @@ class PretrainedPredictor(BasePredictor):
         self, spec: WorldSpec | None = None, weights: str | Path | None = None, sample: bool = False, threads: int | None = None, cache: bool = True
     ):
         super().__init__()
-        from fwm_gym.foundation.pretrain import load_model
+        from fwm_gym.foundation.checkpoint import load_model
 
         self.model, self.meta = load_model(weights)
         self.config = self.model.config

@@ -39,6 +39,7 @@ import cv2
 import numpy as np
 
 from fwm_gym.segment.base import Segmentation
+from fwm_gym.segment.instances import mask_centre, split_instances
 
 __all__ = ["ColorSegmenterConfig", "ColorSegmenter", "check_frame"]
 
@@ -96,6 +97,11 @@ class ColorSegmenter:
         background: RGB of the empty scene; ``None`` (discovery mode only) takes the most common
             flat colour of the fitted frames.
         config: tuning knobs.
+        instances: palette mode, ``object name -> (x, y)`` for objects that share their colours
+            with others (:mod:`fwm_gym.segment.instances`): such objects with the same colours
+            are one colour group whose components are split among them.
+        statics: palette mode, ``(colours, (x0, y0, x1, y1))`` of static objects: pixels of
+            those colours in the box belong to no object.
     """
 
     def __init__(
@@ -103,17 +109,30 @@ class ColorSegmenter:
         palette: Mapping[str, Sequence[Sequence[int]]] | None = None,
         background: Sequence[int] | None = None,
         config: ColorSegmenterConfig | None = None,
+        instances: Mapping[str, tuple[float, float]] | None = None,
+        statics: Sequence[tuple[Sequence[Sequence[int]], tuple[int, int, int, int]]] = (),
     ):
         self.config = config or ColorSegmenterConfig()
         self.background = None if background is None else np.asarray(background, np.float32)
         self._colors: np.ndarray | None = None  # (K, 3) float
         self._owner: list[str] = []  # colour index -> object name (palette) or colour key
         self.discovery = palette is None
+        self.instances = dict(instances or {})
+        self.groups: dict[str, list[str]] = {}  # colour owner -> the instances sharing its colours
+        self.statics = [(np.asarray(c, np.float32).reshape(-1, 3), tuple(int(v) for v in box)) for c, box in statics]
         if palette is not None:
             if self.background is None:
                 raise ValueError("Expected a background colour with a palette, got None")
             colors, owner = [], []
+            first: dict[tuple, str] = {}  # an instance group's colours -> its owner
             for name, cols in palette.items():
+                key = tuple(tuple(int(v) for v in c) for c in cols)
+                if name in self.instances and key in first:
+                    self.groups[first[key]].append(name)
+                    continue
+                if name in self.instances:
+                    first[key] = name
+                    self.groups[name] = [name]
                 for c in cols:
                     colors.append(c)
                     owner.append(name)
@@ -122,8 +141,11 @@ class ColorSegmenter:
 
     @classmethod
     def from_spec(cls, spec, config: ColorSegmenterConfig | None = None) -> ColorSegmenter:
-        """Palette mode for the objects of a :class:`~fwm_gym.spec.WorldSpec`."""
-        return cls({o.name: o.colors for o in spec.objects}, spec.background, config)
+        """Palette mode for the objects of a :class:`~fwm_gym.spec.WorldSpec` (its instances'
+        ``at`` points and its static objects included)."""
+        instances = {o.name: o.at for o in spec.objects if getattr(o, "at", None) is not None}
+        statics = [(s.colors, s.box) for s in getattr(spec, "static", ())]
+        return cls({o.name: o.colors for o in spec.objects}, spec.background, config, instances, statics)
 
     def _set_colors(self, colors: np.ndarray, owner: list[str]) -> None:
         assert self.background is not None  # set before any colour (palette) or by fit
@@ -180,7 +202,21 @@ class ColorSegmenter:
         best_resid = np.take_along_axis(resid, best[None], 0)[0]
         best_alpha = np.take_along_axis(alpha, best[None], 0)[0]
         index = np.where(best_resid < cfg.max_residual, best, -1)
+        index[self._static_pixels(frame)] = -1
         return index, best_alpha, best_alpha >= cfg.core_alpha
+
+    def _static_pixels(self, frame: np.ndarray) -> np.ndarray:
+        """``(H, W)`` bool: the pixels of static objects (their colours, or blends of them with
+        the background, inside their boxes)."""
+        out = np.zeros(frame.shape[:2], bool)
+        assert self.background is not None
+        for colors, (x0, y0, x1, y1) in self.statics:
+            d = frame[y0:y1, x0:x1].astype(np.float32) - self.background
+            span = colors - self.background[None]
+            alpha = np.clip(np.einsum("hwc,kc->khw", d, span) / np.maximum((span**2).sum(1), 1.0)[:, None, None], 0.0, 1.0)
+            resid = np.linalg.norm(d[None] - alpha[..., None] * span[:, None, None, :], axis=-1)
+            out[y0:y1, x0:x1] = ((resid < self.config.max_residual) & (alpha >= self.config.edge_alpha)).any(0)
+        return out
 
     def _coverage(self, frame: np.ndarray) -> np.ndarray:
         """``(K, H, W)``: the fraction of each pixel covered by each colour.
@@ -241,8 +277,12 @@ class ColorSegmenter:
         near = cv2.dilate(core.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
         return core | (member & near)
 
-    def segment_frame(self, frame: np.ndarray) -> Segmentation:
-        """Palette mode: one mask per palette object (empty when the object is not visible)."""
+    def segment_frame(self, frame: np.ndarray, priors: Mapping[str, tuple[float, float]] | None = None) -> Segmentation:
+        """Palette mode: one mask per palette object (empty when the object is not visible).
+
+        Args:
+            priors: where each same-colour instance was last seen (default: its ``at`` point).
+        """
         if self.discovery:
             raise RuntimeError("Discovery mode segments sequences (identity needs tracking): use segment_sequence")
         frame = check_frame(frame)
@@ -250,14 +290,26 @@ class ColorSegmenter:
         index, _, core = self._assign(frame)
         owner = np.asarray(self._owner)
         cover = self._coverage(frame) if cfg.soft else None
+        if cover is not None and self.statics:
+            cover[:, self._static_pixels(frame)] = 0.0
+        found: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # name -> (mask, colour indices)
+        for name in self.labels:
+            if name in found or name not in self._owner:
+                continue  # an instance placed with its group, below
+            mine = np.flatnonzero(owner == name)
+            mask = self._clean(np.isin(index, mine) & core)
+            if name in self.groups:
+                where = {n: (priors or {}).get(n, self.instances[n]) for n in self.groups[name]}
+                for n, part in split_instances(mask, where, float(cfg.edge_px)).items():
+                    found[n] = (part, mine)
+            else:
+                found[name] = (mask, mine)
         masks, extents, weights = [], [], []
         for name in self.labels:
-            mine = np.flatnonzero(owner == name)
+            mask, mine = found[name]
             member = np.isin(index, mine)
-            mask = self._clean(member & core)
-            extent = self._extent(mask, member)
             masks.append(mask)
-            extents.append(extent)
+            extents.append(self._extent(mask, member))
             if cover is not None:
                 # Only near the object's own pixels: elsewhere its colour is other structures
                 # (the track line) or noise.
@@ -280,7 +332,19 @@ class ColorSegmenter:
 
     def segment_sequence(self, frames: Sequence[np.ndarray]) -> list[Segmentation]:
         if not self.discovery:
-            return [self.segment_frame(f) for f in frames]
+            if not self.groups:
+                return [self.segment_frame(f) for f in frames]
+            # Same-colour instances keep their identity: each frame's prior is the last centroid.
+            priors: dict[str, tuple[float, float]] = {}
+            out = []
+            for f in frames:
+                seg = self.segment_frame(f, priors)
+                for name, mask in zip(seg.labels, seg.masks):
+                    point = mask_centre(mask)
+                    if point is not None and name in self.instances:
+                        priors[name] = point
+                out.append(seg)
+            return out
         from fwm_gym.latent import match_identities
 
         frames = [check_frame(f) for f in frames]

@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from fwm_gym.predict.llm.canonical import canonical_prompt
 from fwm_gym.spec import WorldSpec
 
 __all__ = [
@@ -75,8 +76,6 @@ def spec_fingerprint(spec: WorldSpec) -> str:
 def prompt_fingerprint(spec: WorldSpec, mode: str) -> str:
     """sha256 of the prompt the LLM predictor writes in ``mode`` for a fixed synthetic history
     (header, lines, open line and answer template): any change to the format changes it."""
-    from fwm_gym.finetune import canonical_prompt
-
     return _sha256(canonical_prompt(spec, mode))
 
 

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 
 from fwm_gym.predict.llm.backend import NumberJob, SamplingConfig
@@ -199,3 +200,27 @@ def generated_numbers(model, tokenizer, job: NumberJob, sampling: SamplingConfig
         texts.append(number)
         text += number
     return texts, {"tokens_generated": generated, "tokens_prefilled": prefilled, "latency_s": time.perf_counter() - t0}
+
+
+def common_prefix(a: list[int], b: list[int]) -> int:
+    """The length of the longest common prefix of two token lists."""
+    n = min(len(a), len(b))
+    if a[:n] == b[:n]:
+        return n
+    differ = np.flatnonzero(np.asarray(a[:n]) != np.asarray(b[:n]))
+    return int(differ[0])
+
+
+def twin_rows(rows: list[Row], jobs: Sequence[NumberJob]) -> dict[Row, Row]:
+    """Rows whose first pass is another row's: the same tokens (cached and to feed), pieces,
+    grammar and draft, as the samples of one request are (their prompt is the median's). Each
+    twin maps to the row of its group with the most tokens cached already (its leader)."""
+    groups: dict[tuple, list[Row]] = {}
+    for row, job in zip(rows, jobs):
+        key = (tuple(row.state.ids) + tuple(row.pending), tuple(job.pieces), job.grammar, None if row.draft is None else tuple(row.draft))
+        groups.setdefault(key, []).append(row)
+    twins = {}
+    for group in groups.values():
+        lead = max(group, key=lambda r: len(r.state.ids))
+        twins.update({r: lead for r in group if r is not lead})
+    return twins

@@ -58,7 +58,8 @@ trimmed. ``api="auto"`` starts with completions and switches to chat when the se
 Remote sampling cannot be made deterministic from here (a ``seed`` is sent, which some servers
 honour): rollouts through this backend are not reproducible in general.
 
-The pieces are modules of their own: :mod:`~fwm_gym.predict.llm.http_transport` (kept
+The pieces are modules of their own: :mod:`~fwm_gym.predict.llm.http_client` (one JSON request
+with its tries, deadline and breaker: the backend's base class), :mod:`~fwm_gym.predict.llm.http_transport` (kept
 connections, the per-try watchdog, the response-size cap), :mod:`~fwm_gym.predict.llm.http_retry`
 (backoff, ``Retry-After``, the call's and the step's deadlines, the circuit breaker) and
 :mod:`~fwm_gym.predict.llm.http_answers` (reading an answer: its text, its numbers, its ``usage``).
@@ -66,16 +67,9 @@ connections, the per-try watchdog, the response-size cap), :mod:`~fwm_gym.predic
 
 from __future__ import annotations
 
-import contextlib
-import http.client
-import json
 import logging
-import math
-import os
-import random
 import threading
 import time
-import urllib.parse
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -84,8 +78,9 @@ import numpy as np
 
 from fwm_gym.predict.llm.backend import BackendBase, BackendError, NumberJob, SamplingConfig
 from fwm_gym.predict.llm.http_answers import MAX_ANSWER_CHARS, completion_text, numbers_in, regex_for, short, trim_echo, usage_counts
-from fwm_gym.predict.llm.http_retry import Breaker, CircuitOpenError, DeadlinePassed, Deadlines, Refused, backoff_delay, retry_after_s
-from fwm_gym.predict.llm.http_transport import Pool, TooLarge, Watchdog, exchange
+from fwm_gym.predict.llm.http_client import RetryingClient, check_settings
+from fwm_gym.predict.llm.http_retry import Breaker, CircuitOpenError, Refused, backoff_delay, retry_after_s
+from fwm_gym.predict.llm.http_transport import Watchdog
 from fwm_gym.predict.llm.llamacpp_backend import gbnf_for
 from fwm_gym.predict.llm.prompt import NumberGrammar
 
@@ -115,7 +110,7 @@ CHAT_SYSTEM_PROMPT = (
 _OWNERS = {"llamacpp": "llama.cpp", "vllm": "vllm"}
 
 
-class HTTPBackend(BackendBase):
+class HTTPBackend(RetryingClient, BackendBase):
     """OpenAI-compatible completions / chat backend.
 
     Args:
@@ -179,46 +174,31 @@ class HTTPBackend(BackendBase):
     ):
         if not isinstance(base_url, str) or not base_url.startswith(("http://", "https://")):
             raise ValueError(f"Expected an http(s) base_url, got {base_url!r}")
-        times = {"timeout_s": timeout_s, "deadline_s": deadline_s, "breaker_cooldown_s": breaker_cooldown_s}
-        waits = {"backoff_s": backoff_s, "max_backoff_s": max_backoff_s, "max_retry_after_s": max_retry_after_s}
-        counts = {"retries": (retries, 0), "max_concurrency": (max_concurrency, 1), "max_response_bytes": (max_response_bytes, 1)}
-        counts["breaker_failures"] = (breaker_failures, 0)
-        for name, value in times.items():
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"Expected {name} a finite number of seconds > 0, got {value!r}")
-        for name, value in waits.items():
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-                raise ValueError(f"Expected {name} a finite number of seconds >= 0, got {value!r}")
-        for name, (value, low) in counts.items():
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ValueError(f"Expected {name} an integer >= {low}, got {value!r}")
+        check_settings(
+            timeout_s=timeout_s,
+            deadline_s=deadline_s,
+            breaker_cooldown_s=breaker_cooldown_s,
+            backoff_s=backoff_s,
+            max_backoff_s=max_backoff_s,
+            max_retry_after_s=max_retry_after_s,
+            retries=retries,
+            max_concurrency=max_concurrency,
+            max_response_bytes=max_response_bytes,
+            breaker_failures=breaker_failures,
+        )
         if server not in SERVERS:
             raise ValueError(f"Expected server one of {SERVERS}, got {server!r}")
         if api not in APIS:
             raise ValueError(f"Expected api one of {APIS}, got {api!r}")
-        self.base_url = base_url.rstrip("/")
-        self._path = urllib.parse.urlsplit(self.base_url).path
+        self._init_client(base_url, api_key_env, timeout_s, deadline_s, (retries, backoff_s, max_backoff_s, max_retry_after_s), max_response_bytes)
+        self._breaker = Breaker(self.base_url, breaker_failures, float(breaker_cooldown_s))
         self.model = model or "default"
-        self.api_key_env = api_key_env
-        self.timeout_s = float(timeout_s)
-        self.deadline_s = float(deadline_s)
-        self.max_response_bytes = max_response_bytes
-        self.retries = retries
-        self.backoff_s = backoff_s
-        self.max_backoff_s = max_backoff_s
-        self.max_retry_after_s = max_retry_after_s
         self.max_concurrency = max_concurrency
         self.api = "completions" if api == "auto" else api
         self._auto_api = api == "auto"
         self.system_prompt = CHAT_SYSTEM_PROMPT if system_prompt is None else system_prompt
         self._seeds: dict[int, np.random.Generator] = {}
-        self._rng = random.Random()
         self._lock = threading.Lock()
-        self._pid = os.getpid()
-        self._pool = Pool(self.base_url, timeout_s)
-        self._watchdog = Watchdog()
-        self._deadlines = Deadlines()  # of the calls of each thread (a step's)
-        self._breaker = Breaker(self.base_url, breaker_failures, float(breaker_cooldown_s))
         self._executor: ThreadPoolExecutor | None = None
         self._warned_outside = False
         self._warned_usage = False
@@ -259,129 +239,6 @@ class HTTPBackend(BackendBase):
             self._executor = None
         self._pool.close()
         self._watchdog.stop()
-
-    @property
-    def breaker_opened(self) -> int:
-        return self._breaker.opened
-
-    @property
-    def breaker_skipped(self) -> int:
-        return self._breaker.skipped
-
-    def deadline(self, seconds: float | None) -> contextlib.AbstractContextManager[None]:
-        """Every call made in this block (in this thread, and the batch calls' request threads)
-        ends within ``seconds`` from now, its tries and waits included (``None``: only
-        ``deadline_s`` bounds each call). A call with no time left fails at once
-        (:class:`DeadlinePassed`). Nested blocks keep the earlier deadline."""
-        return self._deadlines.within(seconds)
-
-    # -- transport ---------------------------------------------------------------------------
-    def _headers(self) -> dict[str, str]:
-        headers = {"Content-Type": "application/json", "Connection": "keep-alive"}
-        key = os.environ.get(self.api_key_env)
-        if key:
-            headers["Authorization"] = f"Bearer {key}"
-        return headers
-
-    def _after_fork(self) -> None:
-        """A forked child must not share its parent's sockets or threads."""
-        if os.getpid() != self._pid:
-            self._pid = os.getpid()
-            self._pool = Pool(self.base_url, self.timeout_s)
-            self._watchdog = Watchdog()  # its thread did not come along
-            self._breaker = Breaker(self.base_url, self._breaker.failures, self._breaker.cooldown_s)
-            self._executor = None
-
-    def _send(self, method: str, path: str, data: bytes | None, end: float) -> tuple[int, bytes, str | None]:
-        """One HTTP exchange on a kept connection, over by ``end`` (``time.monotonic()``: the
-        watchdog cuts it then, whatever the server trickles), its answer read up to
-        ``max_response_bytes`` (:func:`~fwm_gym.predict.llm.http_transport.exchange`)."""
-        return exchange(self._pool, self._watchdog, method, self._path + path, data, self._headers, end, self.max_response_bytes)
-
-    def _end(self) -> float:
-        """When a call starting now must be over: ``deadline_s`` from now, or the step's
-        deadline (:meth:`deadline`) if sooner."""
-        return self._deadlines.end(self.deadline_s)
-
-    def _request(
-        self, method: str, path: str, body: dict | None, retries: int | None = None, validate=None, end: float | None = None, guarded: bool = True
-    ) -> Any:
-        """The JSON answer (passed through ``validate``, which raises ``ValueError`` on a bad
-        shape); failures and bad shapes are retried until ``end`` (default :meth:`_end`). A 4xx
-        other than 429 raises :class:`Refused` (404/405/400/422: the caller may try another
-        request) or :class:`BackendError`. ``guarded``: behind the circuit breaker."""
-        self._after_fork()
-        retries = self.retries if retries is None else retries
-        end = self._end() if end is None else end
-        where = f"{method} {self.base_url}{path}"
-        if end <= time.monotonic():
-            raise DeadlinePassed(f"{where} not sent: the deadline had passed")
-        probe = self._breaker.before() if guarded else False
-        try:
-            answer = self._tries(method, path, body, retries, validate, end, where)
-        except Refused:
-            if guarded:
-                self._breaker.success()  # it answered: not a dead server
-            raise
-        except BackendError:
-            if guarded:
-                self._breaker.failure(probe)
-            raise
-        except BaseException:
-            if probe:
-                self._breaker.failure(probe)
-            raise
-        if guarded:
-            self._breaker.success()
-        return answer
-
-    def _tries(self, method: str, path: str, body: dict | None, retries: int, validate, end: float, where: str) -> Any:
-        data = None if body is None else json.dumps(body).encode()
-        problem = ""
-        wait: float | None = None
-        tries = 0
-        for attempt in range(retries + 1):
-            if attempt:
-                delay = backoff_delay(attempt, self.backoff_s, self.max_backoff_s, self._rng)
-                if wait is not None:
-                    delay = min(wait, self.max_retry_after_s)
-                if time.monotonic() + delay >= end:
-                    if time.monotonic() < end:
-                        problem += f"; no time left for a retry within the deadline ({self.deadline_s:g} s or the step's)"
-                    break
-                logger.warning("Retrying %s in %.2f s (%s; try %d of %d)", where, delay, problem, attempt + 1, retries + 1)
-                time.sleep(delay)
-            wait = None
-            try_end = min(time.monotonic() + self.timeout_s, end)
-            tries += 1
-            try:
-                status, payload, retry_after = self._send(method, path, data, try_end)
-            except TooLarge as exc:
-                problem = f"{exc} over max_response_bytes={self.max_response_bytes} (the rest was not read)"
-                continue
-            except TimeoutError:
-                problem = f"no complete answer within timeout_s={self.timeout_s:g} s" if try_end < end else "no complete answer before the deadline"
-                continue
-            except (OSError, http.client.HTTPException) as exc:
-                problem = f"{type(exc).__name__}: {exc}"
-                continue
-            if status >= 400:
-                problem = f"HTTP {status}"
-                if status == 429 or status >= 500:
-                    wait = retry_after_s(retry_after)
-                    continue
-                message = payload[:200].decode("utf-8", "replace")
-                if status in (400, 404, 405, 422):
-                    raise Refused(status, f"{where}: {problem}: {message}")
-                raise BackendError(f"{where}: {problem}")  # the request itself is wrong
-            try:
-                answer = json.loads(payload)
-                return validate(answer) if validate else answer
-            except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
-                problem = "the answer is not JSON"
-            except ValueError as exc:
-                problem = str(exc)
-        raise BackendError(f"{where} failed {tries} time{'s' if tries != 1 else ''}; last: {problem}")
 
     # -- requests ----------------------------------------------------------------------------
     def _body(self, slot: int, prompt: str, sampling: SamplingConfig, max_tokens: int, constraint: tuple | None) -> tuple[str, dict[str, Any]]:

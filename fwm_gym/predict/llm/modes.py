@@ -66,7 +66,7 @@ class Mode:
             (``stats["motion_clipped"]``): one wrong leading digit of a motion is otherwise
             copied ever after. In the true states of the cart poles an object's per-frame
             motion never changed by more than 0.4 px in one step; in the lander's 99% of steps
-            by less than 0.05 px, at most 1.3 px at touchdown (docs/fidelity.md). Segmented
+            by less than 0.05 px, at most 1.3 px at touchdown (docs/lab/fidelity.md). Segmented
             centroids add a few tenths.
         positions: each line also says where the objects were at the frame the action was applied
             at (:class:`~fwm_gym.predict.llm.prompt.PromptFormat`'s ``positions``).
@@ -162,7 +162,7 @@ MODES: dict[str, Mode] = {
 
 # smooth-velocity is the default since its motions are bounded (max_change): on the 100 reported
 # starts per cell (seed 20000) it beat the paper's lines and frozen in every cell at k=10 (1.08x
-# constant velocity at worst, against 1.68x for the paper's lines; docs/fidelity.md). Without the
+# constant velocity at worst, against 1.68x for the paper's lines; docs/lab/fidelity.md). Without the
 # bound a few starts blew up (a wrong leading digit of a motion is copied ever after).
 DEFAULT_MODE = "smooth-velocity"
 

@@ -28,7 +28,6 @@ steps (each refresh re-reads the whole prompt).
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import logging
 import time
 from collections.abc import Mapping, Sequence
@@ -43,6 +42,7 @@ from fwm_gym.predict.guard import guarded, unusable
 from fwm_gym.predict.llm.backend import BackendError, LLMBackend, NumberJob, SamplingConfig
 from fwm_gym.predict.llm.modes import DEFAULT_MODE, Mode, get_mode
 from fwm_gym.predict.llm.prompt import Field, ParseError, PromptFormat, format_number
+from fwm_gym.predict.llm.sampling import default_sampling, resolve_sampling
 from fwm_gym.safety import is_safe
 from fwm_gym.spec import WorldSpec
 
@@ -54,30 +54,6 @@ _PROBLEM_CHARS = 300  # of a problem's message kept in the stats (it may quote a
 
 def _short(text: str) -> str:
     return text if len(text) <= _PROBLEM_CHARS else text[:_PROBLEM_CHARS] + f"... ({len(text)} characters)"
-
-
-def default_sampling(mode: str | Mode = DEFAULT_MODE) -> SamplingConfig:
-    """The sampling of a mode when none is given, whichever the backend: greedy in the
-    difference modes (a sampled digit of a motion is integrated into every later position),
-    the paper's top-p sampling (temperature 0.7, top-p 0.9) in ``"absolute"``."""
-    mode = get_mode(mode) if isinstance(mode, str) else mode
-    return SamplingConfig() if mode.order == 0 else SamplingConfig(temperature=0.0)
-
-
-def resolve_sampling(sampling: SamplingConfig | Mapping[str, Any] | None, mode: str | Mode = DEFAULT_MODE) -> SamplingConfig:
-    """``sampling`` as given, or the mode's default (:func:`default_sampling`) with the fields a
-    dict gives changed."""
-    if isinstance(sampling, SamplingConfig):
-        return sampling
-    base = default_sampling(mode)
-    if sampling is None:
-        return base
-    if not isinstance(sampling, Mapping):
-        raise ValueError(f"Expected sampling a SamplingConfig or a dict of its fields, got {sampling!r}")
-    unknown = sorted(set(sampling) - {f.name for f in dataclasses.fields(SamplingConfig)})
-    if unknown:
-        raise ValueError(f"Unknown sampling fields {unknown}; expected some of temperature, top_p, max_new_tokens")
-    return dataclasses.replace(base, **sampling)
 
 
 Ask = tuple[PromptFormat, str, list[str]]  # format, prompt, draft
@@ -96,7 +72,7 @@ class LLMPredictor(BasePredictor):
             position; the paper's top-p sampling, temperature 0.7 and top-p 0.9, in
             ``"absolute"``); ``None``: the mode's defaults.
         mode: ``"smooth-velocity"`` (default), ``"absolute"`` (the paper's lines), ``"velocity"``
-            or ``"acceleration"`` (see :mod:`fwm_gym.predict.llm.modes` and ``docs/fidelity.md``).
+            or ``"acceleration"`` (see :mod:`fwm_gym.predict.llm.modes` and ``docs/lab/fidelity.md``).
         samples: answers per request (``> 1`` with a temperature above 0: the median is used).
         decoding: ``"constrained"`` (numbers only, the default where the backend supports it)
             or ``"free"`` (free-form completion, parsed afterwards; the paper's setting).

@@ -40,19 +40,18 @@ instead (:func:`~fwm_gym.predict.llm.decoding.plain_numbers`), with a logged war
 from __future__ import annotations
 
 import functools
-import inspect
 import logging
 import os
 import time
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from fwm_gym.predict.llm.backend import BackendBase, BackendError, NumberJob, SamplingConfig
-from fwm_gym.predict.llm.decoding import ATTENTION, Group, Row, Slot, generated_numbers, plain_numbers, sample_token
+from fwm_gym.predict.llm.decoding import Group, Row, Slot, generated_numbers, plain_numbers, sample_token, twin_rows
+from fwm_gym.predict.llm.fast_path import NUMBER_CHARS, FastPath
+from fwm_gym.predict.llm.model_loading import check_device, load_model, model_source, resolve_device
 from fwm_gym.predict.llm.prompt import NumberGrammar
 from fwm_gym.predict.llm.row_cache import RowCache
 
@@ -60,117 +59,8 @@ __all__ = ["TransformersBackend", "NumberJob", "sample_token", "load_model", "re
 
 logger = logging.getLogger(__name__)
 
-_NUMBER_CHARS = "0123456789.-"
-_PROBE_TEXT = "t=0: cart x=75.5, pole x=75.1 y=57.3, action=1\nt=1: cart x=76.0, pole x=75.4 y=57.2, action=0\nt=2: cart x="
 
-
-def check_device(device: str) -> str:
-    """``device`` checked without touching the GPU (CUDA must not be initialised before a fork):
-    ``"auto"``, ``"cpu"``, ``"cuda"``, ``"cuda:1"``, ``"mps"``, ..."""
-    if device == "auto":
-        return device
-    try:
-        torch.device(device)
-    except (RuntimeError, TypeError) as exc:
-        raise ValueError(f"Expected device 'auto', 'cpu', 'cuda', 'cuda:<index>' or another torch device, got {device!r}") from exc
-    return device
-
-
-def resolve_device(device: str = "auto") -> str:
-    """``"auto"``: ``"cuda"`` when a CUDA GPU is available, else ``"cpu"``; a named GPU that is
-    not available is a ``ValueError``."""
-    check_device(device)
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    kind = torch.device(device).type
-    if kind == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device={device!r} but torch sees no CUDA GPU (torch {torch.__version__}); use device='auto' or 'cpu'")
-    if kind == "mps" and not torch.backends.mps.is_available():
-        raise ValueError(f"device={device!r} but torch sees no MPS device; use device='auto' or 'cpu'")
-    return device
-
-
-def _source(model: str | os.PathLike | None) -> tuple[str, str]:
-    """``(kind, reference)``: the embedded model, a GGUF file, or a Hugging Face id / folder."""
-    if model is None or str(model) == "embedded":
-        return "embedded", ""
-    text = str(model)
-    if text.lower().endswith(".gguf"):
-        path = Path(text).expanduser()
-        if not path.is_file():
-            raise FileNotFoundError(f"GGUF model file not found: {text}")
-        return "gguf", str(path.resolve())
-    local = Path(text).expanduser()
-    return "pretrained", str(local.resolve()) if local.exists() else text
-
-
-def load_model(model: str | os.PathLike | None = None, device: str = "auto", dtype: str = "auto"):
-    """``(model, tokenizer)`` of a causal LM in eval mode on ``device``, shared within a process.
-
-    Args:
-        model: ``None`` or ``"embedded"`` (the packaged Gemma 3 270M), a path to a ``.gguf``
-            file (dequantised once into the cache, see :mod:`fwm_gym.predict.llm.embedded`), or
-            a Hugging Face model id or local folder (``AutoModelForCausalLM.from_pretrained``).
-        device: ``"auto"`` (CUDA when available, else the CPU), ``"cpu"``, ``"cuda:0"``, ...
-        dtype: ``"auto"`` (:func:`~fwm_gym.predict.llm.embedded.resolve_dtype`: bf16 on a GPU or
-            on a CPU with native bf16, else fp32), ``"bfloat16"``, ``"float32"``, or
-            ``"float16"`` (GPUs only).
-    """
-    from fwm_gym.predict.llm.embedded import resolve_dtype
-
-    kind, ref = _source(model)
-    where = resolve_device(device)
-    return _load(kind, ref, where, resolve_dtype(dtype, where))
-
-
-@functools.lru_cache(maxsize=4)
-def _load(kind: str, ref: str, device: str, dtype: str):
-    from transformers import AutoModelForCausalLM, AutoTokenizer
-
-    from fwm_gym.predict.llm import embedded
-
-    t = time.perf_counter()
-    if kind == "pretrained":
-        tokenizer = AutoTokenizer.from_pretrained(ref)
-        weights: str | Path = ref
-    else:
-        folder = embedded.embedded_model_dir() if kind == "embedded" else embedded.gguf_model_dir(ref)
-        weights = embedded.ensure_weights(folder, None if kind == "embedded" else Path(ref), dtype)
-        tokenizer = AutoTokenizer.from_pretrained(folder)
-    model = AutoModelForCausalLM.from_pretrained(weights, dtype=getattr(torch, dtype))
-    if device != "cpu":
-        model = model.to(device)  # type: ignore[arg-type]  # transformers types .to oddly
-    model.eval()
-    name = "the embedded Gemma 3 270M" if kind == "embedded" else ref
-    logger.info("Loaded %s (%s) on %s in %s in %.1f s", name, type(model).__name__, device, dtype, time.perf_counter() - t)
-    return model, tokenizer
-
-
-def _common_prefix(a: list[int], b: list[int]) -> int:
-    """The length of the longest common prefix of two token lists."""
-    n = min(len(a), len(b))
-    if a[:n] == b[:n]:
-        return n
-    differ = np.flatnonzero(np.asarray(a[:n]) != np.asarray(b[:n]))
-    return int(differ[0])
-
-
-def _twins(rows: list[Row], jobs: Sequence[NumberJob]) -> dict[Row, Row]:
-    """Rows whose first pass is another row's: the same tokens (cached and to feed), pieces,
-    grammar and draft, as the samples of one request are (their prompt is the median's). Each
-    twin maps to the row of its group with the most tokens cached already (its leader)."""
-    groups: dict[tuple, list[Row]] = {}
-    for row, job in zip(rows, jobs):
-        key = (tuple(row.state.ids) + tuple(row.pending), tuple(job.pieces), job.grammar, None if row.draft is None else tuple(row.draft))
-        groups.setdefault(key, []).append(row)
-    twins = {}
-    for group in groups.values():
-        lead = max(group, key=lambda r: len(r.state.ids))
-        twins.update({r: lead for r in group if r is not lead})
-    return twins
-
-
-class TransformersBackend(BackendBase):
+class TransformersBackend(FastPath, BackendBase):
     """Constrained and free decoding on a ``transformers`` causal LM.
 
     Args:
@@ -247,7 +137,7 @@ class TransformersBackend(BackendBase):
         if device == "cpu" or (device == "auto" and dtype == "float16" and resolve_device("auto") == "cpu"):
             resolve_dtype(dtype, "cpu")  # float16 only on GPUs (torch.cuda.is_available() starts no CUDA context)
         if model is not None:
-            _source(model)  # a missing GGUF file is an error now
+            model_source(model)  # a missing GGUF file is an error now
         backend = cls(**options)
         backend._loader = functools.partial(load_model, model, device, dtype)
         return backend
@@ -288,12 +178,12 @@ class TransformersBackend(BackendBase):
         self.context = getattr(config, "max_position_embeddings", None)  # positions the model has
         self._pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else 0
         self.char_ids: dict[str, int] = {}
-        for ch in _NUMBER_CHARS:
+        for ch in NUMBER_CHARS:
             ids = tokenizer(ch, add_special_tokens=False).input_ids
             if len(ids) == 1:
                 self.char_ids[ch] = ids[0]
         self._model, self._tokenizer = model, tokenizer
-        missing = [c for c in _NUMBER_CHARS if c not in self.char_ids]
+        missing = [c for c in NUMBER_CHARS if c not in self.char_ids]
         problem = f"the characters {''.join(missing)!r} are not single tokens of its tokenizer" if missing else self._layout_problem(model)
         if problem is None:
             problem = self._probe()
@@ -301,66 +191,6 @@ class TransformersBackend(BackendBase):
         if problem is not None:
             how = "plain generate, parsed" if missing else "plain forward passes with its own cache, one per character"
             logger.warning("The fast path cannot run %s: %s; numbers are decoded by %s (slower)", type(model).__name__, problem, how)
-
-    def _layout_problem(self, model) -> str | None:
-        """Why the fast path cannot run this model's layout, or ``None`` (then :meth:`_probe`)."""
-        config = model.config
-        decoder = getattr(model, "model", None)
-        if decoder is None or not callable(getattr(decoder, "forward", None)):
-            return "it has no `.model` decoder returning hidden states"
-        params = inspect.signature(decoder.forward).parameters
-        # transformers 5.2x renamed the decoder's `past_key_values` argument to `cache`.
-        self._cache_kwarg = "cache" if "cache" in params else "past_key_values"
-        if self._cache_kwarg not in params or "position_ids" not in params:
-            return "its decoder takes no cache or position ids"
-        if not getattr(model, "_supports_attention_backend", False):
-            return "it does not take a registered attention function"
-        if getattr(config, "attn_logit_softcapping", None):
-            return "its attention soft-caps the logits"
-        head = model.get_output_embeddings()
-        if head is None or getattr(head, "bias", None) is not None:
-            return "its output head is missing or has a bias"
-        if any(getattr(config, k, 1.0) not in (None, 1.0) for k in ("logit_scale", "logits_scaling")):
-            return "its logits are scaled"
-        n = config.num_hidden_layers
-        types = getattr(config, "layer_types", None)
-        if types is None:  # Mistral-style: every layer slides when a window is set
-            slides = getattr(config, "sliding_window", None) is not None and getattr(config, "use_sliding_window", True)
-            types = ["sliding_attention" if slides else "full_attention"] * n
-        self.layer_types = list(types)
-        kinds = set(self.layer_types)
-        if not kinds <= {"full_attention", "sliding_attention"}:
-            return f"its attention layer types {sorted(kinds)} are not full or sliding attention"
-        self.window = getattr(config, "sliding_window", None) if "sliding_attention" in kinds else None
-        self.softcap = getattr(config, "final_logit_softcapping", None)
-        self._num_head = head.weight[[self.char_ids[c] for c in _NUMBER_CHARS]].detach()
-        self._char_row = {c: i for i, c in enumerate(_NUMBER_CHARS)}
-        return None
-
-    @torch.inference_mode()
-    def _probe(self) -> str | None:
-        """The fast path checked on this model: the number logits of a text fed in two passes
-        through a two-row batched cache (the other row padded) must equal those of the model's
-        own forward pass."""
-        ids = self._tokenizer(_PROBE_TEXT).input_ids
-        other = self._tokenizer("t=9: x=1.0").input_ids
-        k = max(1, len(ids) // 2)
-        chars = list(_NUMBER_CHARS)
-        try:
-            ref = self._model(input_ids=torch.tensor([ids], device=self.device)).logits[0, k:].float()
-            theirs = ref[:, [self.char_ids[c] for c in chars]]
-            cache = RowCache(2, self.window, self.layer_types, initial_capacity=0, device=self.device)
-            self._forward(cache, {0: ids[:k], 1: other})
-            hidden = self._forward(cache, {0: ids[k:]})[0, : len(ids) - k]
-            ours = torch.stack([self._number_logits(h, chars) for h in hidden]).float()
-        except Exception as exc:  # any failure means: not this path
-            return f"its decoder does not run on the batched cache ({type(exc).__name__}: {str(exc)[:200]})"
-        scale = float(theirs.abs().max().clamp(min=1.0))
-        error = float((ours - theirs).abs().max()) / scale if torch.isfinite(ours).all() else float("inf")
-        tolerance = 1e-3 if self._num_head.dtype == torch.float32 else 5e-2
-        if not error <= tolerance:
-            return f"its number logits through the batched cache differ from its own forward pass (relative error {error:.2g})"
-        return None
 
     # -- slots and groups ------------------------------------------------------------------
     @torch.inference_mode()  # the cache's tensors are inference tensors
@@ -412,118 +242,6 @@ class TransformersBackend(BackendBase):
             self._piece_ids[text] = self.tokenizer(text, add_special_tokens=False).input_ids
         return self._piece_ids[text]
 
-    # -- model calls -------------------------------------------------------------------------
-    def _forward(self, cache: RowCache, feeds: dict[int, list[int]]) -> torch.Tensor:
-        """Feed ``feeds[row]`` after each row's cached tokens (other rows: padding); the final
-        hidden states ``(rows, T, hidden)``.
-
-        When only a few rows take part (the last digits of a rejected draft, say), they are
-        run as a batch of their own, on a copy of their cache rows, instead of padding all.
-        """
-        if cache.rows > 1 and len(feeds) <= cache.rows // 4:
-            rows = sorted(feeds)
-            sub = cache.select(rows)
-            hidden = self._forward(sub, {i: feeds[r] for i, r in enumerate(rows)})
-            cache.merge(sub, rows)
-            out = hidden.new_zeros((cache.rows, *hidden.shape[1:]))
-            out[rows] = hidden
-            return out
-        t = max(len(ids) for ids in feeds.values())
-        lengths = cache.lengths().tolist()
-        input_ids = torch.full((cache.rows, t), self._pad_id, dtype=torch.long)
-        qpos = torch.full((cache.rows, t), -1, dtype=torch.long)
-        for row, ids in feeds.items():
-            input_ids[row, : len(ids)] = torch.tensor(ids)
-            qpos[row, : len(ids)] = torch.arange(len(ids)) + lengths[row]
-        input_ids, qpos = input_ids.to(self.device), qpos.to(self.device)
-        masks = cache.masks(qpos)
-        kinds = set(self.layer_types)
-        # A model whose layers are all of one kind gets that 4-D mask (transformers passes a
-        # prepared 4-D mask through); a mixed one the mapping by layer type (Gemma 3, Qwen 2).
-        mask: Any = masks if len(kinds) > 1 else masks[kinds.pop()]
-        config = self._model.config
-        saved, config._attn_implementation = config._attn_implementation, ATTENTION
-        try:
-            out = self._model.model(
-                input_ids=input_ids,
-                position_ids=qpos.clamp(min=0),
-                attention_mask=mask,
-                use_cache=True,
-                **{self._cache_kwarg: cache},
-            )
-        finally:
-            config._attn_implementation = saved
-        cache.commit(qpos)
-        return out.last_hidden_state
-
-    def _number_logits(self, hidden: torch.Tensor, chars: list[str]) -> torch.Tensor:
-        if self.restricted_head:
-            rows = self._num_head[[self._char_row[c] for c in chars]]
-            logits = rows @ hidden
-        else:
-            full = self._model.get_output_embeddings()(hidden[None])[0]
-            logits = full[[self.char_ids[c] for c in chars]]
-        if self.softcap:
-            logits = torch.tanh(logits / self.softcap) * self.softcap
-        return logits
-
-    def _draw(self, hidden: torch.Tensor, text: str, grammar: NumberGrammar, sampling: SamplingConfig, state: Slot) -> str:
-        allowed = sorted(grammar.allowed(text))
-        # The few logits go to the CPU: the slot's random stream lives there on every device.
-        return allowed[sample_token(self._number_logits(hidden, allowed).float().cpu(), sampling, state.generator)]
-
-    def _pending(self, state: Slot, cache: RowCache, ids: list[int]) -> list[int]:
-        """The tokens still to feed for ``ids``: those after the longest prefix it shares with
-        the slot's cached tokens (at least the last one is fed), or all of them.
-
-        The cached tokens are cut back to that prefix, so a prompt whose last line differs from
-        what the model wrote (a clipped motion, a constraint that moved an object) costs that
-        line, not a new prefill of the whole history.
-        """
-        n = min(_common_prefix(ids, state.ids), len(ids) - 1)
-        if self.prefix_cache and n > 0 and cache.reusable(state.row, n):
-            cache.keep(state.row, n)  # always: the cache never holds more than ``state.ids``
-            del state.ids[n:]
-            return ids[n:]
-        cache.keep(state.row, 0)
-        state.ids = []
-        return ids
-
-    def _prefill_alone(self, row: Row, cache: RowCache) -> None:
-        """Feed all but the last pending token of ``row`` without the other rows: a new prompt
-        in a cache of its own, then moved into the row; more tokens after a cached prefix in a
-        pass of this row only."""
-        ids = row.pending[:-1]
-        if row.state.ids:
-            self._forward(cache, {row.state.row: ids})
-        else:
-            solo = RowCache(1, self.window, self.layer_types, initial_capacity=0, device=self.device)
-            self._forward(solo, {0: ids})
-            cache.load_row(row.state.row, solo)
-        row.state.ids.extend(ids)
-        row.pending = row.pending[-1:]
-
-    def _verify(self, row: Row, hidden: torch.Tensor, seq: list[int], decisions, sampling: SamplingConfig, cache: RowCache) -> None:
-        """Draw each decision's character from the model; keep the fed tokens up to the first
-        draw that differs from the draft's guess (or has none)."""
-        state = row.state
-        base = len(state.ids)
-        for index, guess in decisions:
-            ch = self._draw(hidden[index], row.text, row.grammar, sampling, state)
-            row.text += ch
-            row.close_field()
-            if ch == guess:
-                row.accepted += 1
-                continue
-            state.ids.extend(seq[: index + 1])
-            cache.keep(state.row, base + index + 1)
-            row.pending = [self.char_ids[ch]]
-            if not row.done and row.text == "":
-                row.pending += row.pieces[len(row.texts)]
-            return
-        state.ids.extend(seq)  # every guess held: the whole draft is cached
-        row.pending = []
-
     @torch.inference_mode()
     def generate_numbers_batch(self, jobs: Sequence[NumberJob], sampling: SamplingConfig) -> list[tuple[list[str], dict[str, Any]]]:
         """:meth:`generate_numbers` for many slots at once, in shared forward passes.
@@ -545,17 +263,9 @@ class TransformersBackend(BackendBase):
         for job, ids in zip(jobs, encoded):  # before any cache is touched
             more = sum(len(self._encode_piece(p)) for p in job.pieces[1:]) + job.grammar.max_length * len(job.pieces)
             self._check_context(len(ids), more)
-        group = self._group_for(slots)
-        cache = group.cache
-        rows = []
-        for job, ids in zip(jobs, encoded):
-            state = self._slots[job.slot]
-            row = Row(self, state, job, self._pending(state, cache, ids))
-            usable = self.speculate and row.draft is not None and len(row.draft) == len(row.pieces)
-            if not (usable and row.draft is not None and all(job.grammar.is_complete(d) for d in row.draft)):
-                row.draft = None
-            rows.append(row)
-        twins = _twins(rows, jobs)
+        cache = self._group_for(slots).cache
+        rows = [self._row(job, ids, cache) for job, ids in zip(jobs, encoded)]
+        twins = twin_rows(rows, jobs)
         if len(rows) > 1 or cache.rows > 1:
             for row in rows:
                 if len(row.pending) > self.solo_prefill and row not in twins:
@@ -582,30 +292,40 @@ class TransformersBackend(BackendBase):
         cache.trim()
         cache.compact()
         latency = time.perf_counter() - t0
-        results = []
-        for row in rows:
-            generated = sum(len(x) for x in row.texts)
-            fed = len(row.state.ids) - row.fed0
-            if not self.prefix_cache:
-                self._forget(row.state)
-            # A character drawn last may not be in the cache yet: the next prompt feeds it first.
-            stats = {
-                "tokens_generated": generated,
-                "tokens_prefilled": fed - generated + len(row.pending),
-                "tokens_shared": row.shared,  # of those fed and generated: taken from a twin's pass
-                "forward_passes": row.passes,
-                "draft_accepted": row.accepted,
-                "latency_s": latency,
-            }
-            results.append((row.texts, stats))
-        return results
+        return [(row.texts, self._row_stats(row, latency)) for row in rows]
+
+    def _row(self, job: NumberJob, ids: list[int], cache: RowCache) -> Row:
+        """The decoding row of ``job`` (prompt tokens ``ids``) in ``cache``; its draft is kept
+        only when speculation is on and it guesses every gap with a complete number."""
+        state = self._slots[job.slot]
+        row = Row(self, state, job, self._pending(state, cache, ids))
+        usable = self.speculate and row.draft is not None and len(row.draft) == len(row.pieces)
+        if not (usable and row.draft is not None and all(job.grammar.is_complete(d) for d in row.draft)):
+            row.draft = None
+        return row
+
+    def _row_stats(self, row: Row, latency: float) -> dict[str, Any]:
+        """A finished row's counts (and its slot forgotten without the prefix cache)."""
+        generated = sum(len(x) for x in row.texts)
+        fed = len(row.state.ids) - row.fed0
+        if not self.prefix_cache:
+            self._forget(row.state)
+        # A character drawn last may not be in the cache yet: the next prompt feeds it first.
+        return {
+            "tokens_generated": generated,
+            "tokens_prefilled": fed - generated + len(row.pending),
+            "tokens_shared": row.shared,  # of those fed and generated: taken from a twin's pass
+            "forward_passes": row.passes,
+            "draft_accepted": row.accepted,
+            "latency_s": latency,
+        }
 
     def _plain(self, job: NumberJob, sampling: SamplingConfig) -> tuple[list[str], dict[str, Any]]:
         """One job without the fast path (see :attr:`fast_problem`)."""
         state = self._slot(job.slot)
         n = len(self._tokenizer(job.prompt + job.pieces[0]).input_ids)
         self._check_context(n, sum(len(self._encode_piece(p)) for p in job.pieces[1:]) + job.grammar.max_length * len(job.pieces))
-        if len(self.char_ids) == len(_NUMBER_CHARS):
+        if len(self.char_ids) == len(NUMBER_CHARS):
             return plain_numbers(self._model, self._tokenizer, self.char_ids, job, sampling, state.generator)
         return generated_numbers(self._model, self._tokenizer, job, sampling, state.generator)
 

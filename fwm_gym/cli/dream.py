@@ -1,0 +1,71 @@
+"""``fwm-gym dream``: train an agent for the real task in imagination (:func:`fwm_gym.dream.dream`),
+or score a saved one on the real world (``--evaluate DIR``)."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from fwm_gym.cli.args import int_at_least, probability
+
+
+def add(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "dream",
+        help="train an SB3 agent mostly in an imagined world refitted on its real experience, or score a saved one",
+        description="Alternate: act in the real world with the current agent, refit the centroid-MLP world model on all "
+        "the real transitions, train the agent in the batched imagined world, score it on the real world; until "
+        "--real-steps real transitions are spent. Writes curve.csv, curve.png, TensorBoard logs (tb/) and the agent "
+        "(agent.zip, agent.json) to --out. With --evaluate DIR: score the agent saved in DIR on --episodes real episodes.",
+    )
+    p.add_argument("--world", default=None, help="cartpole, gym_cartpole, lunar_lander, gym_lunar_lander (fwm_gym.worlds)")
+    p.add_argument("--real-steps", type=int_at_least(1), default=None, help="real transitions to learn from (the budget)")
+    p.add_argument("--seed", type=int, default=0, help="training seed; with --evaluate, the first real episode's seed")
+    p.add_argument("--out", default=None, help="output folder of the training run")
+    p.add_argument("--algo", default="PPO", help="a stable-baselines3 algorithm for discrete actions (PPO, A2C, DQN)")
+    p.add_argument("--observe", choices=("true", "segmented"), default="true", help="how the real centroids are measured")
+    p.add_argument("--first-steps", type=int_at_least(1), default=500, help="random real steps before the first fit")
+    p.add_argument("--round-steps", type=int_at_least(1), default=500, help="real steps per round after the first")
+    p.add_argument("--imagined-steps", type=int_at_least(1), default=8192, help="imagined training steps per round")
+    p.add_argument("--members", type=int_at_least(1), default=3, help="world models in the ensemble (1: a single MLP)")
+    p.add_argument("--penalty", type=float, default=0.0, help="reward subtracted per px of the ensemble's disagreement")
+    p.add_argument("--gamma", type=probability, default=None, help="the agent's discount (default: the algorithm's; PPO: rl-zoo's 0.98)")
+    p.add_argument("--explore", type=probability, default=0.1, help="probability of a random real action")
+    p.add_argument("--eval-episodes", type=int_at_least(0), default=5, help="real episodes scoring each round (not trained on)")
+    p.add_argument("--threads", type=int_at_least(1), default=1, help="torch threads")
+    p.add_argument("--evaluate", metavar="DIR", default=None, help="score the agent saved in DIR instead of training")
+    p.add_argument("--episodes", type=int_at_least(1), default=20, help="with --evaluate: real episodes")
+    return p
+
+
+def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    import torch
+
+    from fwm_gym.dream import dream, evaluate
+
+    torch.set_num_threads(args.threads)
+    if args.evaluate is not None:
+        mean, std, _ = evaluate(args.evaluate, args.episodes, args.seed)
+        print(f"real return: {mean:.1f} ± {std:.1f} over {args.episodes} episodes")
+        return 0
+    missing = [flag for flag, value in (("--world", args.world), ("--real-steps", args.real_steps), ("--out", args.out)) if value is None]
+    if missing:
+        parser.error(f"training needs {', '.join(missing)} (or --evaluate DIR to score a saved agent)")
+    settings = {
+        "observe": args.observe,
+        "first_steps": args.first_steps,
+        "round_steps": args.round_steps,
+        "imagined_steps": args.imagined_steps,
+        "members": args.members,
+        "penalty": args.penalty,
+        "explore": args.explore,
+        "eval_episodes": args.eval_episodes,
+        "agent_kwargs": {} if args.gamma is None else {"gamma": args.gamma},
+    }
+    result = dream(args.world, args.real_steps, args.seed, args.out, algo=args.algo, **settings)
+    last = result.rows[-1]
+    print(
+        f"{last['real_transitions']} real transitions in {len(result.rows)} rounds: real return {last['real_return_mean']:.1f} ± "
+        f"{last['real_return_std']:.1f} over {last['eval_episodes']} episodes; wrote {result.out}/curve.csv, curve.png, agent.zip"
+    )
+    return 0

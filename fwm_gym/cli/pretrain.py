@@ -1,0 +1,51 @@
+"""``fwm-gym pretrain``: the foundation dynamics model trained from scratch on the universe of simulated worlds."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from fwm_gym.cli.args import progress
+from fwm_gym.foundation.config import ModelConfig, PretrainConfig
+
+
+def add(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser("pretrain", help="train the foundation dynamics model from scratch on the universe of simulated object worlds")
+    add_arguments(p)
+    return p
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """``fwm-gym pretrain``'s options."""
+    d = PretrainConfig()
+    p.add_argument("--out", type=Path, required=True, help="folder for dynamics.pt, pretrain.json and the generated universe")
+    p.add_argument("--seed", type=int, default=d.seed, help="the one seed (universe, initialisation, batches)")
+    p.add_argument("--scenes", type=int, default=d.scenes, help="training scenes of the universe")
+    p.add_argument("--steps", type=int, default=d.steps, help="optimiser steps")
+    p.add_argument("--batch", type=int, default=d.batch, help="windows per step")
+    p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate")
+    p.add_argument("--d-model", type=int, default=d.model.d_model, help="token width")
+    p.add_argument("--layers", type=int, default=d.model.layers, help="transformer blocks")
+    p.add_argument("--device", default="cpu", help="torch device (cuda where a GPU is lent)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--jobs", type=int, default=1, help="processes generating the universe")
+
+
+def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """``fwm-gym pretrain`` on parsed arguments."""
+    from fwm_gym.foundation.pretrain import pretrain
+
+    for name in ("scenes", "steps", "batch", "d_model", "layers", "jobs"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')}: expected an integer >= 1, got {getattr(args, name)}")
+    model = ModelConfig(d_model=args.d_model, layers=args.layers)
+    config = PretrainConfig(scenes=args.scenes, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed, model=model)
+    t0 = time.perf_counter()
+    path = pretrain(args.out, config, device=args.device, threads=args.threads, jobs=args.jobs, progress=progress(args))
+    final = json.loads((Path(args.out) / "pretrain.json").read_text())["final"]
+    ratio = final.get("val_mse_ratio", float("nan"))
+    print(f"wrote {path} in {time.perf_counter() - t0:.0f} s; validation one-step MSE / constant velocity's: {ratio:.3f}")
+    return 0

@@ -1,0 +1,78 @@
+"""The foundation dynamics model's settings: its shape (:class:`ModelConfig`) and its pretraining
+recipe (:class:`PretrainConfig`).
+
+Plain dataclasses without torch, so that the command line builds its options from the defaults
+without loading torch (``fwm-gym demo --help`` should not wait for it); the model
+(:mod:`fwm_gym.foundation.model`) and the training (:mod:`fwm_gym.foundation.pretrain`) import
+them from here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+__all__ = ["ModelConfig", "PretrainConfig"]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The model's shape and what it can encode.
+
+    Attributes:
+        d_model: token width.
+        heads: attention heads (divides ``d_model``).
+        layers: blocks of time attention, object attention and MLP.
+        context: the most time steps the model reads (older history is dropped).
+        max_objects: objects per scene it was trained for.
+        max_actions: discrete actions it can encode (indices ``0 .. max_actions - 1``).
+        max_action_dims: dimensions of a continuous action it can encode (values in ``[-1, 1]``).
+        min_std: the smallest standard deviation of a predicted displacement, px.
+    """
+
+    d_model: int = 64
+    heads: int = 4
+    layers: int = 4
+    context: int = 32
+    max_objects: int = 4
+    max_actions: int = 8
+    max_action_dims: int = 3
+    min_std: float = 0.01
+
+    @property
+    def action_features(self) -> int:
+        """Width of an action's encoding: one-hot index, continuous values, a discrete flag."""
+        return self.max_actions + self.max_action_dims + 1
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    """The recipe (the defaults are the shipped weights').
+
+    Attributes:
+        scenes: training scenes of the universe.
+        scene_steps: frames per scene.
+        val_scenes: validation scenes (the universe of ``seed + 1``).
+        steps: optimiser steps.
+        batch: windows per step.
+        lr: peak learning rate (AdamW; linear warm-up over the first 5% of steps, cosine decay).
+        weight_decay: AdamW's.
+        imagined_fraction: the fraction of windows cut into observed and imagined rows (the
+            others are observed throughout).
+        seed: the one seed.
+        model: the model's shape.
+    """
+
+    scenes: int = 40_000
+    scene_steps: int = 40
+    val_scenes: int = 1_000
+    steps: int = 6_000
+    batch: int = 32
+    lr: float = 2e-3
+    weight_decay: float = 0.01
+    imagined_fraction: float = 0.7
+    seed: int = 0
+    model: ModelConfig = field(default_factory=ModelConfig)

@@ -1,0 +1,207 @@
+"""The building blocks of the scene templates (:mod:`fwm_gym.foundation.scenes`): a scene's raw record
+(:class:`Raw`), its random action space and policy (:class:`Controls`), and the pymunk helpers every
+template uses (walls, placing bodies, stepping the space at a frame rate).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import pymunk
+
+__all__ = [
+    "CANONICAL",
+    "DIRS",
+    "INF",
+    "MAX_ACTIONS",
+    "MAX_ACTION_DIMS",
+    "Controls",
+    "Raw",
+    "add_walls",
+    "frame_dt",
+    "new_space",
+    "place",
+    "run_scene",
+]
+
+MAX_ACTIONS = 8
+MAX_ACTION_DIMS = 3
+CANONICAL = 0.5
+"""The share of discrete scenes whose action indices keep their template's order."""
+INF = float("inf")
+DIRS = np.array([(0, 0), (0, 1), (0, -1), (-1, 0), (1, 0), (1, 1), (-1, 1), (1, -1), (-1, -1)], float)  # stay, up, down, left, right, diagonals
+
+
+@dataclass
+class Raw:
+    """One simulated scene before the camera.
+
+    Attributes:
+        world: (T, K, 2) centroids in world units, y up.
+        actions: (T,) int64 action indices, or (T, D) float64 in [-1, 1].
+        is_discrete: whether the actions are indices.
+        n_actions: the discrete count or the continuous dims.
+        extent: (x0, y0, x1, y1), the region an environment would draw; None: the trajectories' bounding box.
+        static: (K,) bool, the objects that cannot move.
+    """
+
+    world: np.ndarray
+    actions: np.ndarray
+    is_discrete: bool
+    n_actions: int
+    extent: tuple[float, float, float, float] | None
+    static: np.ndarray
+
+
+class Controls:
+    """A random action space, its random map onto a template's controls ``u`` (d dims), and a random policy.
+
+    Discrete: ``n`` in 2..8 indices, each an effect drawn from ``prims`` (the ``core`` ones first, as the real
+    environments have them; the rest may repeat or be no-ops), in the template's order in a share
+    :data:`CANONICAL` of the scenes and in random order in the others. Continuous: 1..3 dims, each driving
+    at most one control with a random gain (some drive nothing). Policies: uniform, held, sticky (repeat the
+    previous action with probability p in [0.5, 0.95]) and, where the template gives ``feedback``, its controller
+    with random exploration.
+
+    Args:
+        rng: the scene's generator.
+        steps: the sequence length T.
+        prims: (P, d) the template's primitive effects, in control units.
+        core: indices into ``prims`` that a real environment's action set has.
+        feedback: whether the template will call :meth:`act` with a desired control.
+        p_discrete: the probability of a discrete action space.
+    """
+
+    def __init__(self, rng: np.random.Generator, steps: int, prims: np.ndarray, core: list[int], feedback: bool, p_discrete: float = 0.6):
+        self.rng, self.steps = rng, steps
+        prims = np.asarray(prims, float)
+        d = prims.shape[1]
+        self.is_discrete = bool(rng.random() < p_discrete)
+        if self.is_discrete:
+            n = int(rng.integers(2, MAX_ACTIONS + 1))
+            chosen = list(np.asarray(core)[:n]) + list(rng.integers(0, len(prims), max(0, n - len(core))))
+            # Half the scenes keep the template's own order (the core effects first, in the order
+            # the real environments of that kind number them); the others map every index to a
+            # random effect, which only the history can tell.
+            self.canonical = bool(rng.random() < CANONICAL)
+            self.effects = prims[np.asarray(chosen)] if self.canonical else prims[rng.permutation(np.asarray(chosen))]
+            self.n = n
+        else:
+            self.n = int(rng.integers(1, MAX_ACTION_DIMS + 1))
+            scale = np.abs(prims).max(0)
+            self.gain = np.zeros((d, self.n))
+            perm = rng.permutation(max(d, self.n))
+            for c in range(d):
+                if perm[c] < self.n:
+                    self.gain[c, perm[c]] = scale[c] * rng.uniform(0.5, 1.5) * (-1.0 if rng.random() < 0.2 else 1.0)
+            self.pinv = np.linalg.pinv(self.gain)
+        kinds = ["uniform", "held", "sticky"] + (["feedback"] if feedback else [])
+        weights = np.array([0.25, 0.1, 0.35, 0.3][: len(kinds)])
+        self.kind = kinds[int(rng.choice(len(kinds), p=weights / weights.sum()))]
+        self.actions = self._random(self.kind if self.kind != "feedback" else ("uniform" if rng.random() < 0.5 else "sticky"))
+        self.feedback = self.kind == "feedback"
+        if self.feedback:
+            self.explore = rng.random(steps) < rng.uniform(0.0, 0.3)
+            self.noise = rng.normal(0.0, rng.uniform(0.0, 0.3), (steps, self.n))
+        u = self.effects[self.actions] if self.is_discrete else self.actions @ self.gain.T
+        self.u: list[list[float]] = u.tolist()
+
+    def _random(self, kind: str) -> np.ndarray:
+        rng, steps = self.rng, self.steps
+        fresh: np.ndarray
+        if self.is_discrete:
+            fresh = rng.integers(0, self.n, steps)
+        elif rng.random() < 0.25:
+            fresh = rng.choice([-1.0, 1.0], (steps, self.n)) * (rng.random((steps, self.n)) < 0.8)  # bang-bang
+        else:
+            fresh = rng.uniform(-1.0, 1.0, (steps, self.n))
+        if kind == "held":
+            return np.repeat(fresh[:1], steps, 0)
+        if kind == "sticky":
+            change = rng.random(steps) >= rng.uniform(0.5, 0.95)
+            change[0] = True
+            return fresh[np.maximum.accumulate(np.where(change, np.arange(steps), 0))]
+        return fresh
+
+    def act(self, t: int, want: tuple[float, ...]) -> list[float]:
+        """The feedback policy's action at step ``t`` (recorded) for the desired control ``want``; returns its control.
+
+        Args:
+            t: the step.
+            want: the controller's desired control (d values).
+
+        Returns:
+            The control of the action taken.
+        """
+        if not self.explore[t]:
+            w = np.asarray(want, float)
+            if self.is_discrete:
+                self.actions[t] = int(np.argmin(((self.effects - w) ** 2).sum(1)))
+            else:
+                self.actions[t] = np.clip(self.pinv @ w + self.noise[t], -1.0, 1.0)
+        a = self.actions[t]
+        return (self.effects[a] if self.is_discrete else self.gain @ a).tolist()
+
+
+def frame_dt(rng: np.random.Generator, typical: float, lo: float = 0.01, hi: float = 0.06) -> tuple[float, int]:
+    """A frame's time step (``typical`` a third of the time) and its substeps (2..4)."""
+    dt = typical if rng.random() < 0.35 else float(rng.uniform(lo, hi))
+    return dt, int(rng.integers(2, 5))
+
+
+def add_walls(space: pymunk.Space, x0: float, y0: float, x1: float, y1: float, elasticity: float, friction: float, sides: str = "bltr") -> None:
+    corners = {"b": ((x0, y0), (x1, y0)), "l": ((x0, y0), (x0, y1)), "t": ((x0, y1), (x1, y1)), "r": ((x1, y0), (x1, y1))}
+    for side in sides:
+        seg = pymunk.Segment(space.static_body, *corners[side], radius=0.01 * (x1 - x0))
+        seg.elasticity, seg.friction = elasticity, friction
+        space.add(seg)
+
+
+def place(
+    rng: np.random.Generator, radii: list[float], box: tuple[float, float, float, float], taken: list[tuple[float, float, float]]
+) -> list[tuple[float, float]]:
+    """Centres for disks of ``radii`` inside ``box`` that overlap neither each other nor ``taken`` (x, y, r) if it can."""
+    x0, y0, x1, y1 = box
+    out = []
+    for r in radii:
+        for _ in range(30):
+            p = (float(rng.uniform(x0 + r, max(x0 + r, x1 - r))), float(rng.uniform(y0 + r, max(y0 + r, y1 - r))))
+            if all(math.hypot(p[0] - x, p[1] - y) > r + q + 1e-3 for x, y, q in taken):
+                break
+        taken.append((p[0], p[1], r))
+        out.append(p)
+    return out
+
+
+def run_scene(
+    space: pymunk.Space,
+    bodies: list[pymunk.Body],
+    steps: int,
+    frame: tuple[float, int],
+    ctl: Controls,
+    want: Callable[[], tuple[float, ...]] | None,
+    apply: Callable[[list[float]], None],
+) -> np.ndarray:
+    """Records the bodies' positions at each frame and plays the actions: ``apply(u)`` before each substep."""
+    dt, substeps = frame
+    h = dt / substeps
+    out = []
+    for t in range(steps):
+        out.append([tuple(b.position) for b in bodies])
+        u = ctl.act(t, want()) if ctl.feedback and want is not None else ctl.u[t]
+        if t == steps - 1:
+            break
+        for _ in range(substeps):
+            apply(u)
+            space.step(h)
+    return np.array(out, float)
+
+
+def new_space(rng: np.random.Generator, gravity: tuple[float, float], p_damped: float = 0.4, lo: float = 0.5) -> pymunk.Space:
+    space = pymunk.Space()
+    space.gravity = gravity
+    space.damping = float(rng.uniform(lo, 1.0)) if rng.random() < p_damped else 1.0
+    return space

@@ -1,0 +1,146 @@
+"""The dream loop: a tiny run on the real pymunk cart pole end to end, its pieces, and bad input."""
+
+from __future__ import annotations
+
+import csv
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import fwm_gym  # noqa: F401  (registers the real worlds)
+from fwm_gym.cli import main
+from fwm_gym.dream import dream, evaluate
+from fwm_gym.predict.base import PredictionRequest
+from fwm_gym.predict.learned import _features
+from fwm_gym.training.agent import RealAgent, algorithm
+from fwm_gym.training.ensemble import Ensemble, window_features
+from fwm_gym.training.real import Experience, real_env, run_episode
+from fwm_gym.training.surrogate import DreamVecEnv
+from fwm_gym.worlds import get_world
+
+TINY = {
+    "first_steps": 100,
+    "round_steps": 50,
+    "imagined_steps": 256,
+    "members": 2,
+    "gradient_steps": 60,
+    "refit_steps": 20,
+    "n_envs": 4,
+    "eval_episodes": 1,
+    "agent_kwargs": {"batch_size": 64, "n_epochs": 4},
+}
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict]]:
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("dream")
+    result = dream("cartpole", 150, 0, out, **TINY)
+    return out, result.rows
+
+
+@pytest.fixture(scope="module")
+def random_experience() -> Experience:
+    env = real_env("cartpole")
+    rng = np.random.default_rng(0)
+    return Experience("cartpole", [run_episode(env, lambda o: int(rng.integers(2)), 100 + i) for i in range(6)])
+
+
+def test_tiny_loop_writes_curve_plot_logs_and_agent(trained: tuple[Path, list[dict]]) -> None:
+    out, rows = trained
+    assert [r["real_transitions"] for r in rows] == [100, 150]  # the first round, then one round of 50: the budget exactly
+    with open(out / "curve.csv") as f:
+        table = list(csv.DictReader(f))
+    assert len(table) == 2 and float(table[-1]["real_transitions"]) == 150
+    assert all(1.0 <= float(r["real_return_mean"]) <= 500.0 for r in table)  # real cart-pole returns: 1 per step
+    assert np.isnan(float(table[0]["model_error_px"])) and 0.0 < float(table[1]["model_error_px"]) < 5.0
+    assert (out / "curve.png").stat().st_size > 1000
+    assert list((out / "tb" / "real").glob("events.out.tfevents.*")) and (out / "tb" / "progress.csv").is_file()
+    assert {"agent.zip", "agent.json", "config.json"} <= {p.name for p in out.iterdir()}
+
+
+def test_evaluate_reloads_the_agent_and_scores_it_on_the_real_world(trained: tuple[Path, list[dict]], capsys: pytest.CaptureFixture[str]) -> None:
+    out, _ = trained
+    mean, std, returns = evaluate(out, 2, 7)
+    assert len(returns) == 2 and mean == pytest.approx(np.mean(returns)) and all(1 <= r <= 500 for r in returns)
+    assert main(["dream", "--evaluate", str(out), "--episodes", "2", "--seed", "7"]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert re.fullmatch(r"real return: [\d.]+ ± [\d.]+ over 2 episodes", line), line
+    assert line == f"real return: {mean:.1f} ± {std:.1f} over 2 episodes"  # the same seeds give the same episodes
+    agent = RealAgent(out)
+    assert agent.world == "cartpole" and agent.mean is not None and agent.mean.shape == (6,)
+
+
+def test_ensemble_features_match_the_package_mlp(random_experience: Experience) -> None:
+    spec = get_world("cartpole").world_spec
+    data = random_experience.windows(4)
+    ours = window_features(data.latents[:5, :-1], data.actions[:5, :-1], spec.frame_size, 2)
+    theirs = np.stack([_features(x, a, spec.frame_size, 2) for x, a in zip(data.latents[:5, :-1], data.actions[:5, :-1])])
+    np.testing.assert_allclose(ours, theirs, rtol=1e-6)
+    ens = Ensemble(spec, 4, 2, members=2, gradient_steps=30)
+    ens.fit(data, 0)
+    requests = [PredictionRequest.for_world(spec, xy, [*acts, 1]) for xy, acts in random_experience.starts(4)[:20]]
+    batched = ens.predict(requests)
+    one_by_one = np.stack([np.stack([p.xy for p in member.predict(requests)]) for member in ens.members])
+    np.testing.assert_allclose(batched, one_by_one, atol=1e-9)
+
+
+def test_experience_pads_windows_and_leaves_out_terminal_starts(random_experience: Experience) -> None:
+    first = random_experience.episodes[0]
+    data = random_experience.windows(4, [first])
+    assert len(data) == len(first)  # one window per real transition
+    np.testing.assert_array_equal(data.latents[0, :4], np.repeat(first.xy[:1], 4, 0))
+    np.testing.assert_array_equal(data.latents[0, 4], first.xy[1])
+    assert first.terminated and len(random_experience.starts(4)) == sum(len(e.xy) - e.terminated for e in random_experience.episodes)
+
+
+def test_imagined_world_starts_from_real_states_and_truncates(random_experience: Experience) -> None:
+    spec = get_world("cartpole").world_spec
+    ens = Ensemble(spec, 4, 2, members=2, gradient_steps=30)
+    ens.fit(random_experience.windows(4), 0)
+    env = real_env("cartpole")
+    venv = DreamVecEnv(spec, ens, random_experience.starts(4), env.action_space, n_envs=3, horizon=5, penalty=10.0)  # type: ignore[arg-type]
+    obs = venv.reset()
+    assert obs.shape == (3, 6)
+    ended = np.zeros(3, bool)
+    for _ in range(5):
+        obs, rewards, dones, infos = venv.step(np.array([0, 1, 0]))
+        assert all(r <= 1.0 - 10.0 * i["disagreement"] + 1e-5 for r, i in zip(rewards, infos))  # the penalty
+        assert all("terminal_observation" in i for i, d in zip(infos, dones) if d)
+        ended |= dones
+    assert ended.all()  # terminated by the spec's predicates, or truncated at the horizon of 5
+    tight = DreamVecEnv(spec, ens, random_experience.starts(4), env.action_space, n_envs=2, max_disagreement=1e-9)  # type: ignore[arg-type]
+    tight.reset()
+    _, _, dones, infos = tight.step(np.array([1, 1]))
+    assert dones.all() and all(i["TimeLimit.truncated"] for i in infos if i["disagreement"] > 1e-9)
+
+
+def test_bad_arguments_are_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(ValueError, match="world name"):
+        dream("pong", 100, 0, tmp_path)
+    with pytest.raises(ValueError, match="real_steps >= 1"):
+        dream("cartpole", 0, 0, tmp_path)
+    with pytest.raises(ValueError, match="SB3 algorithm in"):
+        dream("cartpole", 100, 0, tmp_path, algo="PPOX")
+    with pytest.raises(ValueError, match="discrete actions"):
+        dream("cartpole", 100, 0, tmp_path, algo="SAC")
+    with pytest.raises(ValueError, match="Unknown dream settings"):
+        dream("cartpole", 100, 0, tmp_path, imagined=5)
+    with pytest.raises(ValueError, match="explore"):
+        dream("cartpole", 100, 0, tmp_path, explore=2.0)
+    with pytest.raises(ValueError, match="No saved agent"):
+        evaluate(tmp_path, 3, 0)
+    assert algorithm("DQN").__name__ == "DQN"
+    for argv in (
+        ["dream", "--world", "cartpole"],
+        ["dream", "--evaluate", str(tmp_path / "none")],
+        ["dream", "--world", "pong", "--real-steps", "10", "--out", str(tmp_path)],
+    ):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "Traceback" not in err, err
