@@ -3,6 +3,7 @@ pretrain command, and the universe's seeds kept apart from every benchmark's."""
 
 import json
 import warnings
+from dataclasses import replace
 
 import gymnasium as gym
 import numpy as np
@@ -135,13 +136,52 @@ def test_pretrain_command_writes_weights_that_predict(tmp_path, capsys):
     from fwm_gym.cli import main
 
     argv = ["-q", "pretrain", "--out", str(tmp_path), "--scenes", "40", "--steps", "3", "--batch", "4", "--d-model", "32", "--layers", "1"]
-    assert main(argv) == 0
-    assert "validation one-step MSE" in capsys.readouterr().out
+    assert main([*argv, "--rollout-steps", "2", "--action-head"]) == 0
+    assert "one-step MSE" in capsys.readouterr().out
     record = json.loads((tmp_path / "pretrain.json").read_text())
-    assert record["recipe"]["scenes"] == 40 and record["log"][-1]["step"] == 3
+    assert record["recipe"]["scenes"] == 40 and [(e["phase"], e["step"]) for e in record["log"]] == [("teacher", 3), ("open-loop", 2)]
+    assert 0 < record["final"]["val_rollout_ratio"] < 10
+    assert load_model(tmp_path / "dynamics.pt")[0].config.action_head
     p = make_predictor(f"pretrained:{tmp_path / 'dynamics.pt'}", load_spec("cartpole_pymunk"))
     hist = np.array([[[70.0, 80.0], [70.0, 60.0]]] * 4)
     assert np.isfinite(p.predict([_request(hist, [0, 1, 0, 1])])[0].xy).all()
+
+
+def test_the_open_loop_phase_starts_from_given_weights_of_the_same_shape(tmp_path):
+    from fwm_gym.foundation.config import ModelConfig, PretrainConfig
+    from fwm_gym.foundation.pretrain import pretrain
+
+    small = PretrainConfig(scenes=40, val_scenes=20, steps=2, batch=4, rollout_steps=0, model=ModelConfig(d_model=32, heads=2, layers=1))
+    first = pretrain(tmp_path / "a", small, progress=False)
+    second = pretrain(tmp_path / "b", replace(small, rollout_steps=2), progress=False, init=first)
+    record = json.loads((tmp_path / "b" / "pretrain.json").read_text())
+    assert record["init"] == str(first) and [e["phase"] for e in record["log"]] == ["open-loop"]
+    assert not torch.equal(load_model(first)[0].head.weight, load_model(second)[0].head.weight)
+    with pytest.raises(ValueError, match="not the recipe"):
+        pretrain(tmp_path / "c", replace(small, model=ModelConfig(d_model=64)), progress=False, init=first)
+
+
+def test_rollout_losses_feed_the_model_its_own_predictions():
+    """An untrained model (constant velocity) matches the reference; a model adding a constant
+    c to every displacement drifts by c (h + 1)(h + 2) / 2 after h + 1 steps, which only
+    happens when each step reads the motion of the step before it predicted."""
+    from fwm_gym.foundation.config import ModelConfig
+    from fwm_gym.foundation.model import DynamicsTransformer
+    from fwm_gym.foundation.rollout_loss import rollout_batch, rollout_losses
+    from fwm_gym.foundation.universe import generate
+
+    universe = generate(8, steps=20, seed=3)
+    model = DynamicsTransformer(ModelConfig(d_model=32, heads=2, layers=1))
+    batch = rollout_batch(universe, np.arange(8), np.random.default_rng(0), model.config, 4, 6)
+    with torch.no_grad():
+        base = rollout_losses(model, batch)
+        model.head.bias[0] = 0.25
+        pushed = rollout_losses(model, batch)
+    assert float(base["model"]) == pytest.approx(float(base["constant_velocity"]), rel=1e-4)
+    drift = (pushed["positions"] - base["positions"])[..., 0].transpose(1, 2)[batch["valid"]]  # (objects, horizon)
+    np.testing.assert_allclose(drift.numpy(), np.broadcast_to(0.25 * np.cumsum(np.arange(1, 7)), drift.shape), atol=1e-3)
+    with pytest.raises(ValueError, match="exceeds the context"):
+        rollout_batch(universe, np.arange(8), np.random.default_rng(0), model.config, 10, 15)
 
 
 def test_missing_weights_are_one_clear_error(tmp_path):
@@ -150,11 +190,32 @@ def test_missing_weights_are_one_clear_error(tmp_path):
     assert SHIPPED.is_file()
 
 
-def test_cached_steps_give_the_answers_of_whole_windows():
+def _random_action_head_weights(path):
+    """A small model with the action head and a random (non-zero) head, saved as a pretrain file."""
+    torch.manual_seed(0)
+    model = DynamicsTransformer(ModelConfig(d_model=32, heads=2, layers=2, action_head=True))
+    torch.nn.init.normal_(model.head.weight, std=0.05)
+    torch.save({"format": 1, "config": model.config.to_dict(), "state_dict": model.state_dict(), "meta": {}}, path)
+    return path
+
+
+def test_the_action_head_moves_the_mean_by_the_action_taken(tmp_path):
+    weights = _random_action_head_weights(tmp_path / "ah.pt")
+    p = make_predictor(f"pretrained:{weights}", load_spec("cartpole_pymunk"))
+    hist = np.array([[[70.0 + t, 80.0], [70.0, 60.0]] for t in range(4)])
+    left, right = (p.predict([_request(hist, [0, 1, 0, a])])[0].xy for a in (0, 1))
+    assert np.abs(left - right).max() > 1e-3  # only the last action differs
+    old = load_model(None)[0]
+    assert not old.config.action_head and old.head.out_features == 4  # weights from before the head still load
+
+
+@pytest.mark.parametrize("weights", ["shipped", "action_head"])
+def test_cached_steps_give_the_answers_of_whole_windows(weights, tmp_path):
     # Rollouts that grow one row a step, past two moves of the window (rows 33 and 49): the
     # cached path (one new row per step) against whole windows every step.
     spec = load_spec("cartpole_pymunk")
-    cached, whole = (make_predictor("pretrained", spec, cache=c) for c in (True, False))
+    name = "pretrained" if weights == "shipped" else f"pretrained:{_random_action_head_weights(tmp_path / 'ah.pt')}"
+    cached, whole = (make_predictor(name, spec, cache=c) for c in (True, False))
     rng = np.random.default_rng(3)
     starts = [np.cumsum(rng.normal(0, 1, (t, 2, 2)), 0) + [[60.0, 50.0], [60.0, 30.0]] for t in (1, 4, 20)]
     for p in (cached, whole):

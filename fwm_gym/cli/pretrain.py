@@ -27,8 +27,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=d.steps, help="optimiser steps")
     p.add_argument("--batch", type=int, default=d.batch, help="windows per step")
     p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate")
+    p.add_argument("--rollout-steps", type=int, default=d.rollout_steps, help="optimiser steps of the open-loop phase (0: none)")
+    p.add_argument("--rollout-lr", type=float, default=d.rollout_lr, help="the open-loop phase's peak learning rate")
+    p.add_argument("--init", type=Path, default=None, help="start from these weights and run the open-loop phase only")
     p.add_argument("--d-model", type=int, default=d.model.d_model, help="token width")
     p.add_argument("--layers", type=int, default=d.model.layers, help="transformer blocks")
+    p.add_argument("--action-head", action="store_true", default=d.model.action_head, help="the head gives each object a gain per action feature")
     p.add_argument("--device", default="cpu", help="torch device (cuda where a GPU is lent)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--jobs", type=int, default=1, help="processes generating the universe")
@@ -41,11 +45,24 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     for name in ("scenes", "steps", "batch", "d_model", "layers", "jobs"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')}: expected an integer >= 1, got {getattr(args, name)}")
-    model = ModelConfig(d_model=args.d_model, layers=args.layers)
-    config = PretrainConfig(scenes=args.scenes, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed, model=model)
+    if args.rollout_steps < 0:
+        raise ValueError(f"--rollout-steps: expected an integer >= 0, got {args.rollout_steps}")
+    model = ModelConfig(d_model=args.d_model, layers=args.layers, action_head=args.action_head)
+    config = PretrainConfig(
+        scenes=args.scenes,
+        steps=args.steps,
+        batch=args.batch,
+        lr=args.lr,
+        rollout_steps=args.rollout_steps,
+        rollout_lr=args.rollout_lr,
+        seed=args.seed,
+        model=model,
+    )
     t0 = time.perf_counter()
-    path = pretrain(args.out, config, device=args.device, threads=args.threads, jobs=args.jobs, progress=progress(args))
+    path = pretrain(args.out, config, device=args.device, threads=args.threads, jobs=args.jobs, progress=progress(args), init=args.init)
     final = json.loads((Path(args.out) / "pretrain.json").read_text())["final"]
-    ratio = final.get("val_mse_ratio", float("nan"))
-    print(f"wrote {path} in {time.perf_counter() - t0:.0f} s; validation one-step MSE / constant velocity's: {ratio:.3f}")
+    ratio, rollout = final.get("val_mse_ratio", float("nan")), final.get("val_rollout_ratio", float("nan"))
+    print(
+        f"wrote {path} in {time.perf_counter() - t0:.0f} s; validation / constant velocity's: one-step MSE {ratio:.3f}, open-loop error {rollout:.3f}"
+    )
     return 0

@@ -2,7 +2,7 @@
 --predictor pretrained``).
 
 The real sequences (segmented centroids and actions, from ``fwm-gym collect``) become windows
-as the universe's scenes do (:func:`fwm_gym.foundation.pretrain.training_batch`), with one
+as the universe's scenes do (:func:`fwm_gym.foundation.batches.training_batch`), with one
 difference: a real sequence has no exact centroids, so the target is the next segmented
 centroid and the rows after a window's cut are the segmented ones, flagged imagined. Training
 starts from the given weights with a small learning rate, holds out a share of the sequences,
@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from fwm_gym.foundation.batches import teacher_forced_losses, training_batch
 from fwm_gym.foundation.checkpoint import load_model
 from fwm_gym.foundation.model import DynamicsTransformer
-from fwm_gym.foundation.pretrain import _losses, training_batch
 
 __all__ = ["AdaptConfig", "RealSequences", "adapt"]
 
@@ -55,7 +55,7 @@ class AdaptConfig:
 
 @dataclass
 class RealSequences:
-    """One world's sequences in the layout :func:`~fwm_gym.foundation.pretrain.training_batch`
+    """One world's sequences in the layout :func:`~fwm_gym.foundation.batches.training_batch`
     reads (``clean`` is the segmented ``xy`` itself: there are no exact centroids)."""
 
     xy: np.ndarray
@@ -104,7 +104,7 @@ def _val_loss(model: DynamicsTransformer, val: RealSequences, config: AdaptConfi
     model.eval()
     with torch.inference_mode():
         batch = training_batch(val, np.arange(len(val)), rng, model.config, config.imagined_fraction)
-        loss = float(_losses(model, batch)[0])
+        loss = float(teacher_forced_losses(model, batch)[0])
     model.train()
     return loss
 
@@ -137,7 +137,7 @@ def adapt(
     t0 = time.perf_counter()
     for step in trange(config.steps, desc="finetune pretrained", disable=not progress):
         idx = rng.integers(0, len(train), size=config.batch)
-        nll = _losses(model, training_batch(train, idx, rng, model.config, config.imagined_fraction))[0]
+        nll = teacher_forced_losses(model, training_batch(train, idx, rng, model.config, config.imagined_fraction))[0]
         opt.zero_grad(set_to_none=True)
         nll.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

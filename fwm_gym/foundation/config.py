@@ -28,6 +28,9 @@ class ModelConfig:
         max_actions: discrete actions it can encode (indices ``0 .. max_actions - 1``).
         max_action_dims: dimensions of a continuous action it can encode (values in ``[-1, 1]``).
         min_std: the smallest standard deviation of a predicted displacement, px.
+        action_head: the head also gives, per object, a gain for every action feature, and the
+            action about to be taken moves the mean by those gains times its encoding (the
+            effect of each action inferred from the context; off in weights trained before it).
     """
 
     d_model: int = 64
@@ -38,6 +41,7 @@ class ModelConfig:
     max_actions: int = 8
     max_action_dims: int = 3
     min_std: float = 0.01
+    action_head: bool = False
 
     @property
     def action_features(self) -> int:
@@ -62,6 +66,13 @@ class PretrainConfig:
         weight_decay: AdamW's.
         imagined_fraction: the fraction of windows cut into observed and imagined rows (the
             others are observed throughout).
+        rollout_steps: optimiser steps of the open-loop phase after the teacher-forced one
+            (0: none).
+        rollout_lr: its peak learning rate.
+        rollout_horizon: the imagined steps of each of its rollouts.
+        rollout_observed: the range of noisy observed rows a rollout starts from (drawn per
+            batch, both ends included).
+        rollout_weight: the open-loop error's weight beside the teacher-forced loss.
         seed: the one seed.
         model: the model's shape.
     """
@@ -74,5 +85,10 @@ class PretrainConfig:
     lr: float = 2e-3
     weight_decay: float = 0.01
     imagined_fraction: float = 0.7
+    rollout_steps: int = 0
+    rollout_lr: float = 3e-4
+    rollout_horizon: int = 10
+    rollout_observed: tuple[int, int] = (2, 8)
+    rollout_weight: float = 1.0
     seed: int = 0
     model: ModelConfig = field(default_factory=ModelConfig)

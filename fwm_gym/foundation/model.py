@@ -266,7 +266,7 @@ class DynamicsTransformer(nn.Module):
         self.slot_pos = nn.Embedding(config.max_objects, d)
         self.blocks = nn.ModuleList(_Block(d, config.heads) for _ in range(config.layers))
         self.norm = nn.LayerNorm(d)
-        self.head = nn.Linear(d, 4)
+        self.head = nn.Linear(d, 4 + (2 * config.action_features if config.action_head else 0))
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
 
@@ -287,13 +287,17 @@ class DynamicsTransformer(nn.Module):
         obj_mask = slots[:, None, None, :].expand(b, t, 1, k).reshape(b * t, 1, 1, k)
         for block in self.blocks:
             x = block(x, time_mask, obj_mask, kv)
-        return self._head(x, features)
+        return self._head(x, features, actions[:, :, None])
 
-    def _head(self, x: torch.Tensor, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _head(self, x: torch.Tensor, features: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``actions``: the step's action encoding, broadcastable to ``x``'s object tokens."""
         out = self.head(self.norm(x))
         motion = features[..., 5:7] * MOTION_SCALE
         mean = motion + out[..., :2]
-        std = F.softplus(out[..., 2:] + math.log(math.e - 1)) * 0.5 + self.config.min_std
+        if self.config.action_head:
+            gains = out[..., 4:].unflatten(-1, (2, self.config.action_features))
+            mean = mean + (gains * actions[..., None, :]).sum(-1)
+        std = F.softplus(out[..., 2:4] + math.log(math.e - 1)) * 0.5 + self.config.min_std
         return mean, std
 
     def step(
@@ -324,5 +328,5 @@ class DynamicsTransformer(nn.Module):
             assert isinstance(block, _Block)
             x, key, value = block.step(x, pk, pv, key_mask, obj_mask)
             new.append((key, value))
-        mean, std = self._head(x, features)
+        mean, std = self._head(x, features, actions[:, None])
         return mean, std, new

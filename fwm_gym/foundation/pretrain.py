@@ -1,14 +1,15 @@
 """``fwm-gym pretrain``: train the dynamics model from scratch on the universe of object worlds.
 
 One seed fixes everything: the universe's scenes (:func:`fwm_gym.foundation.universe.generate`),
-the validation scenes (a universe of the next seed), the initialisation and the batches. Each
-batch takes windows of ``context`` steps from random scenes at random offsets, and cuts each at
-a random step: the rows before the cut are the noisy observed centroids (flagged real), the rows
-from the cut on are the exact ones (flagged imagined), as in an imagined rollout, where the
-model reads its own smooth predictions after the reset's segmented frames. The target of every
-token is the object's exact next position; the loss is the Gaussian negative log-likelihood of
-the predicted displacement. The weights are saved with their config and training record as one
-``torch.save`` file, loadable by :func:`~fwm_gym.foundation.checkpoint.load_model`; the package ships the file that
+the validation scenes (a universe of the next seed), the initialisation and the batches. Two
+phases: teacher-forced one-step training (:func:`~fwm_gym.foundation.batches.training_batch`,
+the Gaussian negative log-likelihood of every token's next displacement), then open-loop
+training (:mod:`fwm_gym.foundation.rollout_loss`: the model's own rollouts from a few noisy
+rows, on the scenes' actions, with the teacher-forced loss beside it so that the predicted
+spread stays calibrated). The second phase is what makes the model read actions: their effect
+on one step is a sliver of the one-step loss, but it accumulates over a rollout. The weights
+are saved with their config and training record as one ``torch.save`` file, loadable by
+:func:`~fwm_gym.foundation.checkpoint.load_model`; the package ships the file that
 ``fwm-gym pretrain`` writes with its defaults (:data:`SHIPPED`).
 """
 
@@ -25,67 +26,15 @@ from typing import Any
 import numpy as np
 import torch
 
+from fwm_gym.foundation.batches import teacher_forced_losses, training_batch
 from fwm_gym.foundation.checkpoint import SHIPPED, WeightsError, load_model
-from fwm_gym.foundation.config import ModelConfig, PretrainConfig
-from fwm_gym.foundation.model import MOTION_SCALE, DynamicsTransformer, object_features
+from fwm_gym.foundation.config import PretrainConfig
+from fwm_gym.foundation.model import DynamicsTransformer
+from fwm_gym.foundation.rollout_loss import rollout_batch, rollout_losses
 
 __all__ = ["PretrainConfig", "SHIPPED", "WeightsError", "pretrain", "load_model", "training_batch"]
 
 log = logging.getLogger(__name__)
-
-
-def _action_codes(universe: Any, idx: np.ndarray, offsets: np.ndarray, length: int, config: ModelConfig) -> np.ndarray:
-    """``(B, length, A)`` action encodings of windows (see :func:`fwm_gym.foundation.model.action_features`)."""
-    t = offsets[:, None] + np.arange(length)[None]
-    disc = universe.discrete[idx[:, None], t]
-    cont = universe.continuous[idx[:, None], t]
-    is_disc = universe.is_discrete[idx][:, None]
-    out = np.zeros((len(idx), length, config.action_features), np.float32)
-    b, s = np.nonzero(is_disc & (disc >= 0))
-    out[b, s, disc[b, s]] = 1.0
-    out[b, s, -1] = 1.0
-    dims = min(cont.shape[-1], config.max_action_dims)
-    out[..., config.max_actions : config.max_actions + dims] = np.where(is_disc[..., None], 0.0, cont[..., :dims])
-    return out
-
-
-def training_batch(
-    universe: Any, idx: np.ndarray, rng: np.random.Generator, config: ModelConfig, imagined_fraction: float
-) -> dict[str, torch.Tensor]:
-    """Windows of ``config.context`` steps of the scenes ``idx`` as model inputs and targets."""
-    length = min(config.context, universe.xy.shape[1])
-    offsets = rng.integers(0, universe.xy.shape[1] - length + 1, size=len(idx))
-    t = offsets[:, None] + np.arange(length)[None]
-    noisy = universe.xy[idx[:, None], t].astype(float)
-    clean = universe.clean[idx[:, None], t].astype(float)
-    cut = np.where(rng.random(len(idx)) < imagined_fraction, rng.integers(1, length, size=len(idx)), length)
-    observed = np.arange(length)[None] < cut[:, None]
-    xy = np.where(observed[..., None, None], noisy, clean)
-    feats, ref, _ = object_features(xy, observed, universe.frame_size[idx])
-    target = clean[:, 1:] - ref[:, :-1]
-    slots = np.arange(config.max_objects)[None] < universe.n_objects[idx][:, None]
-    mask = np.isfinite(target).all(-1) & slots[:, None]
-    return {
-        "features": torch.from_numpy(feats),
-        "actions": torch.from_numpy(_action_codes(universe, idx, offsets, length, config)),
-        "slots": torch.from_numpy(slots),
-        "times": torch.ones(len(idx), length, dtype=torch.bool),
-        "target": torch.from_numpy(np.nan_to_num(target).astype(np.float32)),
-        "mask": torch.from_numpy(mask),
-    }
-
-
-def _losses(model: DynamicsTransformer, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(Gaussian NLL, squared error of the mean, squared error of constant velocity) per coordinate."""
-    mean, std = model(batch["features"], batch["actions"], batch["slots"], batch["times"])
-    mean, std = mean[:, :-1], std[:, :-1]
-    y, m = batch["target"], batch["mask"][..., None].expand_as(batch["target"]).float()
-    n = m.sum().clamp(min=1)
-    nll = ((0.5 * ((y - mean) / std) ** 2 + torch.log(std)) * m).sum() / n
-    mse = (((y - mean) ** 2) * m).sum() / n
-    cv = batch["features"][:, :-1, :, 5:7] * MOTION_SCALE  # the last motion, px
-    cv_mse = (((y - cv) ** 2) * m).sum() / n
-    return nll, mse, cv_mse
 
 
 def _validation(model: DynamicsTransformer, val: Any, config: PretrainConfig) -> dict[str, float]:
@@ -96,7 +45,7 @@ def _validation(model: DynamicsTransformer, val: Any, config: PretrainConfig) ->
         for start in range(0, len(val), 256):
             idx = np.arange(start, min(start + 256, len(val)))
             batch = training_batch(val, idx, rng, config.model, config.imagined_fraction)
-            totals += [float(x) * len(idx) for x in _losses(model, batch)]
+            totals += [float(x) * len(idx) for x in teacher_forced_losses(model, batch)]
     model.train()
     nll, mse, cv = totals / len(val)
     return {"val_nll": nll, "val_mse": mse, "val_cv_mse": cv, "val_mse_ratio": mse / max(cv, 1e-12)}
@@ -117,6 +66,74 @@ def _universe(n: int, steps: int, seed: int, jobs: int, cache: Path | None, prog
     return universe
 
 
+def _cosine(steps: int) -> Any:
+    """Linear warm-up over the first 5% of ``steps``, then cosine decay to 0."""
+    warm = max(1, steps // 20)
+
+    def rate(step: int) -> float:
+        if step < warm:
+            return (step + 1) / warm
+        return 0.5 * (1 + math.cos(math.pi * (step - warm) / max(1, steps - warm)))
+
+    return rate
+
+
+def _rollout_validation(model: DynamicsTransformer, val: Any, config: PretrainConfig) -> dict[str, float]:
+    """The open-loop error on the validation scenes (``m`` = 4 observed rows) against constant velocity's."""
+    rng = np.random.default_rng(config.seed + 2)
+    totals = np.zeros(2)
+    model.eval()
+    with torch.inference_mode():
+        for start in range(0, len(val), 250):
+            idx = np.arange(start, min(start + 250, len(val)))
+            losses = rollout_losses(model, rollout_batch(val, idx, rng, config.model, 4, config.rollout_horizon))
+            totals += [float(losses["model"]) * len(idx), float(losses["constant_velocity"]) * len(idx)]
+    model.train()
+    err, cv = totals / len(val)
+    return {"val_rollout": err, "val_rollout_cv": cv, "val_rollout_ratio": err / max(cv, 1e-12)}
+
+
+def _phase(
+    name: str,
+    model: DynamicsTransformer,
+    steps: int,
+    lr: float,
+    loss: Any,
+    validate: Any,
+    config: PretrainConfig,
+    device: str,
+    progress: bool,
+    log_every: int,
+) -> list[dict[str, float]]:
+    """``steps`` optimiser steps of ``loss()`` (AdamW, warm-up and cosine); the record of losses,
+    with ``validate()`` every ``4 * log_every`` steps and at the end."""
+    from tqdm.auto import trange
+
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=config.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, _cosine(steps))
+    record: list[dict[str, float]] = []
+    running = 0.0
+    t1 = time.perf_counter()
+    for step in trange(steps, desc=name, disable=not progress):
+        value = loss()
+        opt.zero_grad(set_to_none=True)
+        value.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        running += float(value.detach())
+        if (step + 1) % log_every == 0 or step + 1 == steps:
+            entry = {"phase": name, "step": step + 1, "train_loss": running / (log_every if (step + 1) % log_every == 0 else (step + 1) % log_every)}
+            running = 0.0
+            if (step + 1) % (4 * log_every) == 0 or step + 1 == steps:
+                entry.update(validate(model.cpu()))
+                model.to(device)
+            entry["seconds"] = time.perf_counter() - t1
+            record.append(entry)
+            log.info("pretrain %s", json.dumps(entry))
+    return record
+
+
 def pretrain(
     out: str | Path,
     config: PretrainConfig | None = None,
@@ -125,9 +142,15 @@ def pretrain(
     jobs: int = 1,
     progress: bool = True,
     log_every: int = 250,
+    init: str | Path | None = None,
 ) -> Path:
-    """Train the model from scratch with ``config``; writes ``out/dynamics.pt`` and
-    ``out/pretrain.json`` (the record: config, losses, times) and returns the weights' path."""
+    """Train the model with ``config``; writes ``out/dynamics.pt`` and ``out/pretrain.json``
+    (the record: config, losses, times) and returns the weights' path.
+
+    ``init``: weights to start from instead of the teacher-forced phase (a file that phase
+    wrote with the same recipe, or any other; the record names it); only the open-loop phase
+    then runs.
+    """
     config = config or PretrainConfig()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -139,44 +162,38 @@ def pretrain(
     t_data = time.perf_counter() - t0
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    model = DynamicsTransformer(config.model).to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    warm = max(1, config.steps // 20)
-
-    def rate(step: int) -> float:
-        if step < warm:
-            return (step + 1) / warm
-        return 0.5 * (1 + math.cos(math.pi * (step - warm) / max(1, config.steps - warm)))
-
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, rate)
-    from tqdm.auto import trange
-
-    record: list[dict[str, float]] = []
-    running = 0.0
     t1 = time.perf_counter()
-    for step in trange(config.steps, desc="pretrain", disable=not progress):
+    record: list[dict[str, float]] = []
+    both = lambda m: {**_validation(m, val, config), **_rollout_validation(m, val, config)}  # noqa: E731
+
+    def one_step() -> torch.Tensor:
         idx = rng.integers(0, len(universe), size=config.batch)
         batch = {k: v.to(device) for k, v in training_batch(universe, idx, rng, config.model, config.imagined_fraction).items()}
-        nll, _, _ = _losses(model, batch)
-        opt.zero_grad(set_to_none=True)
-        nll.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
-        sched.step()
-        running += float(nll.detach())
-        if (step + 1) % log_every == 0 or step + 1 == config.steps:
-            entry = {"step": step + 1, "train_nll": running / (log_every if (step + 1) % log_every == 0 else (step + 1) % log_every)}
-            running = 0.0
-            if (step + 1) % (4 * log_every) == 0 or step + 1 == config.steps:
-                entry.update(_validation(model.cpu(), val, config))
-                model.to(device)
-            entry["seconds"] = time.perf_counter() - t1
-            record.append(entry)
-            log.info("pretrain %s", json.dumps(entry))
+        return teacher_forced_losses(model, batch)[0]
+
+    if init is None:
+        model = DynamicsTransformer(config.model).to(device)
+        record += _phase("teacher", model, config.steps, config.lr, one_step, both, config, device, progress, log_every)
+    else:
+        model, _ = load_model(init)
+        if model.config != config.model:
+            raise ValueError(f"--init {init}: its model {model.config} is not the recipe's {config.model}")
+        model = model.to(device).train()
+    lo, hi = config.rollout_observed
+
+    def open_loop() -> torch.Tensor:
+        idx = rng.integers(0, len(universe), size=config.batch)
+        m = int(rng.integers(lo, hi + 1))
+        batch = {k: v.to(device) for k, v in rollout_batch(universe, idx, rng, config.model, m, config.rollout_horizon).items()}
+        return one_step() + config.rollout_weight * rollout_losses(model, batch)["model"]
+
+    if config.rollout_steps:
+        record += _phase("open-loop", model, config.rollout_steps, config.rollout_lr, open_loop, both, config, device, progress, log_every)
     model = model.cpu().eval()
     path = out / "dynamics.pt"
     meta = {
         "recipe": asdict(config),
+        "init": None if init is None else str(init),
         "device": device,
         "data_seconds": t_data,
         "train_seconds": time.perf_counter() - t1,
