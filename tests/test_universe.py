@@ -169,3 +169,28 @@ def test_scene_seeds_avoid_the_benchmarks():
         scene_seed(-1, 0)
     with pytest.raises(ValueError):
         scene_seed(0, 10**7)
+
+
+def test_the_mix_sets_policies_and_maps_in_every_worker():
+    from fwm_gym.foundation.universe import Mix
+
+    held = generate(40, steps=12, seed=5, jobs=2, mix=Mix(policies=(0.0, 1.0, 0.0, 0.0)))
+    discrete = held.discrete[held.is_discrete]
+    assert len(discrete) > 5 and (discrete == discrete[:, :1]).all()  # held: one action a scene
+    uniform = generate(40, steps=12, seed=5, mix=Mix(policies=(1.0, 0.0, 0.0, 0.0)))
+    d = uniform.discrete[uniform.is_discrete]
+    assert (d[:, 1:] != d[:, :-1]).mean() > 0.4
+    _assert_equal(generate(12, steps=8, seed=5), generate(12, steps=8, seed=5, mix=Mix()))  # the default mix is the old universe
+    with pytest.raises(ValueError, match="canonical"):
+        Mix(canonical=1.5)
+    with pytest.raises(ValueError, match="policy weights"):
+        Mix(policies=(0.0, 0.0, 0.0, 1.0))
+
+
+def test_pretrain_options_name_the_bad_mix(tmp_path):
+    from fwm_gym.cli import main
+
+    argv = ["-q", "pretrain", "--out", str(tmp_path), "--scenes", "4", "--steps", "1"]
+    with pytest.raises(SystemExit) as bad:
+        main([*argv, "--policies", "1,2"])
+    assert bad.value.code == 2

@@ -27,6 +27,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=d.steps, help="optimiser steps")
     p.add_argument("--batch", type=int, default=d.batch, help="windows per step")
     p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate")
+    p.add_argument("--canonical", type=float, default=d.canonical, help="share of discrete scenes whose indices keep their template's order")
+    p.add_argument(
+        "--policies",
+        default=",".join(f"{w:g}" for w in d.policies),
+        help="weights of the universe's uniform, held, sticky and feedback policies, comma-separated",
+    )
     p.add_argument("--rollout-steps", type=int, default=d.rollout_steps, help="optimiser steps of the open-loop phase (0: none)")
     p.add_argument("--rollout-lr", type=float, default=d.rollout_lr, help="the open-loop phase's peak learning rate")
     p.add_argument("--init", type=Path, default=None, help="start from these weights and run the open-loop phase only")
@@ -48,8 +54,19 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if args.rollout_steps < 0:
         raise ValueError(f"--rollout-steps: expected an integer >= 0, got {args.rollout_steps}")
     model = ModelConfig(d_model=args.d_model, layers=args.layers, action_head=args.action_head)
+    try:
+        policies = tuple(float(w) for w in args.policies.split(","))
+    except ValueError:
+        raise ValueError(f"--policies: expected 4 comma-separated numbers, got {args.policies!r}") from None
+    if len(policies) != 4:
+        raise ValueError(f"--policies: expected 4 comma-separated numbers, got {args.policies!r}")
+    from fwm_gym.foundation.scene_kit import Mix
+
+    Mix(args.canonical, policies)  # checks the ranges before the universe is drawn
     config = PretrainConfig(
         scenes=args.scenes,
+        canonical=args.canonical,
+        policies=policies,
         steps=args.steps,
         batch=args.batch,
         lr=args.lr,

@@ -12,7 +12,12 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-__all__ = ["ModelConfig", "PretrainConfig"]
+__all__ = ["ModelConfig", "PretrainConfig", "UNIVERSE_CANONICAL", "UNIVERSE_POLICIES"]
+
+UNIVERSE_CANONICAL = 0.5
+"""The default share of discrete scenes whose action indices keep their template's order."""
+UNIVERSE_POLICIES = (0.25, 0.1, 0.35, 0.3)
+"""The default weights of the universe's policies: uniform, held, sticky, feedback."""
 
 
 @dataclass(frozen=True)
@@ -66,6 +71,9 @@ class PretrainConfig:
         weight_decay: AdamW's.
         imagined_fraction: the fraction of windows cut into observed and imagined rows (the
             others are observed throughout).
+        canonical: the universe's share of discrete scenes whose action indices keep their
+            template's order (:class:`fwm_gym.foundation.scene_kit.Mix`).
+        policies: the weights of its uniform, held, sticky and feedback policies.
         rollout_steps: optimiser steps of the open-loop phase after the teacher-forced one
             (0: none).
         rollout_lr: its peak learning rate.
@@ -85,6 +93,8 @@ class PretrainConfig:
     lr: float = 2e-3
     weight_decay: float = 0.01
     imagined_fraction: float = 0.7
+    canonical: float = UNIVERSE_CANONICAL
+    policies: tuple[float, float, float, float] = UNIVERSE_POLICIES
     rollout_steps: int = 0
     rollout_lr: float = 3e-4
     rollout_horizon: int = 10

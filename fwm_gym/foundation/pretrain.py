@@ -51,14 +51,16 @@ def _validation(model: DynamicsTransformer, val: Any, config: PretrainConfig) ->
     return {"val_nll": nll, "val_mse": mse, "val_cv_mse": cv, "val_mse_ratio": mse / max(cv, 1e-12)}
 
 
-def _universe(n: int, steps: int, seed: int, jobs: int, cache: Path | None, progress: bool) -> Any:
-    from fwm_gym.foundation.universe import UniverseBatch, generate
+def _universe(n: int, steps: int, seed: int, jobs: int, cache: Path | None, progress: bool, config: PretrainConfig) -> Any:
+    from fwm_gym.foundation.universe import Mix, UniverseBatch, generate
 
-    path = cache / f"universe-s{seed}-n{n}-t{steps}.npz" if cache else None
+    mix = Mix(config.canonical, config.policies)
+    tag = "" if mix == Mix() else f"-c{mix.canonical:g}-p{'_'.join(f'{w:g}' for w in mix.policies)}"
+    path = cache / f"universe-s{seed}-n{n}-t{steps}{tag}.npz" if cache else None
     if path is not None and path.is_file():
         return UniverseBatch.load(path)
     t0 = time.perf_counter()
-    universe = generate(n, steps=steps, seed=seed, jobs=jobs, progress=progress)
+    universe = generate(n, steps=steps, seed=seed, jobs=jobs, progress=progress, mix=mix)
     log.info("universe of %d scenes (seed %d) generated in %.0f s", n, seed, time.perf_counter() - t0)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -157,8 +159,8 @@ def pretrain(
     if threads:
         torch.set_num_threads(threads)
     t0 = time.perf_counter()
-    universe = _universe(config.scenes, config.scene_steps, config.seed, jobs, out, progress)
-    val = _universe(config.val_scenes, config.scene_steps, config.seed + 1, jobs, out, progress)
+    universe = _universe(config.scenes, config.scene_steps, config.seed, jobs, out, progress, config)
+    val = _universe(config.val_scenes, config.scene_steps, config.seed + 1, jobs, out, progress, config)
     t_data = time.perf_counter() - t0
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)

@@ -5,22 +5,30 @@ template uses (walls, placing bodies, stepping the space at a frame rate).
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
 import pymunk
 
+from fwm_gym.foundation.config import UNIVERSE_CANONICAL, UNIVERSE_POLICIES
+
 __all__ = [
     "CANONICAL",
     "DIRS",
+    "POLICIES",
+    "Mix",
     "INF",
     "MAX_ACTIONS",
     "MAX_ACTION_DIMS",
     "Controls",
     "Raw",
     "add_walls",
+    "current_mix",
+    "mixed",
     "frame_dt",
     "new_space",
     "place",
@@ -29,8 +37,52 @@ __all__ = [
 
 MAX_ACTIONS = 8
 MAX_ACTION_DIMS = 3
-CANONICAL = 0.5
-"""The share of discrete scenes whose action indices keep their template's order."""
+CANONICAL = UNIVERSE_CANONICAL
+"""The share of discrete scenes whose action indices keep their template's order (the default mix)."""
+POLICIES = UNIVERSE_POLICIES
+"""The default weights of the policies: uniform, held, sticky, feedback (where a template has one)."""
+
+
+@dataclass(frozen=True)
+class Mix:
+    """What the universe's action maps and policies are drawn from (part of the pretraining recipe).
+
+    Attributes:
+        canonical: the share of discrete scenes whose indices keep their template's order.
+        policies: the weights of the uniform, held, sticky and feedback policies (the feedback
+            weight counts only in templates that have a feedback law).
+    """
+
+    canonical: float = CANONICAL
+    policies: tuple[float, float, float, float] = POLICIES
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.canonical <= 1.0:
+            raise ValueError(f"Expected canonical in [0, 1], got {self.canonical}")
+        if len(self.policies) != 4 or min(self.policies) < 0 or sum(self.policies[:3]) <= 0:
+            raise ValueError(f"Expected 4 policy weights >= 0 (uniform, held, sticky, feedback), not all of the first three 0, got {self.policies}")
+
+
+_DEFAULT_MIX = Mix()
+_MIX: contextvars.ContextVar[Mix | None] = contextvars.ContextVar("fwm_gym_universe_mix", default=None)
+
+
+def current_mix() -> Mix:
+    """The mix :class:`Controls` draws from: the default, or the one :func:`mixed` set."""
+    return _MIX.get() or _DEFAULT_MIX
+
+
+@contextlib.contextmanager
+def mixed(mix: Mix) -> Iterator[None]:
+    """Draw the scenes made inside the block from ``mix`` (the universe sets it per scene, so
+    that the templates keep their ``(rng, steps)`` signature)."""
+    token = _MIX.set(mix)
+    try:
+        yield
+    finally:
+        _MIX.reset(token)
+
+
 INF = float("inf")
 DIRS = np.array([(0, 0), (0, 1), (0, -1), (-1, 0), (1, 0), (1, 1), (-1, 1), (1, -1), (-1, -1)], float)  # stay, up, down, left, right, diagonals
 
@@ -61,7 +113,7 @@ class Controls:
 
     Discrete: ``n`` in 2..8 indices, each an effect drawn from ``prims`` (the ``core`` ones first, as the real
     environments have them; the rest may repeat or be no-ops), in the template's order in a share
-    :data:`CANONICAL` of the scenes and in random order in the others. Continuous: 1..3 dims, each driving
+    ``canonical`` of the scenes (:func:`current_mix`) and in random order in the others. Continuous: 1..3 dims, each driving
     at most one control with a random gain (some drive nothing). Policies: uniform, held, sticky (repeat the
     previous action with probability p in [0.5, 0.95]) and, where the template gives ``feedback``, its controller
     with random exploration.
@@ -86,7 +138,7 @@ class Controls:
             # Half the scenes keep the template's own order (the core effects first, in the order
             # the real environments of that kind number them); the others map every index to a
             # random effect, which only the history can tell.
-            self.canonical = bool(rng.random() < CANONICAL)
+            self.canonical = bool(rng.random() < current_mix().canonical)
             self.effects = prims[np.asarray(chosen)] if self.canonical else prims[rng.permutation(np.asarray(chosen))]
             self.n = n
         else:
@@ -99,7 +151,7 @@ class Controls:
                     self.gain[c, perm[c]] = scale[c] * rng.uniform(0.5, 1.5) * (-1.0 if rng.random() < 0.2 else 1.0)
             self.pinv = np.linalg.pinv(self.gain)
         kinds = ["uniform", "held", "sticky"] + (["feedback"] if feedback else [])
-        weights = np.array([0.25, 0.1, 0.35, 0.3][: len(kinds)])
+        weights = np.array(current_mix().policies[: len(kinds)], float)
         self.kind = kinds[int(rng.choice(len(kinds), p=weights / weights.sum()))]
         self.actions = self._random(self.kind if self.kind != "feedback" else ("uniform" if rng.random() < 0.5 else "sticky"))
         self.feedback = self.kind == "feedback"

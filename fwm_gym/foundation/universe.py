@@ -28,12 +28,14 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from fwm_gym.foundation.scene_kit import Mix, mixed
 from fwm_gym.foundation.scenes import MAX_ACTION_DIMS, MAX_ACTIONS, PROBABILITIES, SCENES, TEMPLATES, Raw
 
 __all__ = [
     "MAX_ACTIONS",
     "MAX_ACTION_DIMS",
     "MAX_OBJECTS",
+    "Mix",
     "TEMPLATES",
     "UNIVERSE_SEED",
     "UniverseBatch",
@@ -183,7 +185,7 @@ def _draw(rng: np.random.Generator, steps: int) -> tuple[int, Raw, tuple[int, in
     return template, raw, hw, _camera(rng, raw, hw)
 
 
-def generate_scene(scene_seed: int, steps: int) -> UniverseBatch:
+def generate_scene(scene_seed: int, steps: int, mix: Mix | None = None) -> UniverseBatch:
     """One scene (N = 1), determined by its seed.
 
     A scene whose physics blows up (a non-finite centroid, or one more than 10 frame sizes away) is drawn again
@@ -192,6 +194,7 @@ def generate_scene(scene_seed: int, steps: int) -> UniverseBatch:
     Args:
         scene_seed: the scene's seed (see :func:`scene_seed`).
         steps: the frames T, >= 2.
+        mix: what the action maps and policies are drawn from (default: :class:`Mix`'s defaults).
 
     Returns:
         The scene.
@@ -204,7 +207,8 @@ def generate_scene(scene_seed: int, steps: int) -> UniverseBatch:
         raise ValueError(f"Expected steps >= 2, got {steps}")
     for attempt in range(_REDRAWS):
         rng = np.random.default_rng(scene_seed if attempt == 0 else [scene_seed, attempt])
-        template, raw, (h, w), px = _draw(rng, steps)
+        with mixed(mix or Mix()):
+            template, raw, (h, w), px = _draw(rng, steps)
         if np.isfinite(px).all() and np.abs(px - np.array([w / 2, h / 2])).max() <= 10 * max(h, w):
             break
     else:  # pragma: no cover - a redraw practically always succeeds
@@ -245,12 +249,12 @@ def generate_scene(scene_seed: int, steps: int) -> UniverseBatch:
     )
 
 
-def _chunk(args: tuple[Sequence[int], int]) -> UniverseBatch:
-    seeds, steps = args
-    return UniverseBatch.concat(generate_scene(s, steps) for s in seeds)
+def _chunk(args: tuple[Sequence[int], int, Mix | None]) -> UniverseBatch:
+    seeds, steps, mix = args
+    return UniverseBatch.concat(generate_scene(s, steps, mix) for s in seeds)
 
 
-def generate(n: int, steps: int = 40, seed: int = 0, jobs: int = 1, progress: bool = False) -> UniverseBatch:
+def generate(n: int, steps: int = 40, seed: int = 0, jobs: int = 1, progress: bool = False, mix: Mix | None = None) -> UniverseBatch:
     """``n`` scenes of universe ``seed``: scene ``i`` from ``scene_seed(seed, i)``.
 
     Args:
@@ -259,6 +263,7 @@ def generate(n: int, steps: int = 40, seed: int = 0, jobs: int = 1, progress: bo
         seed: the universe's seed, >= 0.
         jobs: worker processes (a spawn-context Pool over chunks of scenes); the arrays are the same for any count.
         progress: show a tqdm bar.
+        mix: what the action maps and policies are drawn from (default: :class:`Mix`'s defaults).
 
     Returns:
         The scenes, in order.
@@ -272,7 +277,7 @@ def generate(n: int, steps: int = 40, seed: int = 0, jobs: int = 1, progress: bo
 
     seeds = [scene_seed(seed, i) for i in range(n)]
     size = max(1, min(500, math.ceil(n / (max(jobs, 1) * 8))))
-    chunks = [(seeds[i : i + size], steps) for i in range(0, n, size)]
+    chunks = [(seeds[i : i + size], steps, mix) for i in range(0, n, size)]
     parts: list[UniverseBatch] = []
     with tqdm(total=n, disable=not progress, unit="scene") as bar:
         if jobs <= 1 or len(chunks) == 1:
