@@ -8,7 +8,8 @@ step is embedded and added to every object's token of the step. A block attends 
 is near whom, the cart under the pole), then applies an MLP. The head gives, for every token,
 a Gaussian over the object's next displacement: the mean is the object's last motion plus a
 learned correction (so an untrained head is constant velocity), the standard deviation is
-learned. Nothing tells the model which world it is in: the dynamics and each action's effect
+learned; with ``ModelConfig(action_head=True)`` the head also gives each object a gain per
+action feature, and the action taken moves the mean by the gains times its encoding. Nothing tells the model which world it is in: the dynamics and each action's effect
 must be read from the history in its context.
 
 Example:
