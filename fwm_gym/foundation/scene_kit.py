@@ -135,9 +135,10 @@ class Controls:
         if self.is_discrete:
             n = int(rng.integers(2, MAX_ACTIONS + 1))
             chosen = list(np.asarray(core)[:n]) + list(rng.integers(0, len(prims), max(0, n - len(core))))
-            # Half the scenes keep the template's own order (the core effects first, in the order
-            # the real environments of that kind number them); the others map every index to a
-            # random effect, which only the history can tell.
+            # A share of the scenes (the mix's canonical, half by default) keep the template's own
+            # order (the core effects first, in the order the real environments of that kind
+            # number them); the others map every index to a random effect, which only the history
+            # can tell.
             self.canonical = bool(rng.random() < current_mix().canonical)
             self.effects = prims[np.asarray(chosen)] if self.canonical else prims[rng.permutation(np.asarray(chosen))]
             self.n = n
