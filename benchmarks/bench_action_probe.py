@@ -12,7 +12,12 @@ positional error at the horizon is printed beside it.
 ``N`` fresh scenes (``--universe-seed``, 2 by default; pretraining uses 0 and 1) whose actions are discrete, the
 one-step squared error of the imagined (exact-history) rows with the scenes' own actions and
 with the actions of other scenes (shuffled across scenes). A model that reads actions is worse
-with shuffled ones.
+with shuffled ones. A second table asks it of the scenes' counterfactual branches (each branch
+step stepped under every action, ``generate(..., branches=4)``): per template, the error of the
+predicted action effects (the branches' differences, from one history of ``--branch-history``
+noisy rows) over an action-blind model's, summed over the histories (1: blind, 0: every effect
+exact; above 1: effects predicted that are not there), with a reference row that needs no
+model (discrete actions: the mean motion that followed the same action in the history).
 
     python benchmarks/bench_action_probe.py --worlds cartpole,gym_cartpole --resets 20 --seed 50000 \
         --predictors constant-velocity,pretrained --universe 1000
@@ -63,14 +68,14 @@ def _imagine(predictor: object, world: str, history: np.ndarray, actions: list[i
     return np.asarray(hist[len(history) :])
 
 
-def _universe_table(names: list[str], n: int, seed: int) -> None:
+def _universe_table(names: list[str], n: int, seed: int, history: int) -> None:
     import torch
 
     from fwm_gym.foundation.batches import training_batch
     from fwm_gym.foundation.checkpoint import load_model
     from fwm_gym.foundation.universe import TEMPLATES, generate
 
-    universe = generate(n, steps=40, seed=seed)
+    universe = generate(n, steps=40, seed=seed, branches=4)
     print(f"\n## universe: {n} fresh scenes (seed {seed}), discrete actions; one-step MSE px^2 of imagined rows, own / shuffled actions")
     print("| weights | " + " | ".join(TEMPLATES) + " |")
     print("|---" * (len(TEMPLATES) + 1) + "|")
@@ -89,6 +94,54 @@ def _universe_table(names: list[str], n: int, seed: int) -> None:
                     errs.append(float(((mean[:, :-1] - b["target"]) ** 2).sum(-1)[imagined].mean()))
             cells.append(f"{errs[0]:.4f} / {errs[1]:.4f}")
         print(f"| {name} | " + " | ".join(cells) + " |")
+    _branch_table(names, universe, history)
+
+
+_LOOKUP = "lookup: the mean motion after each action in the history"
+
+
+def _lookup(b: dict) -> object:
+    """A reference without a model: each alternative's next motion is the mean of the motions
+    that followed the same action in the history (all motions where it was never taken)."""
+    import torch
+
+    from fwm_gym.foundation.model import MOTION_SCALE
+
+    motion = b["features"][:, 1:, :, 5:7] * MOTION_SCALE  # (R, L - 1, K, 2): the motion row s's action caused
+    taken = b["actions"][:, :-1, :8].argmax(-1)  # (R, L - 1)
+    now = b["actions"][:, -1, :8].argmax(-1)  # (R,)
+    same = (taken == now[:, None]).float()[..., None, None]
+    mean_all = motion.mean(1)
+    n = same.sum(1)
+    return torch.where(n > 0, (motion * same).sum(1) / n.clamp(min=1), mean_all)
+
+
+def _branch_table(names: list[str], universe: object, history: int) -> None:
+    import torch
+
+    from fwm_gym.foundation.batches import branch_batch, branch_effects
+    from fwm_gym.foundation.checkpoint import load_model
+    from fwm_gym.foundation.universe import TEMPLATES
+
+    kinds = [(t, d) for t in range(len(TEMPLATES)) for d in (True, False)]
+    print(f"\n## universe branches: effect error / an action-blind model's, histories of {history} noisy rows (d: discrete, c: continuous)")
+    print("| weights | " + " | ".join(f"{TEMPLATES[t]} {'d' if d else 'c'}" for t, d in kinds) + " |")
+    print("|---" * (len(kinds) + 1) + "|")
+    for name in [*names, _LOOKUP]:
+        model, _ = load_model(None if name == _LOOKUP else name.partition(":")[2] or None)
+        cells = []
+        for template, discrete in kinds:
+            idx = np.nonzero((universe.template == template) & (universe.is_discrete == discrete))[0]  # type: ignore[attr-defined]
+            b = branch_batch(universe, idx, np.random.default_rng(0), model.config, 0.0, history)
+            if b is None or (name == _LOOKUP and not discrete):
+                cells.append("-")
+                continue
+            with torch.inference_mode():
+                mean = _lookup(b) if name == _LOOKUP else model(b["features"], b["actions"], b["slots"], b["times"])[0][:, -1]
+            dp, dt = branch_effects(mean, b)
+            blind = float((dt**2).sum())
+            cells.append(f"{float(((dp - dt) ** 2).sum()) / blind:.3f}" if blind > 0 else "-")
+        print(f"| {name} | " + " | ".join(cells) + " |")
 
 
 def main() -> None:
@@ -101,10 +154,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=50000)
     ap.add_argument("--universe", type=int, default=0, help="fresh universe scenes for the in-universe table (0: none)")
     ap.add_argument("--universe-seed", type=int, default=2, help="their universe seed (pretraining uses 0 and 1)")
+    ap.add_argument("--branch-history", type=int, default=8, help="noisy rows before each branch in the branch table")
     args = ap.parse_args()
     headless_pygame()
     if args.universe:
-        _universe_table([p for p in args.predictors.split(",") if p.startswith("pretrained")], args.universe, args.universe_seed)
+        _universe_table([p for p in args.predictors.split(",") if p.startswith("pretrained")], args.universe, args.universe_seed, args.branch_history)
     for world in args.worlds.split(","):
         w = get_world(world)
         n_actions = int(gym.make(w.real_id).action_space.n)

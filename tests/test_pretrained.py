@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import fwm_gym  # noqa: F401  (registers the ids)
-from fwm_gym.foundation.model import DynamicsTransformer, ModelConfig, encode
+from fwm_gym.foundation.model import MOTION_SCALE, DynamicsTransformer, ModelConfig, encode
 from fwm_gym.foundation.pretrain import SHIPPED, WeightsError, load_model, training_batch
 from fwm_gym.foundation.universe import generate, scene_seed
 from fwm_gym.predict import PredictionRequest, make_predictor
@@ -153,7 +153,7 @@ def test_the_open_loop_phase_starts_from_given_weights_of_the_same_shape(tmp_pat
 
     small = PretrainConfig(scenes=40, val_scenes=20, steps=2, batch=4, rollout_steps=0, model=ModelConfig(d_model=32, heads=2, layers=1))
     first = pretrain(tmp_path / "a", small, progress=False)
-    second = pretrain(tmp_path / "b", replace(small, rollout_steps=2), progress=False, init=first)
+    second = pretrain(tmp_path / "b", replace(small, steps=0, rollout_steps=2), progress=False, init=first)
     record = json.loads((tmp_path / "b" / "pretrain.json").read_text())
     assert record["init"] == str(first) and [e["phase"] for e in record["log"]] == ["open-loop"]
     assert not torch.equal(load_model(first)[0].head.weight, load_model(second)[0].head.weight)
@@ -190,11 +190,16 @@ def test_missing_weights_are_one_clear_error(tmp_path):
     assert SHIPPED.is_file()
 
 
-def _random_action_head_weights(path):
-    """A small model with the action head and a random (non-zero) head, saved as a pretrain file."""
+def _random_action_head_weights(path, action_fit=False):
+    """A small model with the action head and a random (non-zero) head (and action fit), saved
+    as a pretrain file."""
     torch.manual_seed(0)
-    model = DynamicsTransformer(ModelConfig(d_model=32, heads=2, layers=2, action_head=True))
+    model = DynamicsTransformer(ModelConfig(d_model=32, heads=2, layers=2, action_head=True, action_fit=action_fit))
     torch.nn.init.normal_(model.head.weight, std=0.05)
+    if action_fit:
+        for layer in (model.fit_in, model.fit_gate):
+            torch.nn.init.normal_(layer.weight, std=0.1)
+            torch.nn.init.normal_(layer.bias, std=0.1)
     torch.save({"format": 1, "config": model.config.to_dict(), "state_dict": model.state_dict(), "meta": {}}, path)
     return path
 
@@ -207,14 +212,20 @@ def test_the_action_head_moves_the_mean_by_the_action_taken(tmp_path):
     assert np.abs(left - right).max() > 1e-3  # only the last action differs
     old = load_model(None)[0]
     assert not old.config.action_head and old.head.out_features == 4  # weights from before the head still load
+    fitted = _random_action_head_weights(tmp_path / "fit.pt", action_fit=True)
+    p = make_predictor(f"pretrained:{fitted}", load_spec("cartpole_pymunk"))
+    hist = np.array([[[70.0 + t * t / 2, 80.0], [70.0, 60.0]] for t in range(6)])
+    earlier = [p.predict([_request(hist, [a, 1, 0, 1, 0, 1])])[0].xy for a in (0, 1)]
+    assert np.abs(earlier[0] - earlier[1]).max() > 1e-3  # an earlier action counts too, through the fit
 
 
-@pytest.mark.parametrize("weights", ["shipped", "action_head"])
+@pytest.mark.parametrize("weights", ["shipped", "action_head", "action_fit"])
 def test_cached_steps_give_the_answers_of_whole_windows(weights, tmp_path):
     # Rollouts that grow one row a step, past two moves of the window (rows 33 and 49): the
     # cached path (one new row per step) against whole windows every step.
     spec = load_spec("cartpole_pymunk")
-    name = "pretrained" if weights == "shipped" else f"pretrained:{_random_action_head_weights(tmp_path / 'ah.pt')}"
+    made = None if weights == "shipped" else _random_action_head_weights(tmp_path / "ah.pt", action_fit=weights == "action_fit")
+    name = "pretrained" if made is None else f"pretrained:{made}"
     cached, whole = (make_predictor(name, spec, cache=c) for c in (True, False))
     rng = np.random.default_rng(3)
     starts = [np.cumsum(rng.normal(0, 1, (t, 2, 2)), 0) + [[60.0, 50.0], [60.0, 30.0]] for t in (1, 4, 20)]
@@ -253,3 +264,88 @@ def test_finetune_adapts_the_pretrained_model_on_collected_sequences(tmp_path, c
     p = make_predictor(f"pretrained:{out}", load_spec("cartpole_pymunk"))
     hist = np.array([[[70.0, 80.0], [70.0, 60.0]]] * 4)
     assert np.isfinite(p.predict([_request(hist, [0, 1, 0, 1])])[0].xy).all()
+
+
+def test_the_branch_loss_is_zero_for_exact_effects_and_near_one_when_blind():
+    from fwm_gym.foundation.batches import branch_batch, branch_losses
+    from fwm_gym.foundation.config import ModelConfig
+    from fwm_gym.foundation.model import DynamicsTransformer
+    from fwm_gym.foundation.universe import generate
+
+    universe = generate(30, steps=16, seed=4, branches=2)
+    config = ModelConfig(d_model=32, heads=2, layers=1, action_head=True)
+    batch = branch_batch(universe, np.arange(30), np.random.default_rng(0), config, 0.7, 6)
+    assert batch is not None
+    rows = len(batch["group"])
+    assert batch["features"].shape[:2] == (rows, 6) and batch["actions"].shape == (rows, 6, config.action_features)
+    # one history per scene with a branch late enough, repeated once per alternative, which differ only in the last action
+    g = batch["group"].numpy()
+    for r in np.flatnonzero(g[1:] == g[:-1]) + 1:
+        assert torch.equal(batch["features"][r], batch["features"][r - 1]) and torch.equal(batch["actions"][r, :-1], batch["actions"][r - 1, :-1])
+    blind = DynamicsTransformer(config)  # the zero head: every alternative gets the last motion
+    with torch.no_grad():
+        nll, effect, reference = branch_losses(blind, batch)
+    assert torch.isfinite(nll) and 0.2 < float(effect) < 1.0 and float(effect) == pytest.approx(float(reference))
+
+    class Exact(torch.nn.Module):  # the exact effects, to check the loss's zero
+        def forward(self, features, actions, slots, times):
+            mean = torch.zeros(*features.shape[:3], 2)
+            mean[:, -1] = batch["target"]
+            return mean, torch.ones_like(mean)
+
+    assert float(branch_losses(Exact(), batch)[1]) < 1e-6 < float(reference)  # type: ignore[arg-type]
+
+
+def test_pretraining_on_branches_records_their_validation(tmp_path, capsys):
+    from fwm_gym.cli import main
+
+    argv = ["-q", "pretrain", "--out", str(tmp_path), "--scenes", "40", "--steps", "3", "--batch", "4", "--d-model", "32", "--layers", "1"]
+    assert main([*argv, "--action-head", "--branches", "2"]) == 0
+    record = json.loads((tmp_path / "pretrain.json").read_text())
+    assert record["recipe"]["branches"] == 2 and 0 < record["final"]["val_branch_ratio"] < 10
+    assert any(p.name.endswith("-b2.npz") for p in tmp_path.iterdir())
+    with pytest.raises(SystemExit) as nothing:
+        main([*argv[:-6], "--steps", "0"])
+    assert nothing.value.code == 2 and "trains nothing" in capsys.readouterr().err
+
+
+def test_a_model_given_the_action_fit_starts_from_one_without_it(tmp_path):
+    from fwm_gym.foundation.config import ModelConfig, PretrainConfig
+    from fwm_gym.foundation.pretrain import _initial
+
+    without = _random_action_head_weights(tmp_path / "a.pt")
+    shape = load_model(without)[0].config
+    grown = _initial(without, PretrainConfig(model=replace(shape, action_fit=True)))
+    assert grown.config.action_fit and not grown.fit_in.weight.any() and not grown.fit_gate.weight.any()
+    enc = encode([np.cumsum(np.ones((6, 2, 2)), 0) + 40], [[0, 1, 1, 0, 1, 0]], [(96, 96)], [4], shape)
+    with torch.no_grad():
+        a = load_model(without)[0](enc.features, enc.actions, enc.slots, enc.times)[0]
+        b = grown.eval()(enc.features, enc.actions, enc.slots, enc.times)[0]
+    torch.testing.assert_close(a, b)  # the zero input changes nothing until it is trained
+    with pytest.raises(ValueError, match="not the recipe"):
+        _initial(without, PretrainConfig(model=ModelConfig(d_model=32, heads=2, layers=2, action_head=False, action_fit=True)))
+
+
+def test_the_action_fit_reads_an_action_effect_from_the_window():
+    from fwm_gym.foundation.action_fit import action_fit
+
+    # a pushed body: each step's motion changes by +1 px under action 1 and -1 px under action 0
+    rng = np.random.default_rng(0)
+    acts = list(rng.integers(0, 2, 12))
+    x, v, xs = 50.0, 0.0, []
+    for a in acts:
+        xs.append(x)
+        v += 1.0 if a else -1.0
+        x += v
+    hist = np.stack([np.array(xs), np.full(12, 40.0)], -1)[:, None]  # (T, 1, 2)
+    config = ModelConfig()
+    for last in (0, 1):
+        enc = encode([hist], [[*acts[:-1], last]], [(200, 400)], [12], config)
+        fit = action_fit(enc.features, enc.actions, enc.times)[0, -1, 0].numpy()
+        assert fit[0] * MOTION_SCALE == pytest.approx(1.0 if last else -1.0, abs=0.15) and abs(fit[1]) < 1e-3
+        assert fit[2] == pytest.approx(np.log1p(10))  # pairs 1..10 end by the last row
+    # causal: a row's fit does not change with what comes after it
+    enc = encode([hist], [acts], [(200, 400)], [12], config)
+    cut = encode([hist[:6]], [acts[:6]], [(200, 400)], [6], config)
+    full, part = (action_fit(e.features, e.actions, e.times)[0] for e in (enc, cut))
+    torch.testing.assert_close(full[:6], part)

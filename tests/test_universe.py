@@ -194,3 +194,53 @@ def test_pretrain_options_name_the_bad_mix(tmp_path):
     with pytest.raises(SystemExit) as bad:
         main([*argv, "--policies", "1,2"])
     assert bad.value.code == 2
+
+
+def test_branches_step_one_state_under_every_action():
+    plain = generate(40, steps=16, seed=5)
+    branched = generate(40, steps=16, seed=5, branches=3)
+    assert branched.branch_t.shape == (40, 3) and branched.branch_next.shape == (40, 3, MAX_ACTIONS, MAX_OBJECTS, 2)
+    for name in ("discrete", "continuous", "n_objects", "template", "frame_size", "present"):
+        np.testing.assert_array_equal(getattr(plain, name), getattr(branched, name), err_msg=name)
+    # the scene goes on as without branches, but for the solver's warm start
+    assert np.nanmax(np.abs(plain.clean - branched.clean)) < 0.5
+    checked = spread = 0
+    for i in range(40):
+        times = branched.branch_t[i]
+        assert len(set(times)) == 3 and ((times >= 1) & (times <= 14)).all()
+        k = branched.n_objects[i]
+        for b, t in enumerate(times):
+            nxt = branched.branch_next[i, b]
+            if branched.is_discrete[i]:
+                alive = branched.branch_discrete[i, b] >= 0
+                assert list(branched.branch_discrete[i, b, alive]) == list(range(branched.n_actions[i]))
+                # the branch under the action the scene took is the scene's own next frame
+                np.testing.assert_allclose(nxt[branched.discrete[i, t], :k], branched.clean[i, t + 1, :k], atol=0.05)
+                spread += float(np.nanmax(np.abs(nxt[alive, :k] - nxt[alive, :k].mean(0))) > 1e-3)
+                checked += 1
+            else:
+                alive = np.isfinite(nxt).any((-1, -2))
+                assert alive.sum() == 4 and np.abs(branched.branch_continuous[i, b, alive]).max() <= 1.0
+            assert np.isfinite(nxt[alive, :k]).all() and np.isnan(nxt[~alive]).all() and np.isnan(nxt[:, k:]).all()
+    assert checked > 20 and spread / checked > 0.5  # most actions do something a frame later
+
+
+def test_a_universe_file_from_before_the_branches_loads_without_them(tmp_path):
+    old = generate(5, steps=8, seed=2)
+    np.savez_compressed(tmp_path / "old.npz", **{n: getattr(old, n) for n in old.__dataclass_fields__ if not n.startswith("branch_")})
+    back = UniverseBatch.load(tmp_path / "old.npz")
+    assert back.branch_t.shape == (5, 0) and back.branch_next.shape == (5, 0, MAX_ACTIONS, MAX_OBJECTS, 2)
+    _assert_equal(back, old)
+
+
+def test_the_mix_sets_the_observation_noise():
+    from fwm_gym.foundation.universe import Mix
+
+    quiet = generate(60, steps=10, seed=6, mix=Mix(jitter=0.0))
+    seen = quiet.present
+    assert np.abs(quiet.xy[seen] - quiet.clean[seen]).max() <= 0.25  # only the rounding to 0.5 or 0.125 px is left
+    noisy = generate(60, steps=10, seed=6)
+    assert np.nanmax(np.abs(noisy.xy - noisy.clean)) > 0.5
+    np.testing.assert_array_equal(quiet.clean, noisy.clean)  # the scenes themselves are the same
+    with pytest.raises(ValueError, match="jitter"):
+        Mix(jitter=-1.0)

@@ -24,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="folder for dynamics.pt, pretrain.json and the generated universe")
     p.add_argument("--seed", type=int, default=d.seed, help="the one seed (universe, initialisation, batches)")
     p.add_argument("--scenes", type=int, default=d.scenes, help="training scenes of the universe")
-    p.add_argument("--steps", type=int, default=d.steps, help="optimiser steps")
+    p.add_argument("--steps", type=int, default=d.steps, help="optimiser steps of the teacher-forced phase (0: none, with --init)")
     p.add_argument("--batch", type=int, default=d.batch, help="windows per step")
     p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate")
     p.add_argument("--canonical", type=float, default=d.canonical, help="share of discrete scenes whose indices keep their template's order")
@@ -33,12 +33,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=",".join(f"{w:g}" for w in d.policies),
         help="weights of the universe's uniform, held, sticky and feedback policies, comma-separated",
     )
+    p.add_argument("--jitter", type=float, default=d.jitter, help="the universe's largest observation noise, px")
     p.add_argument("--rollout-steps", type=int, default=d.rollout_steps, help="optimiser steps of the open-loop phase (0: none)")
     p.add_argument("--rollout-lr", type=float, default=d.rollout_lr, help="the open-loop phase's peak learning rate")
-    p.add_argument("--init", type=Path, default=None, help="start from these weights and run the open-loop phase only")
+    p.add_argument("--init", type=Path, default=None, help="start from these weights (of the same shape) instead of a fresh initialisation")
+    p.add_argument("--branches", type=int, default=d.branches, help="steps of each scene also stepped under every other action, trained on (0: none)")
+    p.add_argument("--branch-weight", type=float, default=d.branch_weight, help="the weight of the branches' relative effect error")
     p.add_argument("--d-model", type=int, default=d.model.d_model, help="token width")
     p.add_argument("--layers", type=int, default=d.model.layers, help="transformer blocks")
     p.add_argument("--action-head", action="store_true", default=d.model.action_head, help="the head gives each object a gain per action feature")
+    p.add_argument(
+        "--action-fit", action="store_true", default=d.model.action_fit, help="every row also reads an in-context fit of the actions' effects"
+    )
     p.add_argument("--device", default="cpu", help="torch device (cuda where a GPU is lent)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--jobs", type=int, default=1, help="processes generating the universe")
@@ -48,12 +54,15 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     """``fwm-gym pretrain`` on parsed arguments."""
     from fwm_gym.foundation.pretrain import pretrain
 
-    for name in ("scenes", "steps", "batch", "d_model", "layers", "jobs"):
+    for name in ("scenes", "batch", "d_model", "layers", "jobs"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')}: expected an integer >= 1, got {getattr(args, name)}")
-    if args.rollout_steps < 0:
-        raise ValueError(f"--rollout-steps: expected an integer >= 0, got {args.rollout_steps}")
-    model = ModelConfig(d_model=args.d_model, layers=args.layers, action_head=args.action_head)
+    for name in ("steps", "rollout_steps", "branches"):
+        if getattr(args, name) < 0:
+            raise ValueError(f"--{name.replace('_', '-')}: expected an integer >= 0, got {getattr(args, name)}")
+    if args.steps == 0 and (args.init is None or args.rollout_steps == 0):
+        raise ValueError("--steps 0 trains nothing unless --init gives weights and --rollout-steps is above 0")
+    model = ModelConfig(d_model=args.d_model, layers=args.layers, action_head=args.action_head, action_fit=args.action_fit)
     try:
         policies = tuple(float(w) for w in args.policies.split(","))
     except ValueError:
@@ -62,16 +71,19 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         raise ValueError(f"--policies: expected 4 comma-separated numbers, got {args.policies!r}")
     from fwm_gym.foundation.scene_kit import Mix
 
-    Mix(args.canonical, policies)  # checks the ranges before the universe is drawn
+    Mix(args.canonical, policies, args.jitter)  # checks the ranges before the universe is drawn
     config = PretrainConfig(
         scenes=args.scenes,
         canonical=args.canonical,
         policies=policies,
+        jitter=args.jitter,
         steps=args.steps,
         batch=args.batch,
         lr=args.lr,
         rollout_steps=args.rollout_steps,
         rollout_lr=args.rollout_lr,
+        branches=args.branches,
+        branch_weight=args.branch_weight,
         seed=args.seed,
         model=model,
     )

@@ -39,6 +39,7 @@ def load_model(path: str | Path | None = None) -> tuple[DynamicsTransformer, dic
     blob = torch.load(path, map_location="cpu", weights_only=True)
     if blob.get("format") != 1:
         raise ValueError(f"{path} is not a fwm-gym pretrained dynamics file (format {blob.get('format')!r})")
-    model = DynamicsTransformer(ModelConfig(**{"action_head": False, **blob["config"]}))  # files from before the action head lack the key
+    # files from before the action head and the fit lack their keys
+    model = DynamicsTransformer(ModelConfig(**{"action_head": False, "action_fit": False, **blob["config"]}))
     model.load_state_dict(blob["state_dict"])
     return model.eval(), blob.get("meta", {})

@@ -36,6 +36,10 @@ class ModelConfig:
         action_head: the head also gives, per object, a gain for every action feature, and the
             action about to be taken moves the mean by those gains times its encoding (the
             effect of each action inferred from the context; off in weights trained before it).
+        action_fit: every row also reads an in-context least-squares fit of its object's change
+            of motion on the actions over the window so far
+            (:func:`fwm_gym.foundation.model.action_fit`), and the head adds the fit's
+            prediction for the action about to be taken, gated (off in weights trained before it).
     """
 
     d_model: int = 64
@@ -47,6 +51,7 @@ class ModelConfig:
     max_action_dims: int = 3
     min_std: float = 0.01
     action_head: bool = False
+    action_fit: bool = False
 
     @property
     def action_features(self) -> int:
@@ -74,6 +79,7 @@ class PretrainConfig:
         canonical: the universe's share of discrete scenes whose action indices keep their
             template's order (:class:`fwm_gym.foundation.scene_kit.Mix`).
         policies: the weights of its uniform, held, sticky and feedback policies.
+        jitter: the largest standard deviation of its observation noise, px.
         rollout_steps: optimiser steps of the open-loop phase after the teacher-forced one
             (0: none).
         rollout_lr: its peak learning rate.
@@ -81,6 +87,12 @@ class PretrainConfig:
         rollout_observed: the range of noisy observed rows a rollout starts from (drawn per
             batch, both ends included).
         rollout_weight: the open-loop error's weight beside the teacher-forced loss.
+        branches: steps of each scene also stepped under every other action (the universe's
+            counterfactual branches; 0: none, and no branch loss).
+        branch_weight: the weight of the branches' relative effect error beside the
+            teacher-forced loss (:func:`fwm_gym.foundation.batches.branch_losses`).
+        branch_scenes: scenes whose branches are in each step's batch.
+        branch_length: the range of history rows before a branch (drawn per batch).
         seed: the one seed.
         model: the model's shape.
     """
@@ -95,10 +107,15 @@ class PretrainConfig:
     imagined_fraction: float = 0.7
     canonical: float = UNIVERSE_CANONICAL
     policies: tuple[float, float, float, float] = UNIVERSE_POLICIES
+    jitter: float = 0.5
     rollout_steps: int = 0
     rollout_lr: float = 3e-4
     rollout_horizon: int = 10
     rollout_observed: tuple[int, int] = (2, 8)
     rollout_weight: float = 1.0
+    branches: int = 0
+    branch_weight: float = 1.0
+    branch_scenes: int = 16
+    branch_length: tuple[int, int] = (2, 16)
     seed: int = 0
     model: ModelConfig = field(default_factory=ModelConfig)

@@ -9,8 +9,11 @@ is near whom, the cart under the pole), then applies an MLP. The head gives, for
 a Gaussian over the object's next displacement: the mean is the object's last motion plus a
 learned correction (so an untrained head is constant velocity), the standard deviation is
 learned; with ``ModelConfig(action_head=True)`` the head also gives each object a gain per
-action feature, and the action taken moves the mean by the gains times its encoding. Nothing tells the model which world it is in: the dynamics and each action's effect
-must be read from the history in its context.
+action feature, and the action taken moves the mean by the gains times its encoding; with
+``action_fit=True`` every token also reads an in-context least-squares fit of its object's
+change of motion on the actions (:mod:`fwm_gym.foundation.action_fit`), and the head adds the
+fit's prediction, gated. Nothing tells the model which world it is in: the dynamics and each
+action's effect must be read from the history in its context.
 
 Example:
     >>> import numpy as np
@@ -34,9 +37,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from fwm_gym.foundation.action_fit import action_fit
 from fwm_gym.foundation.config import ModelConfig
 
-__all__ = ["ModelConfig", "Encoded", "DynamicsTransformer", "encode", "action_features", "OBJECT_FEATURES", "MOTION_SCALE"]
+__all__ = ["ModelConfig", "Encoded", "DynamicsTransformer", "action_features", "encode", "OBJECT_FEATURES", "MOTION_SCALE"]
 
 OBJECT_FEATURES = 9  # present, observed, has motion, x, y, dx, dy, width, height
 MOTION_SCALE = 4.0  # pixels per unit of the motion features (typical motions are 0.1-6 px a step)
@@ -263,6 +267,12 @@ class DynamicsTransformer(nn.Module):
         d = config.d_model
         self.obj_in = nn.Linear(OBJECT_FEATURES, d)
         self.act_in = nn.Linear(config.action_features, d)
+        if config.action_fit:
+            self.fit_in = nn.Linear(3, d)
+            self.fit_gate = nn.Linear(d, 2)
+            for layer in (self.fit_in, self.fit_gate):  # zero: a model it is added to starts as the one without
+                nn.init.zeros_(layer.weight)
+                nn.init.zeros_(layer.bias)
         self.time_pos = nn.Embedding(config.context, d)
         self.slot_pos = nn.Embedding(config.max_objects, d)
         self.blocks = nn.ModuleList(_Block(d, config.heads) for _ in range(config.layers))
@@ -280,6 +290,9 @@ class DynamicsTransformer(nn.Module):
         first = (~times).sum(1, keepdim=True)  # front padding: positions count from the first real step
         pos = (torch.arange(t, device=times.device)[None] - first).clamp(min=0)
         x = self.obj_in(features) + self.act_in(actions)[:, :, None] + self.time_pos(pos)[:, :, None] + self.slot_pos.weight[None, None, :k]
+        fit = action_fit(features, actions, times) if self.config.action_fit else None
+        if fit is not None:
+            x = x + self.fit_in(fit)
         causal = torch.ones(t, t, dtype=torch.bool, device=features.device).tril()
         # Time attention: the own past of each object, real steps only (each step sees itself,
         # so that a padded step has a key); object attention: the slots that hold an object.
@@ -288,21 +301,34 @@ class DynamicsTransformer(nn.Module):
         obj_mask = slots[:, None, None, :].expand(b, t, 1, k).reshape(b * t, 1, 1, k)
         for block in self.blocks:
             x = block(x, time_mask, obj_mask, kv)
-        return self._head(x, features, actions[:, :, None])
+        return self._head(x, features, actions[:, :, None], fit)
 
-    def _head(self, x: torch.Tensor, features: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``actions``: the step's action encoding, broadcastable to ``x``'s object tokens."""
-        out = self.head(self.norm(x))
+    def _head(
+        self, x: torch.Tensor, features: torch.Tensor, actions: torch.Tensor, fit: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``actions``: the step's action encoding, broadcastable to ``x``'s object tokens;
+        ``fit``: :func:`action_fit` of the tokens (where the model reads it)."""
+        x = self.norm(x)
+        out = self.head(x)
         motion = features[..., 5:7] * MOTION_SCALE
         mean = motion + out[..., :2]
         if self.config.action_head:
             gains = out[..., 4:].unflatten(-1, (2, self.config.action_features))
             mean = mean + (gains * actions[..., None, :]).sum(-1)
+        if fit is not None:  # the in-context fit's predicted change of motion, gated per coordinate
+            mean = mean + self.fit_gate(x) * fit[..., :2] * MOTION_SCALE
         std = F.softplus(out[..., 2:4] + math.log(math.e - 1)) * 0.5 + self.config.min_std
         return mean, std
 
     def step(
-        self, features: torch.Tensor, actions: torch.Tensor, slots: torch.Tensor, pos: torch.Tensor, past: list, past_len: torch.Tensor
+        self,
+        features: torch.Tensor,
+        actions: torch.Tensor,
+        slots: torch.Tensor,
+        pos: torch.Tensor,
+        past: list,
+        past_len: torch.Tensor,
+        fit: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, list]:
         """The next row of each of ``B`` windows whose earlier rows' keys and values are cached.
 
@@ -313,6 +339,8 @@ class DynamicsTransformer(nn.Module):
             past: per block, the cached ``(keys, values)``, each ``(B, K, heads, L, dh)`` (``L``:
                 the longest; a row's ``past_len`` first are its own).
             past_len: ``(B,)`` cached rows of each window.
+            fit: ``(B, K, 3)`` :func:`action_fit` of the new row over its whole window (needed
+                where the model reads it, ``config.action_fit``).
 
         Returns:
             The mean and standard deviation ``(B, K, 2)`` of the next displacement, and per
@@ -321,6 +349,10 @@ class DynamicsTransformer(nn.Module):
         b, k, _ = features.shape
         length = past[0][0].shape[3] if past else 0
         x = self.obj_in(features) + self.act_in(actions)[:, None] + self.time_pos(pos)[:, None] + self.slot_pos.weight[None, :k]
+        if self.config.action_fit:
+            if fit is None:
+                raise ValueError("This model reads the in-context action fit: pass fit")
+            x = x + self.fit_in(fit)
         idx = torch.arange(length + 1, device=features.device)[None]
         key_mask = (idx < past_len[:, None]) | (idx == length)
         obj_mask = slots[:, None, None, :]
@@ -329,5 +361,5 @@ class DynamicsTransformer(nn.Module):
             assert isinstance(block, _Block)
             x, key, value = block.step(x, pk, pv, key_mask, obj_mask)
             new.append((key, value))
-        mean, std = self._head(x, features, actions[:, None])
+        mean, std = self._head(x, features, actions[:, None], fit)
         return mean, std, new

@@ -6,8 +6,10 @@ phases: teacher-forced one-step training (:func:`~fwm_gym.foundation.batches.tra
 the Gaussian negative log-likelihood of every token's next displacement), then open-loop
 training (:mod:`fwm_gym.foundation.rollout_loss`: the model's own rollouts from a few noisy
 rows, on the scenes' actions, with the teacher-forced loss beside it so that the predicted
-spread stays calibrated). The second phase is what makes the model read actions: their effect
-on one step is a sliver of the one-step loss, but it accumulates over a rollout. The weights
+spread stays calibrated). Where the universe has counterfactual branches
+(``PretrainConfig.branches``), the teacher-forced phase also trains on them
+(:func:`~fwm_gym.foundation.batches.branch_losses`): an action's effect on one step is a sliver
+of the one-step loss, but the branches give it exactly, from one state. The weights
 are saved with their config and training record as one ``torch.save`` file, loadable by
 :func:`~fwm_gym.foundation.checkpoint.load_model`; the package ships the file that
 ``fwm-gym pretrain`` writes with its defaults (:data:`SHIPPED`).
@@ -19,14 +21,14 @@ import json
 import logging
 import math
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from fwm_gym.foundation.batches import teacher_forced_losses, training_batch
+from fwm_gym.foundation.batches import branch_batch, branch_losses, teacher_forced_losses, training_batch
 from fwm_gym.foundation.checkpoint import SHIPPED, WeightsError, load_model
 from fwm_gym.foundation.config import PretrainConfig
 from fwm_gym.foundation.model import DynamicsTransformer
@@ -46,21 +48,45 @@ def _validation(model: DynamicsTransformer, val: Any, config: PretrainConfig) ->
             idx = np.arange(start, min(start + 256, len(val)))
             batch = training_batch(val, idx, rng, config.model, config.imagined_fraction)
             totals += [float(x) * len(idx) for x in teacher_forced_losses(model, batch)]
+        branch = _branch_validation(model, val, config, rng)
     model.train()
     nll, mse, cv = totals / len(val)
-    return {"val_nll": nll, "val_mse": mse, "val_cv_mse": cv, "val_mse_ratio": mse / max(cv, 1e-12)}
+    return {"val_nll": nll, "val_mse": mse, "val_cv_mse": cv, "val_mse_ratio": mse / max(cv, 1e-12), **branch}
+
+
+def _branch_validation(model: DynamicsTransformer, val: Any, config: PretrainConfig, rng: np.random.Generator) -> dict[str, float]:
+    """The relative error of the predicted action effects on the validation branches (8 rows of
+    history), an action-blind model's and their ratio (1: blind), where the universe has them."""
+    if not val.branch_t.shape[1]:
+        return {}
+    totals, n = np.zeros(2), 0
+    for start in range(0, len(val), 256):
+        idx = np.arange(start, min(start + 256, len(val)))
+        batch = branch_batch(val, idx, rng, config.model, config.imagined_fraction, 8)
+        if batch is not None:
+            groups = int(batch["group"].max()) + 1
+            totals += [float(x) * groups for x in branch_losses(model, batch)[1:]]
+            n += groups
+    effect, blind = totals / max(n, 1)
+    return {"val_branch": effect, "val_branch_blind": blind, "val_branch_ratio": effect / max(blind, 1e-12)}
 
 
 def _universe(n: int, steps: int, seed: int, jobs: int, cache: Path | None, progress: bool, config: PretrainConfig) -> Any:
     from fwm_gym.foundation.universe import Mix, UniverseBatch, generate
 
-    mix = Mix(config.canonical, config.policies)
-    tag = "" if mix == Mix() else f"-c{mix.canonical:g}-p{'_'.join(f'{w:g}' for w in mix.policies)}"
+    mix = Mix(config.canonical, config.policies, config.jitter)
+    tag = (
+        ""
+        if (mix.canonical, mix.policies) == (Mix().canonical, Mix().policies)
+        else f"-c{mix.canonical:g}-p{'_'.join(f'{w:g}' for w in mix.policies)}"
+    )
+    tag += f"-j{mix.jitter:g}" if mix.jitter != Mix().jitter else ""
+    tag += f"-b{config.branches}" if config.branches else ""
     path = cache / f"universe-s{seed}-n{n}-t{steps}{tag}.npz" if cache else None
     if path is not None and path.is_file():
         return UniverseBatch.load(path)
     t0 = time.perf_counter()
-    universe = generate(n, steps=steps, seed=seed, jobs=jobs, progress=progress, mix=mix)
+    universe = generate(n, steps=steps, seed=seed, jobs=jobs, progress=progress, mix=mix, branches=config.branches)
     log.info("universe of %d scenes (seed %d) generated in %.0f s", n, seed, time.perf_counter() - t0)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -136,6 +162,24 @@ def _phase(
     return record
 
 
+_ADDED = {"action_fit": ("fit_in.", "fit_gate.")}  # inputs a model can gain, zero at first
+
+
+def _initial(init: str | Path, config: PretrainConfig) -> DynamicsTransformer:
+    """The weights at ``init`` in the recipe's model: the same shape, or the same without some of
+    the inputs of :data:`_ADDED`, which then start at zero (the model computes what it did)."""
+    start, _ = load_model(init)
+    if start.config == config.model:
+        return start
+    gained = [flag for flag in _ADDED if getattr(config.model, flag) and not getattr(start.config, flag)]
+    if replace(start.config, **{flag: True for flag in gained}) != config.model:
+        raise ValueError(f"--init {init}: its model {start.config} is not the recipe's {config.model}")
+    model = DynamicsTransformer(config.model)
+    missing, unexpected = model.load_state_dict(start.state_dict(), strict=False)
+    assert not unexpected and all(k.startswith(sum((_ADDED[f] for f in gained), ())) for k in missing), (missing, unexpected)
+    return model
+
+
 def pretrain(
     out: str | Path,
     config: PretrainConfig | None = None,
@@ -149,9 +193,9 @@ def pretrain(
     """Train the model with ``config``; writes ``out/dynamics.pt`` and ``out/pretrain.json``
     (the record: config, losses, times) and returns the weights' path.
 
-    ``init``: weights to start from instead of the teacher-forced phase (a file that phase
-    wrote with the same recipe, or any other; the record names it); only the open-loop phase
-    then runs.
+    ``init``: weights to start from instead of a fresh initialisation (of the same shape; the
+    record names them); both phases then run as configured (``steps = 0``: the open-loop phase
+    only).
     """
     config = config or PretrainConfig()
     out = Path(out)
@@ -171,16 +215,23 @@ def pretrain(
     def one_step() -> torch.Tensor:
         idx = rng.integers(0, len(universe), size=config.batch)
         batch = {k: v.to(device) for k, v in training_batch(universe, idx, rng, config.model, config.imagined_fraction).items()}
-        return teacher_forced_losses(model, batch)[0]
+        loss = teacher_forced_losses(model, batch)[0]
+        if config.branches:
+            idx = rng.integers(0, len(universe), size=config.branch_scenes)
+            length = int(rng.integers(config.branch_length[0], config.branch_length[1] + 1))
+            branches = branch_batch(universe, idx, rng, config.model, config.imagined_fraction, length)
+            if branches is not None:
+                nll, effect, _ = branch_losses(model, {k: v.to(device) for k, v in branches.items()})
+                loss = loss + nll + config.branch_weight * effect
+        return loss
 
     if init is None:
         model = DynamicsTransformer(config.model).to(device)
-        record += _phase("teacher", model, config.steps, config.lr, one_step, both, config, device, progress, log_every)
     else:
-        model, _ = load_model(init)
-        if model.config != config.model:
-            raise ValueError(f"--init {init}: its model {model.config} is not the recipe's {config.model}")
-        model = model.to(device).train()
+        model = _initial(init, config)
+    model = model.to(device).train()
+    if config.steps:
+        record += _phase("teacher", model, config.steps, config.lr, one_step, both, config, device, progress, log_every)
     lo, hi = config.rollout_observed
 
     def open_loop() -> torch.Tensor:

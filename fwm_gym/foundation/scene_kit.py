@@ -9,7 +9,7 @@ import contextlib
 import contextvars
 import math
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pymunk
@@ -20,6 +20,7 @@ __all__ = [
     "CANONICAL",
     "DIRS",
     "POLICIES",
+    "Branches",
     "Mix",
     "INF",
     "MAX_ACTIONS",
@@ -27,6 +28,7 @@ __all__ = [
     "Controls",
     "Raw",
     "add_walls",
+    "branching",
     "current_mix",
     "mixed",
     "frame_dt",
@@ -45,22 +47,27 @@ POLICIES = UNIVERSE_POLICIES
 
 @dataclass(frozen=True)
 class Mix:
-    """What the universe's action maps and policies are drawn from (part of the pretraining recipe).
+    """What the universe's action maps, policies and observation noise are drawn from (part of the pretraining recipe).
 
     Attributes:
         canonical: the share of discrete scenes whose indices keep their template's order.
         policies: the weights of the uniform, held, sticky and feedback policies (the feedback
             weight counts only in templates that have a feedback law).
+        jitter: the largest standard deviation of the observation noise, px (each scene draws
+            its own in ``[0, jitter]``, or none at all one time in five).
     """
 
     canonical: float = CANONICAL
     policies: tuple[float, float, float, float] = POLICIES
+    jitter: float = 0.5
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.canonical <= 1.0:
             raise ValueError(f"Expected canonical in [0, 1], got {self.canonical}")
         if len(self.policies) != 4 or min(self.policies) < 0 or sum(self.policies[:3]) <= 0:
             raise ValueError(f"Expected 4 policy weights >= 0 (uniform, held, sticky, feedback), not all of the first three 0, got {self.policies}")
+        if not 0.0 <= self.jitter <= 5.0:
+            raise ValueError(f"Expected jitter in [0, 5] px, got {self.jitter}")
 
 
 _DEFAULT_MIX = Mix()
@@ -81,6 +88,44 @@ def mixed(mix: Mix) -> Iterator[None]:
         yield
     finally:
         _MIX.reset(token)
+
+
+@dataclass
+class Branches:
+    """Where a scene is also stepped under every other action (a counterfactual record).
+
+    At each of ``times`` the state is saved, stepped one frame under each alternative action and
+    restored before the scene goes on; ``codes`` and ``world`` receive, per branch time, the
+    alternatives (discrete: the indices ``0 .. n - 1``; continuous: ``continuous`` random vectors)
+    and the bodies' positions a frame later under each, in world units. The differences between
+    them are an action's effect from one state, which no policy can hide.
+
+    Attributes:
+        times: the steps to branch at (each ``< steps - 1``).
+        rng: draws the continuous alternatives (not the scene's own generator, so that the
+            scene is the one it is without branches).
+        continuous: the alternatives drawn for a continuous action space.
+    """
+
+    times: frozenset[int]
+    rng: np.random.Generator
+    continuous: int = 4
+    codes: list[np.ndarray] = field(default_factory=list)
+    world: list[np.ndarray] = field(default_factory=list)
+    at: list[int] = field(default_factory=list)
+
+
+_BRANCHES: contextvars.ContextVar[Branches | None] = contextvars.ContextVar("fwm_gym_universe_branches", default=None)
+
+
+@contextlib.contextmanager
+def branching(record: Branches) -> Iterator[Branches]:
+    """Record the counterfactual branches of the scene made inside the block into ``record``."""
+    token = _BRANCHES.set(record)
+    try:
+        yield record
+    finally:
+        _BRANCHES.reset(token)
 
 
 INF = float("inf")
@@ -179,6 +224,14 @@ class Controls:
             return fresh[np.maximum.accumulate(np.where(change, np.arange(steps), 0))]
         return fresh
 
+    def alternatives(self, rng: np.random.Generator, count: int) -> tuple[np.ndarray, list[list[float]]]:
+        """Every action (discrete: the ``n`` indices) or ``count`` random ones (continuous, in
+        ``[-1, 1]``), with the controls they give."""
+        if self.is_discrete:
+            return np.arange(self.n), self.effects[: self.n].tolist()
+        codes = rng.uniform(-1.0, 1.0, (count, self.n))
+        return codes, (codes @ self.gain.T).tolist()
+
     def act(self, t: int, want: tuple[float, ...]) -> list[float]:
         """The feedback policy's action at step ``t`` (recorded) for the desired control ``want``; returns its control.
 
@@ -241,16 +294,51 @@ def run_scene(
     """Records the bodies' positions at each frame and plays the actions: ``apply(u)`` before each substep."""
     dt, substeps = frame
     h = dt / substeps
+    record = _BRANCHES.get()
     out = []
     for t in range(steps):
         out.append([tuple(b.position) for b in bodies])
         u = ctl.act(t, want()) if ctl.feedback and want is not None else ctl.u[t]
         if t == steps - 1:
             break
+        if record is not None and t in record.times:
+            _branch(space, bodies, substeps, h, ctl, apply, record, t)
         for _ in range(substeps):
             apply(u)
             space.step(h)
     return np.array(out, float)
+
+
+_STATE = ("position", "velocity", "angle", "angular_velocity", "force", "torque")
+
+
+def _branch(
+    space: pymunk.Space,
+    bodies: list[pymunk.Body],
+    substeps: int,
+    h: float,
+    ctl: Controls,
+    apply: Callable[[list[float]], None],
+    record: Branches,
+    t: int,
+) -> None:
+    """Steps one frame from the current state under every alternative action, restoring the
+    bodies' state after each (the solver's warm-start impulses are not restored: they perturb
+    the next step by far less than an action's effect)."""
+    saved = [(b, [getattr(b, a) for a in _STATE]) for b in space.bodies]
+    codes, controls = ctl.alternatives(record.rng, record.continuous)
+    after = []
+    for u in controls:
+        for _ in range(substeps):
+            apply(u)
+            space.step(h)
+        after.append([tuple(b.position) for b in bodies])
+        for body, values in saved:
+            for name, value in zip(_STATE, values):
+                setattr(body, name, value)
+    record.at.append(t)
+    record.codes.append(np.asarray(codes))
+    record.world.append(np.array(after, float))
 
 
 def new_space(rng: np.random.Generator, gravity: tuple[float, float], p_damped: float = 0.4, lo: float = 0.5) -> pymunk.Space:

@@ -5,7 +5,9 @@ space mapped at random onto the scene's controls, a random policy, a random came
 observation noise. The scene templates are :mod:`fwm_gym.foundation.scenes`'s (:data:`TEMPLATES`).
 
 ``actions[t]`` (``discrete[t]`` or ``continuous[t]``) is applied at step ``t`` and takes frame ``t`` to frame
-``t + 1``; the last action of a sequence is drawn but unused.
+``t + 1``; the last action of a sequence is drawn but unused. With ``branches=B`` each scene is also stepped
+from ``B`` of its states under every other action (the ``branch_*`` arrays): an action's effect from one
+state, the counterfactual that no policy's habits can stand in for.
 
 Every scene is determined by its seed: ``scene_seed(seed, i)`` for scene ``i`` of universe ``seed``, numbers at or
 above :data:`UNIVERSE_SEED`, so disjoint from the benchmarks' seeds (0 to 99,999).
@@ -20,6 +22,7 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import math
 import multiprocessing
 import os
@@ -28,7 +31,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from fwm_gym.foundation.scene_kit import Mix, mixed
+from fwm_gym.foundation.scene_kit import Branches, Mix, branching, mixed
 from fwm_gym.foundation.scenes import MAX_ACTION_DIMS, MAX_ACTIONS, PROBABILITIES, SCENES, TEMPLATES, Raw
 
 __all__ = [
@@ -68,6 +71,12 @@ class UniverseBatch:
         frame_size: (N, 2) int64 (H, W).
         template: (N,) int64 index into :data:`TEMPLATES`.
         seeds: (N,) int64, the seed of each scene (:func:`generate_scene` remakes it).
+        branch_t: (N, B) int64, the steps at which the scene was also stepped under every other
+            action (``generate(..., branches=B)``; B = 0 without); -1 where a scene has fewer.
+        branch_discrete: (N, B, 8) int64, the alternative indices (-1: padding or continuous).
+        branch_continuous: (N, B, 8, 3) float32, the alternative continuous actions.
+        branch_next: (N, B, 8, 4, 2) float32, the exact centroids one frame after ``branch_t``
+            under each alternative (NaN: padding).
     """
 
     xy: np.ndarray
@@ -81,6 +90,10 @@ class UniverseBatch:
     frame_size: np.ndarray
     template: np.ndarray
     seeds: np.ndarray
+    branch_t: np.ndarray
+    branch_discrete: np.ndarray
+    branch_continuous: np.ndarray
+    branch_next: np.ndarray
 
     def __len__(self) -> int:
         return int(self.xy.shape[0])
@@ -104,7 +117,10 @@ class UniverseBatch:
             The batch.
         """
         with np.load(path) as data:
-            return cls(**{f.name: data[f.name] for f in fields(cls)})
+            arrays = {f.name: data[f.name] for f in fields(cls) if f.name in data}
+        n = len(arrays["xy"])
+        empty = _branch_arrays(None, 0, np.zeros(5), None, np.arange(MAX_OBJECTS))  # a file from before the branches
+        return cls(**{**{k: np.repeat(v, n, 0) for k, v in empty.items()}, **arrays})
 
     @staticmethod
     def concat(batches: Iterable[UniverseBatch]) -> UniverseBatch:
@@ -148,7 +164,8 @@ def scene_seed(seed: int, index: int) -> int:
 
 
 def _camera(rng: np.random.Generator, raw: Raw, hw: tuple[int, int]) -> np.ndarray:
-    """World (y up) to pixels (y down): the scene's extent fitted to the frame, scaled so that motions are ~0.05-6 px."""
+    """World (y up) to pixels (y down), as ``(cx, cy, scale, W / 2, H / 2)`` for :func:`_to_pixels`: the
+    scene's extent fitted to the frame, scaled so that motions are ~0.05-6 px."""
     h, w = hw
     world = raw.world
     if raw.extent is None:
@@ -169,9 +186,14 @@ def _camera(rng: np.random.Generator, raw: Raw, hw: tuple[int, int]) -> np.ndarr
             scale *= min(0.08 / typical * float(rng.uniform(1.0, 2.0)), 4.0)
     cx = (x0 + x1) / 2 + float(rng.uniform(-0.1, 0.1)) * ex
     cy = (y0 + y1) / 2 + float(rng.uniform(-0.1, 0.1)) * ey
+    return np.array([cx, cy, scale, w / 2, h / 2])
+
+
+def _to_pixels(world: np.ndarray, camera: np.ndarray) -> np.ndarray:
+    cx, cy, scale, half_w, half_h = camera
     px = np.empty_like(world)
-    px[..., 0] = (world[..., 0] - cx) * scale + w / 2
-    px[..., 1] = h / 2 - (world[..., 1] - cy) * scale
+    px[..., 0] = (world[..., 0] - cx) * scale + half_w
+    px[..., 1] = half_h - (world[..., 1] - cy) * scale
     return px
 
 
@@ -185,7 +207,35 @@ def _draw(rng: np.random.Generator, steps: int) -> tuple[int, Raw, tuple[int, in
     return template, raw, hw, _camera(rng, raw, hw)
 
 
-def generate_scene(scene_seed: int, steps: int, mix: Mix | None = None) -> UniverseBatch:
+def _branch_times(scene_seed: int, attempt: int, steps: int, count: int) -> Branches:
+    """The scene's branch record: ``count`` distinct steps in ``[1, steps - 2]`` from a generator of its own."""
+    rng = np.random.default_rng([scene_seed, attempt, 0xB2A])
+    pool = np.arange(1, max(2, steps - 1))
+    return Branches(frozenset(int(t) for t in rng.choice(pool, min(count, len(pool)), replace=False)), rng)
+
+
+def _branch_arrays(record: Branches | None, count: int, camera: np.ndarray, raw: Raw | None, order: np.ndarray) -> dict[str, np.ndarray]:
+    """The record as padded arrays (see :class:`UniverseBatch`'s ``branch_*``), in pixels, objects in ``order``
+    (the static objects a template appends after the stepped bodies stay where the scene has them)."""
+    times = np.full(count, -1, np.int64)
+    disc = np.full((count, MAX_ACTIONS), -1, np.int64)
+    cont = np.zeros((count, MAX_ACTIONS, MAX_ACTION_DIMS), np.float32)
+    nxt = np.full((count, MAX_ACTIONS, MAX_OBJECTS, 2), np.nan, np.float32)
+    for i, (t, codes, stepped) in enumerate(zip(record.at, record.codes, record.world) if record and raw else ()):
+        assert raw is not None
+        world = np.repeat(raw.world[t + 1][None], len(stepped), 0)
+        world[:, : stepped.shape[1]] = stepped
+        j, k = world.shape[:2]
+        times[i] = t
+        nxt[i, :j, :k] = _to_pixels(world, camera)[:, order]
+        if raw.is_discrete:
+            disc[i, :j] = codes
+        else:
+            cont[i, :j, : codes.shape[1]] = codes
+    return {"branch_t": times[None], "branch_discrete": disc[None], "branch_continuous": cont[None], "branch_next": nxt[None]}
+
+
+def generate_scene(scene_seed: int, steps: int, mix: Mix | None = None, branches: int = 0) -> UniverseBatch:
     """One scene (N = 1), determined by its seed.
 
     A scene whose physics blows up (a non-finite centroid, or one more than 10 frame sizes away) is drawn again
@@ -195,6 +245,9 @@ def generate_scene(scene_seed: int, steps: int, mix: Mix | None = None) -> Unive
         scene_seed: the scene's seed (see :func:`scene_seed`).
         steps: the frames T, >= 2.
         mix: what the action maps and policies are drawn from (default: :class:`Mix`'s defaults).
+        branches: steps at which the scene is also stepped under every other action (the
+            ``branch_*`` arrays); the scene itself is the same for any count, but for the solver's
+            warm start (a perturbation far below an action's effect).
 
     Returns:
         The scene.
@@ -207,8 +260,10 @@ def generate_scene(scene_seed: int, steps: int, mix: Mix | None = None) -> Unive
         raise ValueError(f"Expected steps >= 2, got {steps}")
     for attempt in range(_REDRAWS):
         rng = np.random.default_rng(scene_seed if attempt == 0 else [scene_seed, attempt])
-        with mixed(mix or Mix()):
-            template, raw, (h, w), px = _draw(rng, steps)
+        record = _branch_times(scene_seed, attempt, steps, branches) if branches else None
+        with mixed(mix or Mix()), branching(record) if record else contextlib.nullcontext():
+            template, raw, (h, w), camera = _draw(rng, steps)
+        px = _to_pixels(raw.world, camera)
         if np.isfinite(px).all() and np.abs(px - np.array([w / 2, h / 2])).max() <= 10 * max(h, w):
             break
     else:  # pragma: no cover - a redraw practically always succeeds
@@ -217,7 +272,7 @@ def generate_scene(scene_seed: int, steps: int, mix: Mix | None = None) -> Unive
     order = rng.permutation(k)
     clean = np.full((steps, MAX_OBJECTS, 2), np.nan)
     clean[:, :k] = px[:, order]
-    std = 0.0 if rng.random() < 0.2 else float(rng.uniform(0.0, 0.5))
+    std = 0.0 if rng.random() < 0.2 else float(rng.uniform(0.0, (mix or Mix()).jitter))
     xy = clean + rng.normal(0.0, 1.0, clean.shape) * std
     quantum = float(rng.choice([0.0, 0.5, 0.125], p=[0.5, 0.25, 0.25]))
     if quantum:
@@ -246,15 +301,18 @@ def generate_scene(scene_seed: int, steps: int, mix: Mix | None = None) -> Unive
         frame_size=np.array([[h, w]], np.int64),
         template=np.array([template], np.int64),
         seeds=np.array([scene_seed], np.int64),
+        **_branch_arrays(record, branches, camera, raw, order),
     )
 
 
-def _chunk(args: tuple[Sequence[int], int, Mix | None]) -> UniverseBatch:
-    seeds, steps, mix = args
-    return UniverseBatch.concat(generate_scene(s, steps, mix) for s in seeds)
+def _chunk(args: tuple[Sequence[int], int, Mix | None, int]) -> UniverseBatch:
+    seeds, steps, mix, branches = args
+    return UniverseBatch.concat(generate_scene(s, steps, mix, branches) for s in seeds)
 
 
-def generate(n: int, steps: int = 40, seed: int = 0, jobs: int = 1, progress: bool = False, mix: Mix | None = None) -> UniverseBatch:
+def generate(
+    n: int, steps: int = 40, seed: int = 0, jobs: int = 1, progress: bool = False, mix: Mix | None = None, branches: int = 0
+) -> UniverseBatch:
     """``n`` scenes of universe ``seed``: scene ``i`` from ``scene_seed(seed, i)``.
 
     Args:
@@ -264,6 +322,7 @@ def generate(n: int, steps: int = 40, seed: int = 0, jobs: int = 1, progress: bo
         jobs: worker processes (a spawn-context Pool over chunks of scenes); the arrays are the same for any count.
         progress: show a tqdm bar.
         mix: what the action maps and policies are drawn from (default: :class:`Mix`'s defaults).
+        branches: counterfactual branch steps per scene (:func:`generate_scene`).
 
     Returns:
         The scenes, in order.
@@ -277,7 +336,7 @@ def generate(n: int, steps: int = 40, seed: int = 0, jobs: int = 1, progress: bo
 
     seeds = [scene_seed(seed, i) for i in range(n)]
     size = max(1, min(500, math.ceil(n / (max(jobs, 1) * 8))))
-    chunks = [(seeds[i : i + size], steps, mix) for i in range(0, n, size)]
+    chunks = [(seeds[i : i + size], steps, mix, branches) for i in range(0, n, size)]
     parts: list[UniverseBatch] = []
     with tqdm(total=n, disable=not progress, unit="scene") as bar:
         if jobs <= 1 or len(chunks) == 1:

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from fwm_gym.foundation.action_fit import action_fit
 from fwm_gym.foundation.model import LOOKBACK, action_features, encode, object_features, window_start
 from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest
 from fwm_gym.spec import WorldSpec
@@ -137,15 +138,18 @@ class PretrainedPredictor(BasePredictor):
         acts = list(r.actions[c.start : t - 1])
         return np.array_equal(r.history[c.lead : t - 1], c.tail) and len(acts) == len(c.actions) and all(_same(a, b) for a, b in zip(acts, c.actions))
 
-    def _prefill(self, requests: Sequence[PredictionRequest], index: Sequence[int], steps: list[Any]) -> None:
-        """Whole windows through the model; their keys and values kept per slot."""
-        enc = encode(
+    def _encode(self, requests: Sequence[PredictionRequest]) -> Any:
+        return encode(
             [r.history for r in requests],
             [list(r.actions) for r in requests],
             [r.frame_size for r in requests],
             [r.observed for r in requests],
             self.config,
         )
+
+    def _prefill(self, requests: Sequence[PredictionRequest], index: Sequence[int], steps: list[Any]) -> None:
+        """Whole windows through the model; their keys and values kept per slot."""
+        enc = self._encode(requests)
         kv: list[tuple[torch.Tensor, torch.Tensor]] = []
         mean, std = self.model(enc.features, enc.actions, enc.slots, enc.times, kv=kv if self.cache else None)
         mean, std = mean[:, -1].double().numpy(), std[:, -1].double().numpy()
@@ -179,8 +183,18 @@ class PretrainedPredictor(BasePredictor):
         longest = int(past_len.max())
         stacked = torch.stack([c.keys[..., :longest, :] for c in caches])  # (B, layers, 2, K, heads, L, dh)
         past = [(stacked[:, layer, 0], stacked[:, layer, 1]) for layer in range(stacked.shape[1])]
+        fit = None
+        if config.action_fit:  # the fit reads the whole window (cheap beside the transformer)
+            enc = self._encode(requests)
+            fit = action_fit(enc.features, enc.actions, enc.times)[:, -1]
         mean_t, std_t, new = self.model.step(
-            torch.from_numpy(np.stack(feats)), torch.from_numpy(np.stack(codes)), torch.from_numpy(np.stack(slots)), past_len, past, past_len
+            torch.from_numpy(np.stack(feats)),
+            torch.from_numpy(np.stack(codes)),
+            torch.from_numpy(np.stack(slots)),
+            past_len,
+            past,
+            past_len,
+            fit,
         )
         mean, std = mean_t.double().numpy(), std_t.double().numpy()
         for b, (i, r, c) in enumerate(zip(index, requests, caches)):
