@@ -4,7 +4,8 @@ Both run in this process on the same model, the same reset frames and the same a
 the ratio is the headline. Usage: ``python benchmarks/bench_step.py [--steps 12] [--envs 16] [--dtype auto]``;
 ``--compare-dtypes`` times only the fast path in bf16 against fp32; ``--modes`` the fast path in
 each prompt mode (with how far objects move per step) and 8 samples a step; ``--int8`` dynamic
-int8 against fp32 (number logits and forward-pass time); ``--adapter PATH``
+int8 against fp32 (number logits and forward-pass time); ``--floor`` the model's linear layers
+alone at the step's shapes (the arithmetic floor) beside the fast path; ``--adapter PATH``
 the fast path with a LoRA adapter (``fwm-gym finetune``) against the same path zero-shot.
 
 * baseline: ``decoding="free"`` — ``model.generate`` on the whole prompt every step, greedy,
@@ -74,12 +75,13 @@ def run(m: int, steps: int, predictor: str = "llm", **predictor_kwargs) -> dict:
     env = gym.make("FWM-CartPole-v0", history=m, info_latency=True, predictor=predictor, predictor_kwargs=kwargs)
     env.reset(seed=0)
     env.step(0)  # warm-up step (first-call overheads)
-    tokens, latency, passes, moved = [], [], [], []
+    tokens, fed, latency, passes, moved = [], [], [], [], []
     last = None
     t = time.perf_counter()
     for i in range(steps):
         _, _, _, _, info = env.step(i % 2)
         tokens.append(info["predictor"]["tokens_generated"])
+        fed.append(info["predictor"]["tokens_generated"] + info["predictor"].get("tokens_prefilled", 0))
         latency.append(info["predictor"]["latency_s"])
         passes.append(info["predictor"].get("forward_passes", float("nan")))  # generate: not counted
         z = np.array(list(info["latent"].values()))
@@ -92,6 +94,7 @@ def run(m: int, steps: int, predictor: str = "llm", **predictor_kwargs) -> dict:
         "step_s_p50": float(np.median(latency)),
         "steps_per_s": steps / wall,
         "tokens_per_step": float(np.mean(tokens)),
+        "fed_per_step": float(np.mean(fed)),  # the new prompt row's tokens and the answer's
         "passes_per_step": float(np.mean(passes)),
         "predictor_s": float(np.mean(latency)),
     }
@@ -246,6 +249,39 @@ def compare_int8(rounds: int = 2) -> None:
             )
 
 
+def linear_floor(steps: int, n: int, rounds: int = 5) -> None:
+    """The step's arithmetic floor on this CPU: the embedded model's own linear layers (every
+    ``nn.Linear`` of the decoder, not the LM head, which the restricted head replaces) timed at
+    one forward pass of the tokens one env feeds a step (the new prompt row and the answer's
+    numbers, as the single-env run counted them) and of ``n`` envs', beside the fast path's
+    measured rate in the same process (m=4). A step that ran nothing but those matrix products,
+    one pass a step, could not beat the floor; the fast path needs 1-1.3 passes a step."""
+    from fwm_gym.predict.llm.model_loading import load_embedded
+
+    print(f"CPU: {cpu_name()} ({cpu_flags()}); {torch.get_num_threads()} torch threads; dtype {resolve_dtype(DTYPE)}")
+    one, many = run(4, steps), run_vec(4, steps, n, batched=True)
+    model, _ = load_embedded(DTYPE)
+    layers = [m for name, m in model.named_modules() if isinstance(m, torch.nn.Linear) and not name.endswith("lm_head")]
+    weights = sum(m.weight.numel() * m.weight.element_size() for m in layers)
+    tokens = round(one["fed_per_step"])  # each step feeds the new prompt row and the answer
+    for envs, measured in ((1, one["steps_per_s"]), (n, many["steps_per_s"])):
+        rows = envs * tokens
+        xs = {m.in_features: torch.randn(rows, m.in_features, dtype=m.weight.dtype) for m in layers}
+        times = []
+        with torch.no_grad():
+            for _ in range(rounds + 1):  # the first round warms up
+                t = time.perf_counter()
+                for m in layers:
+                    m(xs[m.in_features])
+                times.append(time.perf_counter() - t)
+        s = float(np.median(times[1:]))
+        flops = 2 * rows * sum(m.weight.numel() for m in layers)
+        print(
+            f"{envs:>3} env(s), {rows} tokens a pass ({tokens} an env): the {len(layers)} linear layers ({weights / 2**20:.0f} MiB) alone take "
+            f"{s * 1000:.0f} ms ({flops / s / 1e9:.0f} GFLOP/s): at most {envs / s:.1f} env-steps/s; the fast path measured {measured:.2f}"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=12)
@@ -258,6 +294,7 @@ def main() -> None:
     parser.add_argument("--adapter", metavar="PATH", help="only time the fast path with this LoRA adapter against zero-shot, m=4")
     parser.add_argument("--int8", action="store_true", help="only compare dynamic int8 with fp32: number logits and forward-pass time")
     parser.add_argument("--rounds", type=int, default=2, help="--compare-dtypes / --adapter: alternating rounds")
+    parser.add_argument("--floor", action="store_true", help="only time the model's linear layers at the step's shapes beside the fast path")
     args = parser.parse_args()
     if args.rounds < 1:
         parser.error(f"--rounds must be >= 1, got {args.rounds}")
@@ -265,6 +302,9 @@ def main() -> None:
         parser.error("--adapter runs on its own (not with --compare-dtypes or --modes)")
     global DTYPE
     DTYPE = args.dtype
+    if args.floor:
+        linear_floor(args.steps, args.envs)
+        return
     if args.int8:
         compare_int8(args.rounds)
         return

@@ -220,3 +220,37 @@ def test_a_gguf_model_loads_through_the_fast_reads_as_through_transformers(tmp_p
     assert sorted(got_sd) == sorted(want_sd)
     for name, tensor in want_sd.items():
         assert torch.equal(got_sd[name], tensor), name
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_the_process_that_builds_the_cache_gets_what_a_later_process_reads_back(tmp_path, monkeypatch, dtype):
+    """The first load keeps the tokenizer (and the fp32 model) it dequantised instead of reading
+    them back from the cache it wrote; a later process (the shared copy cleared) reads the cache:
+    the two must be the same, weights, config, vocabulary, encodings and logits."""
+    import torch
+
+    from fwm_gym.predict.llm import model_loading
+
+    path = tmp_path / "tiny.gguf"
+    _write_tiny_llama(path)
+    monkeypatch.setenv("FWM_GYM_CACHE", str(tmp_path / "cache"))
+    model_loading._load.cache_clear()
+    built, built_tok = model_loading.load_model(path, "cpu", dtype)
+    model_loading._load.cache_clear()
+    read, read_tok = model_loading.load_model(path, "cpu", dtype)
+    model_loading._load.cache_clear()
+    assert built is not read
+    assert built.dtype == read.dtype == getattr(torch, dtype)
+    assert built_tok.get_vocab() == read_tok.get_vocab()
+    text = "t=0: x=12.5, y=-3.25 <extra7>"
+    ids = built_tok(text, return_tensors="pt").input_ids
+    assert ids.tolist() == read_tok(text, return_tensors="pt").input_ids.tolist()
+    a, b = built.state_dict(), read.state_dict()
+    assert sorted(a) == sorted(b)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert {k: v for k, v in built.config.to_dict().items() if k != "_name_or_path"} == {
+        k: v for k, v in read.config.to_dict().items() if k != "_name_or_path"
+    }
+    assert not built.training and not read.training
+    with torch.no_grad():
+        assert torch.equal(built(ids).logits, read(ids).logits)

@@ -39,6 +39,7 @@ __all__ = [
     "embedded_gguf",
     "embedded_model_dir",
     "gguf_model_dir",
+    "ensure_cache",
     "ensure_weights",
     "native_bf16",
     "resolve_dtype",
@@ -92,8 +93,9 @@ def gguf_model_dir(path: str | os.PathLike) -> Path:
     return cache_root() / f"{stem}-{key}-tf{_tf_version()}"
 
 
-def _build_cache(target: Path, gguf: Path) -> None:
-    """Dequantise ``gguf`` into ``target`` (tokenizer and fp32 weights), once.
+def _build_cache(target: Path, gguf: Path):
+    """Dequantise ``gguf`` into ``target`` (tokenizer and fp32 weights), once; the ``(model,
+    tokenizer)`` it built, so that the process that builds the cache need not read it back.
 
     ``transformers`` does the reading and dequantising, with :func:`fast_gguf_reads` (the
     metadata parsed once, without ``gguf.GGUFReader``'s per-element memmap views); a progress bar
@@ -128,14 +130,22 @@ def _build_cache(target: Path, gguf: Path) -> None:
         stages.update()
     finally:
         stages.close()
+    return model, tokenizer
+
+
+def ensure_cache(folder: Path, gguf: Path | None):
+    """Build the fp32 cache ``folder`` of a GGUF file where it is missing (``gguf=None``: the
+    embedded model). The ``(model, tokenizer)`` built when this call built it, else ``None``."""
+    if (folder / "COMPLETE").exists():
+        return None
+    _report_stale(folder)
+    return _build_cache(folder, embedded_gguf() if gguf is None else gguf)
 
 
 def ensure_weights(folder: Path, gguf: Path | None, dtype: str) -> Path:
     """The folder holding ``dtype`` weights of a dequantised GGUF (built on first use); the
     tokenizer is in ``folder``. ``gguf=None``: the embedded model."""
-    if not (folder / "COMPLETE").exists():
-        _report_stale(folder)
-        _build_cache(folder, embedded_gguf() if gguf is None else gguf)
+    ensure_cache(folder, gguf)
     if dtype == "float32":
         return folder
     # A copy in the narrower dtype next to the fp32 one: loading it reads half the bytes and

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import logging
 import os
 import struct
@@ -172,8 +173,15 @@ def fast_gguf_reads() -> Iterator[None]:
         # Callers edit the dicts (the config pops keys), not the values: a copy two levels deep.
         return {part: {k: list(v) if isinstance(v, list) else v for k, v in values.items()} for part, values in parsed[key].items()}
 
+    # transformers' weights map asks gguf for the same tensor-name table once per module of the
+    # model (313 times for Gemma 3 270M, 2-3 s); the table is read, never changed: build it once.
+    original_names = gguf.get_tensor_name_map
+    names = functools.lru_cache(maxsize=None)(original_names)
+
     gguf.GGUFReader, hf_gguf.load_gguf_checkpoint = reader, load  # type: ignore[assignment,misc]
+    gguf.get_tensor_name_map = names
     try:
         yield
     finally:
         gguf.GGUFReader, hf_gguf.load_gguf_checkpoint = original_reader, original_load  # type: ignore[misc]
+        gguf.get_tensor_name_map = original_names

@@ -85,12 +85,19 @@ def _load(kind: str, ref: str, device: str, dtype: str):
     t = time.perf_counter()
     if kind == "pretrained":
         tokenizer = AutoTokenizer.from_pretrained(ref)
-        weights: str | Path = ref
+        model = AutoModelForCausalLM.from_pretrained(ref, dtype=getattr(torch, dtype))
     else:
         folder = embedded.embedded_model_dir() if kind == "embedded" else embedded.gguf_model_dir(ref)
-        weights = embedded.ensure_weights(folder, None if kind == "embedded" else Path(ref), dtype)
-        tokenizer = AutoTokenizer.from_pretrained(folder)
-    model = AutoModelForCausalLM.from_pretrained(weights, dtype=getattr(torch, dtype))
+        gguf = None if kind == "embedded" else Path(ref)
+        # The process that dequantises the GGUF keeps what it built instead of reading it back
+        # (the tokenizer, and the fp32 model; a narrower dtype is loaded from its own copy, as
+        # casting in memory would also cast buffers that from_pretrained keeps in fp32).
+        built = embedded.ensure_cache(folder, gguf)
+        tokenizer = built[1] if built is not None else AutoTokenizer.from_pretrained(folder)
+        if built is not None and dtype == "float32":
+            model = built[0]
+        else:
+            model = AutoModelForCausalLM.from_pretrained(embedded.ensure_weights(folder, gguf, dtype), dtype=getattr(torch, dtype))
     if device != "cpu":
         model = model.to(device)  # type: ignore[arg-type]  # transformers types .to oddly
     model.eval()
