@@ -6,7 +6,9 @@ random actions), every discrete action is held for ``--horizon`` steps twice: in
 For each action it prints the first object's mean displacement (px, x and y) in both, and the
 *action gap*: the imagined spread between actions over the real spread (1: the predictor moves
 the object as far apart as the real actions do; 0: action-blind, as constant velocity is). The
-positional error at the horizon is printed beside it.
+*lean gap* asks the same of the second object's x less the first's (a cart pole's lean: a push
+one way tips the pole the other; negative: the imagined pole leans the wrong way). The
+positional error at the horizon is printed beside them.
 
 ``--universe N`` adds the same question asked of the pretrained weights inside the universe: on
 ``N`` fresh scenes (``--universe-seed``, 2 by default; pretraining uses 0 and 1) whose actions are discrete, the
@@ -54,6 +56,12 @@ def _real(world: str, seed: int, actions: list[int]) -> np.ndarray:
             _, _, term, trunc, info = env.step(actions[t])
     env.close()
     return np.asarray(out, float)
+
+
+def _lean(xy: np.ndarray) -> float:
+    """The second object's x less the first's (a cart pole's lean: the pole's centroid against
+    the cart's); 0 for a world of one object."""
+    return float(xy[1, 0] - xy[0, 0]) if len(xy) > 1 else 0.0
 
 
 def _imagine(predictor: object, world: str, history: np.ndarray, actions: list[int], held: int, horizon: int) -> np.ndarray:
@@ -170,24 +178,31 @@ def main() -> None:
             real = {a: _real(world, seed, acts + [a] * args.horizon) for a in range(n_actions)}
             starts.append((acts, real))
         real_dx = np.array([[s[1][a][-1, 0] - s[1][a][args.history - 1, 0] for a in range(n_actions)] for s in starts])  # (R, A, 2)
+        real_lean = np.array([[_lean(s[1][a][-1]) - _lean(s[1][a][args.history - 1]) for a in range(n_actions)] for s in starts])  # (R, A)
         print(f"\n## {world}: {args.resets} resets, history {args.history}, horizon {args.horizon}, seed {args.seed}")
-        print("| predictor | " + " | ".join(f"dx, dy under {a} (real)" for a in range(n_actions)) + " | action gap | error at horizon, px |")
-        print("|---" * (n_actions + 3) + "|")
+        print(
+            "| predictor | " + " | ".join(f"dx, dy under {a} (real)" for a in range(n_actions)) + " | action gap | lean gap | error at horizon, px |"
+        )
+        print("|---" * (n_actions + 4) + "|")
         for name in args.predictors.split(","):
             t0 = time.perf_counter()
             p = make_predictor(name, spec=w.world_spec)
-            im_dx, err = [], []
+            im_dx, im_lean, err = [], [], []
             for acts, real in starts:
                 history = real[0][: args.history]
-                row = []
+                row, lean = [], []
                 for a in range(n_actions):
                     im = _imagine(p, world, history, acts, a, args.horizon)
                     row.append(im[-1, 0] - history[-1, 0])
+                    lean.append(_lean(im[-1]) - _lean(history[-1]))
                     err.append(np.linalg.norm(im[-1] - real[a][-1], axis=-1).mean())
                 im_dx.append(row)
+                im_lean.append(lean)
             im = np.asarray(im_dx)
             gap_real = np.abs(real_dx[:, -1, 0] - real_dx[:, 0, 0]).mean()
             gap_im = ((im[:, -1, 0] - im[:, 0, 0]) * np.sign(real_dx[:, -1, 0] - real_dx[:, 0, 0])).mean()
+            lean_im, lean_real = np.asarray(im_lean), real_lean[:, -1] - real_lean[:, 0]
+            lean_gap = ((lean_im[:, -1] - lean_im[:, 0]) * np.sign(lean_real)).mean() / max(np.abs(lean_real).mean(), 1e-9)
             cells = [
                 f"{im[:, a].mean(0)[0]:+.2f}, {im[:, a].mean(0)[1]:+.2f} ({real_dx[:, a].mean(0)[0]:+.2f}, {real_dx[:, a].mean(0)[1]:+.2f})"
                 for a in range(n_actions)
@@ -195,7 +210,7 @@ def main() -> None:
             print(
                 f"| {name} | "
                 + " | ".join(cells)
-                + f" | {gap_im / max(gap_real, 1e-9):.2f} | {np.mean(err):.2f} | ({time.perf_counter() - t0:.0f} s)"
+                + f" | {gap_im / max(gap_real, 1e-9):.2f} | {lean_gap:.2f} | {np.mean(err):.2f} | ({time.perf_counter() - t0:.0f} s)"
             )
 
 

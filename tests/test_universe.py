@@ -244,3 +244,20 @@ def test_the_mix_sets_the_observation_noise():
     np.testing.assert_array_equal(quiet.clean, noisy.clean)  # the scenes themselves are the same
     with pytest.raises(ValueError, match="jitter"):
         Mix(jitter=-1.0)
+
+
+def test_the_mix_can_draw_only_some_templates(tmp_path):
+    from fwm_gym.foundation.universe import Mix, template_shares
+
+    carts = generate(30, steps=8, seed=5, jobs=2, mix=Mix(templates=("cartpole", "thruster")))
+    assert {TEMPLATES[t] for t in carts.template} == {"cartpole", "thruster"}
+    shares = template_shares(("cartpole", "thruster"))
+    assert shares.sum() == pytest.approx(1.0) and (shares[[TEMPLATES.index("cartpole"), TEMPLATES.index("thruster")]] > 0).all()
+    _assert_equal(generate(12, steps=8, seed=5), generate(12, steps=8, seed=5, mix=Mix(templates=())))  # empty: all, as before
+    with pytest.raises(ValueError, match="Unknown scene templates"):
+        generate(2, steps=8, mix=Mix(templates=("cart_pole",)))
+    from fwm_gym.cli import main
+
+    with pytest.raises(SystemExit) as bad:
+        main(["-q", "pretrain", "--out", str(tmp_path), "--scenes", "4", "--steps", "1", "--templates", "cartpole,nothing"])
+    assert bad.value.code == 2

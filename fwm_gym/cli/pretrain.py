@@ -34,6 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="weights of the universe's uniform, held, sticky and feedback policies, comma-separated",
     )
     p.add_argument("--jitter", type=float, default=d.jitter, help="the universe's largest observation noise, px")
+    p.add_argument("--templates", default="", help="only these scene templates, comma-separated (a diagnostic; default: all)")
     p.add_argument("--rollout-steps", type=int, default=d.rollout_steps, help="optimiser steps of the open-loop phase (0: none)")
     p.add_argument("--rollout-lr", type=float, default=d.rollout_lr, help="the open-loop phase's peak learning rate")
     p.add_argument("--init", type=Path, default=None, help="start from these weights (of the same shape) instead of a fresh initialisation")
@@ -70,13 +71,17 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if len(policies) != 4:
         raise ValueError(f"--policies: expected 4 comma-separated numbers, got {args.policies!r}")
     from fwm_gym.foundation.scene_kit import Mix
+    from fwm_gym.foundation.universe import template_shares
 
-    Mix(args.canonical, policies, args.jitter)  # checks the ranges before the universe is drawn
+    templates = tuple(t.strip() for t in args.templates.split(",") if t.strip())
+    template_shares(templates)  # checks the names, and the ranges below, before the universe is drawn
+    Mix(args.canonical, policies, args.jitter, templates)
     config = PretrainConfig(
         scenes=args.scenes,
         canonical=args.canonical,
         policies=policies,
         jitter=args.jitter,
+        templates=templates,
         steps=args.steps,
         batch=args.batch,
         lr=args.lr,

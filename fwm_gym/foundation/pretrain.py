@@ -74,7 +74,7 @@ def _branch_validation(model: DynamicsTransformer, val: Any, config: PretrainCon
 def _universe(n: int, steps: int, seed: int, jobs: int, cache: Path | None, progress: bool, config: PretrainConfig) -> Any:
     from fwm_gym.foundation.universe import Mix, UniverseBatch, generate
 
-    mix = Mix(config.canonical, config.policies, config.jitter)
+    mix = Mix(config.canonical, config.policies, config.jitter, tuple(config.templates))
     tag = (
         ""
         if (mix.canonical, mix.policies) == (Mix().canonical, Mix().policies)
@@ -82,6 +82,7 @@ def _universe(n: int, steps: int, seed: int, jobs: int, cache: Path | None, prog
     )
     tag += f"-j{mix.jitter:g}" if mix.jitter != Mix().jitter else ""
     tag += f"-b{config.branches}" if config.branches else ""
+    tag += f"-T{'_'.join(mix.templates)}" if mix.templates else ""
     path = cache / f"universe-s{seed}-n{n}-t{steps}{tag}.npz" if cache else None
     if path is not None and path.is_file():
         return UniverseBatch.load(path)

@@ -55,11 +55,14 @@ class Mix:
             weight counts only in templates that have a feedback law).
         jitter: the largest standard deviation of the observation noise, px (each scene draws
             its own in ``[0, jitter]``, or none at all one time in five).
+        templates: the scene templates drawn, by name, at their usual relative shares (empty:
+            all of them; the universe checks the names).
     """
 
     canonical: float = CANONICAL
     policies: tuple[float, float, float, float] = POLICIES
     jitter: float = 0.5
+    templates: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.canonical <= 1.0:

@@ -31,7 +31,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from fwm_gym.foundation.scene_kit import Branches, Mix, branching, mixed
+from fwm_gym.foundation.scene_kit import Branches, Mix, branching, current_mix, mixed
 from fwm_gym.foundation.scenes import MAX_ACTION_DIMS, MAX_ACTIONS, PROBABILITIES, SCENES, TEMPLATES, Raw
 
 __all__ = [
@@ -40,6 +40,7 @@ __all__ = [
     "MAX_OBJECTS",
     "Mix",
     "TEMPLATES",
+    "template_shares",
     "UNIVERSE_SEED",
     "UniverseBatch",
     "generate",
@@ -197,8 +198,20 @@ def _to_pixels(world: np.ndarray, camera: np.ndarray) -> np.ndarray:
     return px
 
 
+def template_shares(templates: tuple[str, ...] = ()) -> np.ndarray:
+    """The probability of each of :data:`TEMPLATES` in a universe drawn from only ``templates``
+    (empty: all, at :data:`PROBABILITIES`), the others' shares renormalised."""
+    unknown = sorted(set(templates) - set(TEMPLATES))
+    if unknown:
+        raise ValueError(f"Unknown scene templates {unknown}; expected some of {list(TEMPLATES)}")
+    if not templates:
+        return PROBABILITIES
+    p = np.where([t in templates for t in TEMPLATES], PROBABILITIES, 0.0)
+    return p / p.sum()
+
+
 def _draw(rng: np.random.Generator, steps: int) -> tuple[int, Raw, tuple[int, int], np.ndarray]:
-    template = int(rng.choice(len(TEMPLATES), p=PROBABILITIES))
+    template = int(rng.choice(len(TEMPLATES), p=template_shares(current_mix().templates)))
     raw = SCENES[TEMPLATES[template]](rng, steps)
     if rng.random() < 0.3:
         hw = _FRAMES[int(rng.integers(len(_FRAMES)))]
@@ -332,6 +345,7 @@ def generate(
     """
     if n < 1:
         raise ValueError(f"Expected n >= 1, got {n}")
+    template_shares((mix or Mix()).templates)  # unknown template names fail here, before any worker
     from tqdm.auto import tqdm
 
     seeds = [scene_seed(seed, i) for i in range(n)]
