@@ -97,6 +97,7 @@ def _load(kind: str, ref: str, device: str, dtype: str):
         if built is not None and dtype == "float32":
             model = built[0]
         else:
+            built = None  # an unused fp32 model goes before the narrower copy is read (peak memory)
             model = AutoModelForCausalLM.from_pretrained(embedded.ensure_weights(folder, gguf, dtype), dtype=getattr(torch, dtype))
     if device != "cpu":
         model = model.to(device)  # type: ignore[arg-type]  # transformers types .to oddly
