@@ -278,7 +278,8 @@ def linear_floor(steps: int, n: int, rounds: int = 5) -> None:
         flops = 2 * rows * sum(m.weight.numel() for m in layers)
         print(
             f"{envs:>3} env(s), {rows} tokens a pass ({tokens} an env): the {len(layers)} linear layers ({weights / 2**20:.0f} MiB) alone take "
-            f"{s * 1000:.0f} ms ({flops / s / 1e9:.0f} GFLOP/s): at most {envs / s:.1f} env-steps/s; the fast path measured {measured:.2f}"
+            f"{s * 1000:.0f} ms ({flops / s / 1e9:.0f} GFLOP/s): at most {envs / s:.1f} env-steps/s; the fast path measured {measured:.2f} "
+            f"({measured * s / envs:.0%} of the floor)"
         )
 
 
