@@ -1,7 +1,7 @@
 """The dream loop against PPO on the real world, with the same real budget, in one run.
 
-python benchmarks/bench_dream.py --worlds cartpole --seeds 200,201,202 --real-steps 1500 --imagined-steps 4096 \\
-    --ppo-max 10000 --ppo-every 2500 --out docs/lab/dream/cartpole
+python benchmarks/bench_dream.py --worlds cartpole --seeds 500,501,502 --real-steps 5000 \\
+    --ppo-max 50000 --ppo-every 5000 --out docs/lab/dream/cartpole
 
 For each world and seed:
 
@@ -38,7 +38,7 @@ import torch
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 import fwm_gym  # noqa: F401  (registers the worlds)
-from fwm_gym.dream import dream, evaluate
+from fwm_gym.dream import anneal_agent, dream, evaluate
 from fwm_gym.training.agent import make_agent
 from fwm_gym.training.real import real_env, run_episode
 
@@ -62,12 +62,15 @@ def ppo_real(
     curve_episodes: int,
     gamma: float,
     lr: float,
+    anneal: bool = False,
 ) -> dict[str, Any]:
-    """PPO on the real world: its fresh-episode score at ``budget`` and its curve to ``ppo_max``."""
+    """PPO on the real world: its fresh-episode score at ``budget`` and its curve to ``ppo_max``
+    (with ``anneal``, its learning rate and clip range fall linearly over ``ppo_max`` steps)."""
     venv = DummyVecEnv([lambda: real_env(world, observe) for _ in range(n_envs)])
     venv.seed(seed)
     norm = VecNormalize(venv, norm_obs=True, norm_reward=False)
     model = make_agent("PPO", norm, seed, gamma=gamma, learning_rate=lr)
+    scheds = anneal_agent(model, ppo_max) if anneal else []
     env = real_env(world, observe)
 
     def act(o: np.ndarray) -> int:
@@ -78,6 +81,8 @@ def ppo_real(
     marks = sorted({*range(every, ppo_max + 1, every), budget})
     tic = time.perf_counter()
     for mark in marks:
+        for sched in scheds:
+            sched.before, sched.call = model.num_timesteps, mark - done
         model.learn(mark - done, reset_num_timesteps=False)
         done = mark
         norm.training = False
@@ -101,18 +106,18 @@ def ratio(dream_at: int | None, ppo_at: int | None, ppo_max: int) -> str:
 
 
 def table(rows: list[dict[str, Any]], reach: float) -> str:
-    """The markdown table. Besides ``reach``, the *same return* of the ratio column is the dream
-    curve's last point: the real transitions PPO's curve needs to first reach it, over the dream's
-    first reach of it."""
+    """The markdown table. The *same return* R of the ratio column is ``reach`` where the dream's
+    curve reaches it, else the dream curve's best point (the saved agent need not be the last
+    round's): the real transitions PPO's curve needs to first reach R, over the dream's."""
     head = (
         f"| world | seed | real budget | dream: real return (fresh episodes) | PPO on real: real return at the same budget | "
-        f"dream reaches {reach:g} at | PPO on real reaches {reach:g} at | same return R (dream curve's last) | dream reaches R at | "
+        f"dream reaches {reach:g} at | PPO on real reaches {reach:g} at | same return R (reach, or the dream curve's best) | dream reaches R at | "
         "PPO on real reaches R at | ratio (PPO / dream) at R | dream s | PPO s |\n" + "|---" * 13 + "|\n"
     )
     lines = []
     for r in rows:
         d, p = r["dream_reach"], r["ppo_reach"]
-        same = r["dream_curve"][-1][1]
+        same = reach if d is not None else max(ret for _, ret in r["dream_curve"])
         d_same, p_same = first_reach(r["dream_curve"], same), first_reach(r["ppo_curve"], same) if r["ppo_curve"] else None
         lines.append(
             f"| {r['world']} | {r['seed']} | {r['real_steps']:,} | {r['dream_mean']:.1f} ± {r['dream_std']:.1f} | "
@@ -127,19 +132,28 @@ def table(rows: list[dict[str, Any]], reach: float) -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--worlds", default="cartpole,gym_cartpole")
-    p.add_argument("--seeds", default="200,201,202", help="reported seeds (choices were made on seeds 0, 1 and 100)")
-    p.add_argument("--real-steps", type=int, default=1500)
+    p.add_argument("--seeds", default="500,501,502", help="reported seeds (docs/lab/dream.md lists the seeds choices were made on)")
+    p.add_argument("--real-steps", type=int, default=5000)
     p.add_argument("--episodes", type=int, default=20, help="fresh real episodes scoring each final agent")
     p.add_argument("--curve-episodes", type=int, default=3, help="real episodes per point of the curves")
-    p.add_argument("--imagined-steps", type=int, default=4096)
-    p.add_argument("--members", type=int, default=3)
+    p.add_argument("--imagined-steps", type=int, default=8192)
+    p.add_argument("--members", type=int, default=1)
     p.add_argument("--penalty", type=float, default=0.0)
-    p.add_argument("--gamma", type=float, default=0.98, help="PPO's discount, in both arms")
-    p.add_argument("--lr", type=float, default=1e-3, help="PPO's (constant) learning rate, in both arms")
+    p.add_argument("--gamma", type=float, default=0.995, help="PPO's discount, in both arms")
+    p.add_argument("--lr", type=float, default=3e-4, help="PPO's learning rate, in both arms")
+    p.add_argument(
+        "--anneal",
+        action="store_true",
+        help="learning rate and clip range fall linearly to 0 (dream: over its imagined steps; PPO on real: over --ppo-max)",
+    )
+    p.add_argument("--horizon", type=int, default=200, help="imagined steps before an imagined episode is cut")
+    p.add_argument("--first-share", type=float, default=0.0, help="share of imagined episodes started from a real reset state")
+    p.add_argument("--freeze-norm", action="store_true", help="the dream's observation normalisation stops learning after its first round")
+    p.add_argument("--keep", choices=("last", "best"), default="best", help="the dream's saved agent (fwm_gym.dream's keep)")
     p.add_argument("--observe", default="true")
     p.add_argument("--reach", type=float, default=475.0)
-    p.add_argument("--ppo-max", type=int, default=10_000)
-    p.add_argument("--ppo-every", type=int, default=2500)
+    p.add_argument("--ppo-max", type=int, default=50_000)
+    p.add_argument("--ppo-every", type=int, default=5000)
     p.add_argument("--n-envs", type=int, default=8)
     p.add_argument("--no-ppo", action="store_true")
     p.add_argument("--threads", type=int, default=1)
@@ -164,15 +178,18 @@ def main() -> None:
             run_dir = a.out / "runs" / f"{world}_seed{seed}"
             tic = time.perf_counter()
             result = dream(world, a.real_steps, seed, run_dir, imagined_steps=a.imagined_steps, members=a.members, penalty=a.penalty,
-                           eval_episodes=a.curve_episodes, observe=a.observe, agent_kwargs={"gamma": a.gamma, "learning_rate": a.lr})  # fmt: skip
+                           eval_episodes=a.curve_episodes, observe=a.observe, anneal=a.anneal, horizon=a.horizon, first_share=a.first_share, freeze_norm=a.freeze_norm, keep=a.keep,
+                           agent_kwargs={"gamma": a.gamma, "learning_rate": a.lr})  # fmt: skip
             mean, std, _ = evaluate(run_dir, a.episodes, EVAL_SEED + 1000 * seed)
             dream_s = time.perf_counter() - tic
             curve = [(r["real_transitions"], r["real_return_mean"]) for r in result.rows]
             row: dict[str, Any] = {"world": world, "seed": seed, "real_steps": a.real_steps, "dream_mean": mean, "dream_std": std,
                                    "dream_curve": curve, "dream_reach": first_reach(curve, a.reach), "dream_s": dream_s,
-                                   "settings": {k: getattr(a, k) for k in ("imagined_steps", "members", "penalty", "observe", "gamma", "lr")}}  # fmt: skip
+                                   "settings": {k: getattr(a, k) for k in ("imagined_steps", "members", "penalty", "observe", "gamma", "lr", "anneal", "horizon", "first_share", "freeze_norm", "keep")}}  # fmt: skip
             if not a.no_ppo:
-                ppo = ppo_real(world, a.observe, a.real_steps, a.ppo_max, a.ppo_every, seed, a.n_envs, a.episodes, a.curve_episodes, a.gamma, a.lr)
+                ppo = ppo_real(
+                    world, a.observe, a.real_steps, a.ppo_max, a.ppo_every, seed, a.n_envs, a.episodes, a.curve_episodes, a.gamma, a.lr, a.anneal
+                )
                 row.update(ppo_mean=ppo["at_budget"], ppo_std=ppo["at_budget_std"], ppo_curve=ppo["curve"], ppo_s=ppo["seconds"])
                 row.update(ppo_reach=first_reach(ppo["curve"], a.reach), ppo_max=a.ppo_max)
             else:

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from fwm_gym.dataset import load_dataset
-from fwm_gym.finetune_text import Chunk, build_chunks, sequence_latents
+from fwm_gym.finetune_text import Chunk, build_chunks, dataset_sequence_latents
 
 # _Loss, _NoModel and _prompt_writer: imported from here (by the tests) before the module was split.
 from fwm_gym.finetune_train import (
@@ -43,7 +43,7 @@ from fwm_gym.predict.llm.canonical import prompt_writer as _prompt_writer  # noq
 from fwm_gym.predict.llm.modes import DEFAULT_MODE, MODES
 from fwm_gym.worlds import get_world
 
-__all__ = ["TARGET_MODULES", "Chunk", "FinetuneResult", "build_chunks", "canonical_prompt", "finetune", "sequence_latents"]
+__all__ = ["TARGET_MODULES", "Chunk", "FinetuneResult", "build_chunks", "canonical_prompt", "dataset_sequence_latents", "finetune"]
 
 
 def finetune(

@@ -5,8 +5,8 @@ followed by that step's answer (:func:`build_chunks`); since the prompt only gro
 step, every earlier step's prompt and answer are prefixes of it, token for token (checked:
 where one is not, the window is split into another forward pass, counted as ``breaks``). The
 prompt is tokenised with the first template piece, each number one character token at a time,
-the next piece encoded alone, as the backend decodes them. :func:`sequence_latents` gives the
-centroids the predictor would see for each recorded sequence.
+the next piece encoded alone, as the backend decodes them. :func:`dataset_sequence_latents`
+gives the centroids the predictor would see for each recorded sequence.
 """
 
 from __future__ import annotations
@@ -17,14 +17,13 @@ from typing import Any
 
 import numpy as np
 
-from fwm_gym.perception import Perception
+from fwm_gym.perception import NeverSeenError, fill_missing, sequence_latents
 from fwm_gym.predict.llm.adapter import NUMBER_CHARS
 from fwm_gym.predict.llm.canonical import ask, prompt_writer
 from fwm_gym.predict.llm.prompt import PromptFormat, format_number
-from fwm_gym.segment import ColorSegmenter
 from fwm_gym.spec import WorldSpec
 
-__all__ = ["Chunk", "build_chunks", "sequence_latents", "single_token"]
+__all__ = ["Chunk", "build_chunks", "dataset_sequence_latents", "single_token"]
 
 
 @dataclass
@@ -139,45 +138,25 @@ def build_chunks(
     return chunks, breaks
 
 
-def _recorded_latents(recorded: Any) -> tuple[list[np.ndarray | None], int]:
-    """:func:`sequence_latents` of the centroids a dataset recorded."""
-    out: list[np.ndarray | None] = []
-    backfilled = 0
-    for z in recorded:
-        z = np.array(z, float)
-        seen = np.isfinite(z).all(axis=2)  # (T, n)
-        if not seen.any(axis=0).all():
-            out.append(None)
-            continue
-        first = seen.argmax(axis=0)
-        for j, t in enumerate(first):
-            z[:t, j] = z[t, j]
-            backfilled += int(t)
-        out.append(z)
-    return out, backfilled
+def dataset_sequence_latents(data: Any, spec: WorldSpec) -> tuple[list[np.ndarray | None], int]:
+    """The ``(T, n, 2)`` centroids of each sequence of a dataset as the predictor sees them
+    (:func:`fwm_gym.perception.sequence_latents`: colour segmentation, coverage-weighted
+    centroids), ``None`` where an object is never seen; and how many entries were filled.
 
-
-def sequence_latents(data: Any, spec: WorldSpec) -> tuple[list[np.ndarray | None], int]:
-    """The ``(T, n, 2)`` centroids of each sequence as the predictor sees them (colour
-    segmentation, coverage-weighted centroids, a hidden object backfilled from its next
-    position), ``None`` where an object is missing in the last frame; and the backfill count.
-
-    A dataset that recorded its ``latents`` (``fwm-gym collect``, same segmentation) is not
-    segmented again: there an object hidden after it was seen keeps its previous position (as
-    recorded, not counted), and one hidden from the start takes its first visible position
-    (counted); an object never seen leaves ``None``."""
+    A missing object is filled by the one rule of :func:`fwm_gym.perception.fill_missing`
+    (before it is first seen it takes its first seen position, after that it keeps its last
+    seen one). A dataset that recorded its ``latents`` (``fwm-gym collect``, same segmentation
+    and rule) is not segmented again: the rule runs again on them, which counts only what the
+    recording left missing (an older dataset's entries before an object was first seen)."""
     recorded = getattr(data, "latents", None)
-    if recorded is not None:
-        return _recorded_latents(recorded)
     out: list[np.ndarray | None] = []
-    backfilled = 0
-    eye = Perception(spec, ColorSegmenter.from_spec(spec))
-    for frames in data.frames:
+    filled = 0
+    for i in range(len(recorded) if recorded is not None else len(data.frames)):
         try:
-            xy, b = eye.latents(eye.segment(list(frames)))
-        except ValueError:
+            xy, n = fill_missing(recorded[i], spec.object_names) if recorded is not None else sequence_latents(data.frames[i], spec)
+        except NeverSeenError:
             out.append(None)
             continue
         out.append(xy)
-        backfilled += b
-    return out, backfilled
+        filled += n
+    return out, filled

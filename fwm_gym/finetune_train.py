@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from fwm_gym.finetune_text import Chunk, build_chunks, sequence_latents, single_token
+from fwm_gym.finetune_text import Chunk, build_chunks, dataset_sequence_latents, single_token
 from fwm_gym.predict.llm.adapter import MANIFEST, NUMBER_CHARS, model_fingerprint, prompt_fingerprint, spec_fingerprint
 from fwm_gym.spec import WorldSpec
 
@@ -108,7 +108,7 @@ class _Split:
     """The usable sequences' centroids and their training / validation split."""
 
     latents: list[np.ndarray | None]
-    backfilled: int
+    filled: int  # centroids filled where an object was missing (fwm_gym.perception.fill_missing)
     train_ids: list[int]
     val_ids: list[int]
     dropped: int
@@ -117,10 +117,10 @@ class _Split:
 
 def _split(dataset: Any, data_path: Path, spec: WorldSpec, s: Settings) -> _Split:
     """Segment (or read) the first ``n_seq`` sequences and hold out ``val_frac`` of the usable ones."""
-    latents, backfilled = sequence_latents(_Subset(dataset, s.n_seq), spec)
+    latents, filled = dataset_sequence_latents(_Subset(dataset, s.n_seq), spec)
     usable = [i for i, z in enumerate(latents) if z is not None]
     if not usable:
-        raise ValueError(f"No sequence of {data_path} has every object of {spec.name} in view in its last frame")
+        raise ValueError(f"No sequence of {data_path} sees every object of {spec.name} in at least one frame")
     rng = np.random.default_rng(s.seed)
     order = [usable[i] for i in rng.permutation(len(usable))]
     n_val = 0 if s.val_frac == 0 or len(order) < 2 else max(1, round(s.val_frac * len(order)))
@@ -129,7 +129,7 @@ def _split(dataset: Any, data_path: Path, spec: WorldSpec, s: Settings) -> _Spli
         raise ValueError(
             f"No training sequence left: val_frac={s.val_frac} holds out all {len(order)} usable sequences; lower val_frac or collect more"
         )
-    return _Split(latents, backfilled, train_ids, val_ids, s.n_seq - len(usable), rng)
+    return _Split(latents, filled, train_ids, val_ids, s.n_seq - len(usable), rng)
 
 
 @dataclass
@@ -326,7 +326,7 @@ def _manifest(
             "train_sequences": len(split.train_ids),
             "val_sequences": len(split.val_ids),
             "dropped_sequences": split.dropped,
-            "backfilled_centroids": split.backfilled,
+            "filled_centroids": split.filled,
         },
         "peft_version": peft.__version__,
         "lora": {"rank": s.rank, "alpha": 2 * s.rank, "dropout": 0.05, "target_modules": list(TARGET_MODULES)},

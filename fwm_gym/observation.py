@@ -9,7 +9,14 @@ their velocities, so that MLP policies train fast:
   the border goes beyond);
 * **velocities**: the per-step differences of those normalised positions times
   :data:`VELOCITY_SCALE` (50: frame half-widths per second at 50 steps per second), 0 where the
-  episode has a single latent.
+  episode has a single latent;
+* **angles**: for every object hinged to another (its spec's ``pivot``: the cart pole's pole),
+  its angle about the pivot in radians (0 upright, positive leaning to the right of the image)
+  and that angle's per-step change times :data:`VELOCITY_SCALE` (radians per second at 50 steps
+  per second; 0 with a single latent). They say nothing the positions do not, but a policy would
+  otherwise have to find the lean as a small difference of two large, correlated coordinates
+  (the pole's x less the cart's): PPO on Gymnasium's CartPole-v1 observed without them stays
+  near 200 after 100,000 real steps, and with them balances it as on the true state.
 
 :class:`LatentObservation` gives a real pixel env the same observation (its frames segmented
 as at reset), so that a policy trained in imagination runs on the real world.
@@ -18,9 +25,9 @@ Example:
     >>> from fwm_gym.spec import load_spec
     >>> spec = load_spec("cartpole_pymunk")
     >>> latent_space(spec).shape
-    (6,)
+    (8,)
     >>> [round(v, 3) for v in latent_vector(spec, np.array([[[72.0, 67.0], [72.0, 50.0]], [[72.72, 67.0], [72.0, 49.0]]])).tolist()]
-    [0.01, 0.0, 0.021, 0.5, 0.0, -1.042]
+    [0.01, 0.0, 0.021, 0.5, 0.0, -1.042, -0.04, -1.999]
 """
 
 from __future__ import annotations
@@ -60,10 +67,23 @@ def _columns(world_spec: WorldSpec) -> tuple[list[int], list[int], np.ndarray]:
     return objects, axes, np.asarray(extents, float)
 
 
+def _hinges(world_spec: WorldSpec) -> list[tuple[int, int, np.ndarray]]:
+    """Object index, its parent's index and the pivot's offset from the parent's centroid (px)
+    of every hinged object."""
+    h, w = world_spec.frame_size
+    names = world_spec.object_names
+    return [
+        (i, names.index(o.pivot.parent), np.array([o.pivot.offset[0] * w, o.pivot.offset[1] * h]))
+        for i, o in enumerate(world_spec.objects)
+        if o.pivot is not None
+    ]
+
+
 def latent_space(world_spec: WorldSpec) -> gym.spaces.Box:
-    """The ``Box`` of :func:`latent_vector`: positions then velocities, float32, unbounded."""
-    n = len(_columns(world_spec)[0])
-    return gym.spaces.Box(-np.inf, np.inf, (2 * n,), np.float32)
+    """The ``Box`` of :func:`latent_vector`: positions, velocities, then the hinged objects'
+    angles and angular velocities, float32, unbounded."""
+    n = 2 * len(_columns(world_spec)[0]) + 2 * len(_hinges(world_spec))
+    return gym.spaces.Box(-np.inf, np.inf, (n,), np.float32)
 
 
 def latent_vector(world_spec: WorldSpec, xy: np.ndarray) -> np.ndarray:
@@ -72,7 +92,13 @@ def latent_vector(world_spec: WorldSpec, xy: np.ndarray) -> np.ndarray:
     xy = np.asarray(xy, float)
     pos = 2 * xy[-1, objects, axes] / extents - 1
     vel = 2 * (xy[-1, objects, axes] - xy[-2, objects, axes]) / extents * VELOCITY_SCALE if len(xy) > 1 else np.zeros_like(pos)
-    return np.concatenate([pos, vel]).astype(np.float32)
+    hinged = []
+    for i, parent, offset in _hinges(world_spec):
+        d = xy[-2:, i] - (xy[-2:, parent] + offset)  # the object's centroid from the pivot
+        angle = np.arctan2(d[:, 0], -d[:, 1])
+        turn = np.angle(np.exp(1j * (angle[-1] - angle[0])))  # wrapped to (-pi, pi]
+        hinged += [angle[-1], turn * VELOCITY_SCALE]
+    return np.concatenate([pos, vel, hinged]).astype(np.float32)
 
 
 class LatentObservation(gym.Wrapper):

@@ -10,6 +10,8 @@ This is the paper's encoder side, with no Gymnasium adapter logic in it:
   itself (SAM), and turns masks into the ``(T, n, 2)`` centroid latent: weighted by each
   pixel's coverage where the segmenter gives it (the colour segmenter does), which makes the
   centroids sub-pixel precise, else the mean pixel of each mask.
+  :func:`sequence_latents` is that latent for any sequence's frames (a dataset's), and
+  :func:`fill_missing` the one rule for an object missing from some frames (counted).
 
 Example:
     >>> import gymnasium as gym
@@ -24,6 +26,10 @@ Example:
     >>> xy, backfilled = eye.latents(eye.segment(got.frames))
     >>> xy.shape, backfilled
     ((3, 2, 2), 0)
+    >>> z = np.array([[[np.nan, np.nan]], [[1.0, 2.0]], [[np.nan, np.nan]], [[3.0, 4.0]]])
+    >>> filled, n = fill_missing(z)
+    >>> filled[:, 0].tolist(), n
+    ([[1.0, 2.0], [1.0, 2.0], [1.0, 2.0], [3.0, 4.0]], 2)
 """
 
 from __future__ import annotations
@@ -38,10 +44,22 @@ import numpy as np
 
 from fwm_gym.latent import centroid, weighted_centroid
 from fwm_gym.regions import apply_crop
-from fwm_gym.segment import Segmentation, Segmenter
+from fwm_gym.segment import ColorSegmenter, Segmentation, Segmenter
 from fwm_gym.spec import WorldSpec
 
-__all__ = ["EpisodeTooShortError", "Gathered", "gather", "Perception", "to_rgb_frame", "is_image_space", "frames_from_options", "RESET_OPTIONS"]
+__all__ = [
+    "EpisodeTooShortError",
+    "Gathered",
+    "gather",
+    "Perception",
+    "NeverSeenError",
+    "fill_missing",
+    "sequence_latents",
+    "to_rgb_frame",
+    "is_image_space",
+    "frames_from_options",
+    "RESET_OPTIONS",
+]
 
 
 def to_rgb_frame(frame: Any) -> np.ndarray:
@@ -262,28 +280,23 @@ class Perception:
             out.append(centroid(seg.masks[i]) if seg.weights is None else weighted_centroid(seg.weights[i]))
         return out
 
-    def latents(self, segs: Sequence[Segmentation], frames: Sequence[np.ndarray] | None = None) -> tuple[np.ndarray, int]:
-        """``(T, n, 2)`` centroids of the spec's objects, and how many were backfilled.
+    def latents(self, segs: Sequence[Segmentation], frames: Sequence[np.ndarray] | None = None, last_in_view: bool = True) -> tuple[np.ndarray, int]:
+        """``(T, n, 2)`` centroids of the spec's objects, missing ones filled by
+        :func:`fill_missing`, and how many entries were filled.
 
-        Every object must be visible in the last frame; one hidden in an earlier frame takes
-        its next visible position (counted). With the ``frames`` the error says why an object
-        may be missing (a grayscale frame, a frame of one colour).
+        With ``last_in_view`` (a reset: the imagined steps start from the last frame) every
+        object must be visible in the last frame. With the ``frames`` the error says why an
+        object may be missing (a grayscale frame, a frame of one colour).
         """
         points = [self.points(s) for s in segs]
         names = self.world_spec.object_names
-        last = points[-1]
-        missing = [n for n, p in zip(names, last) if p is None]
-        if missing:
-            seen = [n for n, p in zip(names, last) if p is not None]
+        missing = [n for n, p in zip(names, points[-1]) if p is None]
+        if missing and last_in_view:
+            seen = [n for n, p in zip(names, points[-1]) if p is not None]
             why = self._why_missing(frames[-1], missing) if frames else ""
             raise ValueError(f"Segmentation found no {missing} in the last reset frame (objects found: {seen}){why}")
-        backfilled = 0
-        for t in range(len(points) - 2, -1, -1):
-            for i, p in enumerate(points[t]):
-                if p is None:
-                    points[t][i] = points[t + 1][i]
-                    backfilled += 1
-        return np.asarray(points, float), backfilled
+        xy = np.array([[(np.nan, np.nan) if p is None else p for p in row] for row in points], float)
+        return fill_missing(xy, names)
 
     def _why_missing(self, frame: np.ndarray, missing: Sequence[str]) -> str:
         """A hint at why ``missing`` objects were not found in ``frame`` (or ``""``)."""
@@ -302,6 +315,35 @@ class Perception:
                     "hand in colour frames, or use a spec whose colours are the objects' gray levels"
                 )
         return ""
+
+
+class NeverSeenError(ValueError):
+    """An object of the spec is found in no frame of a sequence: it has no latent to fill from."""
+
+
+def fill_missing(xy: np.ndarray, names: Sequence[str] | None = None) -> tuple[np.ndarray, int]:
+    """``(T, n, 2)`` centroids with NaN where an object was not found, filled, and how many
+    ``(frame, object)`` entries were filled: before an object is first seen it takes its first
+    seen position, after that it keeps its last seen one. An object never seen (named with
+    ``names``) is a :class:`NeverSeenError`."""
+    z = np.asarray(xy, float)
+    seen = np.isfinite(z).all(axis=2)  # (T, n)
+    never = [names[int(j)] if names is not None else int(j) for j in np.flatnonzero(~seen.any(axis=0))]
+    if never:
+        raise NeverSeenError(f"Objects {never} are never seen in the sequence's {len(z)} frames")
+    t = np.arange(len(z))[:, None]
+    last = np.maximum.accumulate(np.where(seen, t, -1), axis=0)  # the last frame each was seen, -1 before
+    src = np.where(last >= 0, last, seen.argmax(axis=0)[None, :])
+    return z[src, np.arange(z.shape[1])[None, :]], int((~seen).sum())
+
+
+def sequence_latents(frames: Sequence[np.ndarray] | np.ndarray, spec: WorldSpec) -> tuple[np.ndarray, int]:
+    """The ``(T, n, 2)`` latent of one sequence's frames as the envs see them (the spec's colour
+    segmenter, coverage-weighted centroids), missing objects filled by :func:`fill_missing`,
+    and how many entries were filled. An object never seen in the frames is a
+    :class:`NeverSeenError` (a ``ValueError``)."""
+    eye = Perception(spec, ColorSegmenter.from_spec(spec))
+    return eye.latents(eye.segment(list(frames)), last_in_view=False)
 
 
 RESET_OPTIONS = ("frames", "actions")

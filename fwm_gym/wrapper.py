@@ -14,8 +14,8 @@ Example:
     >>> info["safe"], info["cost"], reward
     (True, 0.0, 1.0)
     >>> env = gym.make("FWM-CartPole-v0", predictor="constant-velocity", observation="latent")
-    >>> env.reset(seed=0)[0].shape  # cart x, pole x, pole y and their velocities
-    (6,)
+    >>> env.reset(seed=0)[0].shape  # cart x, pole x, pole y, their velocities, the pole's angle and its rate
+    (8,)
 """
 
 from __future__ import annotations

@@ -12,10 +12,10 @@ import torch
 
 import fwm_gym  # noqa: F401  (registers the real worlds)
 from fwm_gym.cli import main
-from fwm_gym.dream import dream, evaluate
+from fwm_gym.dream import DreamConfig, anneal_agent, dream, evaluate
 from fwm_gym.predict.base import PredictionRequest
 from fwm_gym.predict.learned import _features
-from fwm_gym.training.agent import RealAgent, algorithm
+from fwm_gym.training.agent import RealAgent, algorithm, make_agent
 from fwm_gym.training.ensemble import Ensemble, window_features
 from fwm_gym.training.real import Experience, real_env, run_episode
 from fwm_gym.training.surrogate import DreamVecEnv
@@ -71,7 +71,7 @@ def test_evaluate_reloads_the_agent_and_scores_it_on_the_real_world(trained: tup
     assert re.fullmatch(r"real return: [\d.]+ ± [\d.]+ over 2 episodes", line), line
     assert line == f"real return: {mean:.1f} ± {std:.1f} over 2 episodes"  # the same seeds give the same episodes
     agent = RealAgent(out)
-    assert agent.world == "cartpole" and agent.mean is not None and agent.mean.shape == (6,)
+    assert agent.world == "cartpole" and agent.mean is not None and agent.mean.shape == (8,)
 
 
 def test_ensemble_features_match_the_package_mlp(random_experience: Experience) -> None:
@@ -104,7 +104,7 @@ def test_imagined_world_starts_from_real_states_and_truncates(random_experience:
     env = real_env("cartpole")
     venv = DreamVecEnv(spec, ens, random_experience.starts(4), env.action_space, n_envs=3, horizon=5, penalty=10.0)  # type: ignore[arg-type]
     obs = venv.reset()
-    assert obs.shape == (3, 6)
+    assert obs.shape == (3, 8)
     ended = np.zeros(3, bool)
     for _ in range(5):
         obs, rewards, dones, infos = venv.step(np.array([0, 1, 0]))
@@ -116,6 +116,68 @@ def test_imagined_world_starts_from_real_states_and_truncates(random_experience:
     tight.reset()
     _, _, dones, infos = tight.step(np.array([1, 1]))
     assert dones.all() and all(i["TimeLimit.truncated"] for i in infos if i["disagreement"] > 1e-9)
+
+
+def test_reset_starts_begin_imagined_episodes_where_real_episodes_began(random_experience: Experience) -> None:
+    spec = get_world("cartpole").world_spec
+    ens = Ensemble(spec, 4, 2, members=1, gradient_steps=10)
+    ens.fit(random_experience.windows(4), 0)
+    firsts = random_experience.starts(4, first=True)
+    assert len(firsts) == len(random_experience.episodes) and all(len(xy) == 1 and len(a) == 0 for xy, a in firsts)
+    env = real_env("cartpole")
+    venv = DreamVecEnv(spec, ens, random_experience.starts(4), env.action_space, n_envs=4, first_starts=firsts, first_share=1.0)  # type: ignore[arg-type]
+    venv.reset()
+    resets = {e.xy[0].tobytes() for e in random_experience.episodes}
+    assert all(len(h) == 1 and h[0].tobytes() in resets for h in venv.hist)
+    with pytest.raises(ValueError, match="first_share"):
+        DreamVecEnv(spec, ens, random_experience.starts(4), env.action_space, first_share=0.5)  # type: ignore[arg-type]
+
+
+def test_annealing_falls_linearly_over_the_whole_run_not_per_learn_call(random_experience: Experience) -> None:
+    spec = get_world("cartpole").world_spec
+    ens = Ensemble(spec, 4, 2, members=1, gradient_steps=10)
+    ens.fit(random_experience.windows(4), 0)
+    venv = DreamVecEnv(spec, ens, random_experience.starts(4), real_env("cartpole").action_space, n_envs=2)  # type: ignore[arg-type]
+    model = make_agent("PPO", venv, 0, n_steps=16, batch_size=32, n_epochs=1)
+    scheds = anneal_agent(model, 4 * 32)  # four rounds of 32 imagined steps planned
+    for rnd in range(2):
+        for sched in scheds:
+            sched.before, sched.call = model.num_timesteps, 32
+        model.learn(32, reset_num_timesteps=False)
+        done = model.num_timesteps / 128
+        lr, clip = (sched(model._current_progress_remaining) for sched in scheds)
+        assert lr == pytest.approx(1e-3 * (1 - done)) and clip == pytest.approx(0.2 * (1 - done)), rnd
+    assert model.num_timesteps == 64 and lr == pytest.approx(5e-4)  # half the run: half the rate, not 0 at each call's end
+    assert DreamConfig(first_steps=500, round_steps=500).rounds(5000) == 10 and DreamConfig(first_steps=500).rounds(400) == 1
+
+
+def test_an_agent_saved_with_another_latent_is_a_clear_error(trained: tuple[Path, list[dict]], tmp_path: Path) -> None:
+    import shutil
+
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    out, _ = trained
+    # An agent of the cart pole observing the latent as it was before the pole's angle joined it.
+    before = gym.wrappers.TransformObservation(real_env("cartpole"), lambda o: o[:6], gym.spaces.Box(-np.inf, np.inf, (6,), np.float32))
+    make_agent("PPO", DummyVecEnv([lambda: before]), 0).save(tmp_path / "agent.zip")
+    shutil.copy(out / "agent.json", tmp_path / "agent.json")
+    with pytest.raises(ValueError, match=r"shape \(6,\).*shape \(8,\).*train it again"):
+        RealAgent(tmp_path)
+
+
+def test_keep_best_keeps_the_agent_whose_own_budgeted_real_episodes_scored_best(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    rows = dream("cartpole", 200, 1, tmp_path, keep="best", **{**TINY, "members": 1}).rows
+    assert len(rows) == 3 and np.isnan(rows[-1]["collected_return"])  # the last agent took no real step
+    scores = [r["collected_return"] for r in rows[:-1]]
+    assert all(s > 0 for s in scores)
+    best = max(range(2), key=lambda i: (scores[i], i))
+    assert (tmp_path / "agent.zip").read_bytes() == (tmp_path / "rounds" / str(best) / "agent.zip").read_bytes()
+    with open(tmp_path / "curve.csv") as f:
+        assert [float(r["collected_return"]) for r in csv.DictReader(f)][:2] == pytest.approx(scores)
+    with pytest.raises(ValueError, match="keep"):
+        dream("cartpole", 100, 0, tmp_path, keep="first")
 
 
 def test_bad_arguments_are_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -131,6 +193,8 @@ def test_bad_arguments_are_clear_errors(tmp_path: Path, capsys: pytest.CaptureFi
         dream("cartpole", 100, 0, tmp_path, imagined=5)
     with pytest.raises(ValueError, match="explore"):
         dream("cartpole", 100, 0, tmp_path, explore=2.0)
+    with pytest.raises(ValueError, match="first_share"):
+        dream("cartpole", 100, 0, tmp_path, first_share=1.5)
     with pytest.raises(ValueError, match="No saved agent"):
         evaluate(tmp_path, 3, 0)
     assert algorithm("DQN").__name__ == "DQN"

@@ -20,7 +20,7 @@ pytest.importorskip("peft")
 torch = pytest.importorskip("torch")
 
 from fwm_gym.experiments.data import collect, load_dataset  # noqa: E402
-from fwm_gym.finetune import _Loss, build_chunks, finetune, sequence_latents  # noqa: E402
+from fwm_gym.finetune import _Loss, build_chunks, dataset_sequence_latents, finetune  # noqa: E402
 from fwm_gym.predict.base import PredictionRequest  # noqa: E402
 from fwm_gym.predict.llm.adapter import (  # noqa: E402
     MANIFEST,
@@ -126,7 +126,7 @@ def _spec():
 
 def _latents(ds, spec) -> list[np.ndarray]:
     """Every sequence's centroids (all four have both objects in view)."""
-    out = sequence_latents(ds, spec)[0]
+    out = dataset_sequence_latents(ds, spec)[0]
     assert all(z is not None for z in out)
     return [z for z in out if z is not None]
 
@@ -137,17 +137,20 @@ def test_recorded_latents_are_the_segmented_ones_and_fill_as_documented(data):
     spec = _spec()
     ds = load_dataset(data)
     assert ds.latents is not None
-    recorded, _ = sequence_latents(ds, spec)
-    segmented, _ = sequence_latents(SimpleNamespace(frames=ds.frames, latents=None), spec)
+    recorded, _ = dataset_sequence_latents(ds, spec)
+    segmented, _ = dataset_sequence_latents(SimpleNamespace(frames=ds.frames, latents=None), spec)
     for a, b in zip(recorded, segmented):
         assert a is not None and b is not None
         np.testing.assert_allclose(a, b, atol=1e-3)
     z = np.array(ds.latents[:2], float)
     z[0, :2, 1] = np.nan  # the pole hidden in the first two frames: takes its first position
+    z[0, 5, 1] = np.nan  # and in frame 5: keeps its position of frame 4
     z[1, :, 0] = np.nan  # the cart never seen: the sequence is unusable
-    out, backfilled = sequence_latents(SimpleNamespace(frames=None, latents=z), spec)
-    assert out[1] is None and backfilled == 2
+    out, filled = dataset_sequence_latents(SimpleNamespace(frames=None, latents=z), spec)
+    assert out[1] is None and out[0] is not None and filled == 3
     np.testing.assert_array_equal(out[0][:2, 1], [z[0, 2, 1]] * 2)
+    np.testing.assert_array_equal(out[0][5, 1], z[0, 4, 1])
+    np.testing.assert_array_equal(out[0][6:, 1], z[0, 6:, 1])
 
 
 @pytest.mark.parametrize("mode", ["absolute", "smooth-velocity", "state"])

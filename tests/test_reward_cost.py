@@ -141,11 +141,11 @@ def test_cartpole_surrogate_cost_is_one_when_the_pole_is_down():
     assert info["cost"] == 1.0
 
 
-def test_latent_observation_is_the_predicted_centroids_and_their_velocities():
+def test_latent_observation_is_the_predicted_centroids_their_velocities_and_the_poles_angle():
     env = gym.make("FWM-CartPole-v0", predictor="constant-velocity", observation="latent")
     spec = load_spec("cartpole_pymunk")
     obs, info = env.reset(seed=3)
-    assert env.observation_space.shape == (6,) and env.observation_space.contains(obs)
+    assert env.observation_space.shape == (8,) and env.observation_space.contains(obs)
     h, w = spec.frame_size
     cart, pole = info["latent"]["cart"], info["latent"]["pole"]
     assert obs[:3] == pytest.approx([2 * cart[0] / w - 1, 2 * pole[0] / w - 1, 2 * pole[1] / h - 1], abs=1e-5)
@@ -156,8 +156,11 @@ def test_latent_observation_is_the_predicted_centroids_and_their_velocities():
     assert obs2[0] == pytest.approx(obs[0] + obs[3] / 50.0, abs=1e-5)
     cart2, pole2 = info2["latent"]["cart"], info2["latent"]["pole"]
     assert obs2[:3] == pytest.approx([2 * cart2[0] / w - 1, 2 * pole2[0] / w - 1, 2 * pole2[1] / h - 1], abs=1e-5)
-    assert obs2[3:] == pytest.approx((obs2[:3] - obs[:3]) * 50.0, abs=1e-3)
+    assert obs2[3:6] == pytest.approx((obs2[:3] - obs[:3]) * 50.0, abs=1e-3)
     assert math.dist(pole2, cart2) == pytest.approx(math.dist(pole, cart), abs=1e-6)
+    # The pole's angle about its pivot (0 upright, positive leaning right) and its change.
+    angle = [math.atan2(p[0] - c[0], c[1] - p[1]) for p, c in ((pole, cart), (pole2, cart2))]
+    assert obs[6] == pytest.approx(angle[0], abs=1e-5) and obs2[6:] == pytest.approx([angle[1], (angle[1] - angle[0]) * 50.0], abs=1e-4)
     assert env.render().shape == (96, 144, 3)  # rendering still shows the imagined frame
     with pytest.raises(ValueError, match=r"Expected observation one of 'frame', 'latent', got 'pixels'"):
         gym.make("FWM-CartPole-v0", predictor="constant-velocity", observation="pixels")
@@ -167,12 +170,12 @@ def test_latent_observation_in_the_vector_envs():
     from fwm_gym.vector import make_vec_env
 
     venv = make_vec_env("FWM-CartPole-v0", 3, seed=0, predictor="constant-velocity", env_kwargs={"observation": "latent"})
-    assert venv.reset().shape == (3, 6)
+    assert venv.reset().shape == (3, 8)
     obs, rewards, dones, infos = venv.step([0, 1, 0])
-    assert obs.shape == (3, 6) and obs.dtype == np.float32
+    assert obs.shape == (3, 8) and obs.dtype == np.float32
     gvec = gym.make_vec("FWM-CartPole-v0", num_envs=2, predictor="constant-velocity", observation="latent")
     obs, _ = gvec.reset(seed=0)
-    assert obs.shape == (2, 6) and gvec.single_observation_space.shape == (6,)
+    assert obs.shape == (2, 8) and gvec.single_observation_space.shape == (8,)
 
 
 def test_real_env_latent_observation_matches_the_surrogates_definition():
@@ -181,7 +184,7 @@ def test_real_env_latent_observation_matches_the_surrogates_definition():
     exact = LatentObservation(gym.make(world.real_id), world.spec_name, true_latent=lambda info: world.true_latent(info["state"]))
     a, _ = segmented.reset(seed=1)
     b, info = exact.reset(seed=1)
-    assert a[3:].tolist() == [0.0, 0.0, 0.0]  # one frame: no velocity yet
+    assert a[3:6].tolist() == [0.0, 0.0, 0.0] and a[7] == 0.0  # one frame: no velocity yet
     for action in (1, 1, 0):
         a, *_ = segmented.step(action)
         b, _, _, _, info = exact.step(action)
@@ -190,3 +193,5 @@ def test_real_env_latent_observation_matches_the_surrogates_definition():
     # Segmentation measures the exact centroids to a fraction of a pixel (the pole's y sits ~0.45 px
     # above the true latent's: 0.01 in frame-normalised units).
     assert a[:3] == pytest.approx(b[:3], abs=0.02)
+    assert b[6:7] == pytest.approx(latent_vector(world.world_spec, xy)[6:7], abs=1e-6)
+    assert a[6] == pytest.approx(b[6], abs=0.03)  # the pole's angle, radians

@@ -132,3 +132,58 @@ def test_same_colour_instances_keep_identity_and_static_pixels_belong_to_no_obje
         yb, xb = np.argwhere(s.mask("b")).mean(0)
         assert (ya, xa) == (12.5, 7.5 + 6 * t) and (yb, xb) == (26.5, 47.5 - 6 * t)
         assert not s.masks[:, :4].any()  # the wall is static: no object's
+
+
+def _two_object_spec():
+    spec = load_spec("cartpole").to_dict()
+    spec.update(
+        name="two",
+        frame_size=[40, 60],
+        objects=[{"name": "ball", "colors": [[200, 30, 30]]}, {"name": "box", "colors": [[20, 20, 200]]}],
+        safety={"kind": "coord_range", "params": {"object": "ball", "axis": "y", "low": 0.0, "high": 0.9}},
+        termination=None,
+        constraints=[],
+        history=3,
+    )
+    return load_spec(spec)
+
+
+def _frame(ball_x, box_x=None):
+    f = np.full((40, 60, 3), 255, np.uint8)
+    f[10:14, ball_x : ball_x + 4] = (200, 30, 30)
+    if box_x is not None:
+        f[25:29, box_x : box_x + 4] = (20, 20, 200)
+    return f
+
+
+def test_sequence_latents_backfill_before_the_first_sighting_hold_after_and_count():
+    from fwm_gym.perception import NeverSeenError, sequence_latents
+
+    spec = _two_object_spec()
+    # the box hidden in the first two frames (backfilled from frame 2) and in frame 4 (holds frame 3)
+    frames = [_frame(5), _frame(8), _frame(11, 30), _frame(14, 33), _frame(17), _frame(20, 39)]
+    xy, filled = sequence_latents(frames, spec)
+    assert filled == 3 and np.isfinite(xy).all()
+    box = xy[:, spec.object_names.index("box")]
+    np.testing.assert_allclose(box[:, 0], [31.5, 31.5, 31.5, 34.5, 34.5, 40.5], atol=0.05)
+    np.testing.assert_allclose(xy[:, spec.object_names.index("ball"), 0], [6.5, 9.5, 12.5, 15.5, 18.5, 21.5], atol=0.05)
+    # an object hidden in the last frame keeps its last seen position too
+    xy, filled = sequence_latents(frames[:5], spec)
+    assert filled == 3 and box[3].tolist() == xy[4, spec.object_names.index("box")].tolist()
+    with pytest.raises(NeverSeenError, match="box"):
+        sequence_latents([_frame(5), _frame(8)], spec)
+
+
+def test_fill_missing_is_the_rule_of_recorded_latents_too():
+    from fwm_gym.perception import NeverSeenError, fill_missing
+
+    z = np.full((5, 2, 2), np.nan)
+    z[:, 0] = np.arange(10).reshape(5, 2)
+    z[2, 1], z[4, 1] = (7.0, 8.0), (9.0, 10.0)
+    out, filled = fill_missing(z)
+    assert filled == 3 and np.isnan(z[0, 1]).all()  # the input is left as it is
+    assert out[:, 1].tolist() == [[7.0, 8.0], [7.0, 8.0], [7.0, 8.0], [7.0, 8.0], [9.0, 10.0]]
+    assert out[:, 0].tolist() == z[:, 0].tolist()
+    z[:, 1] = np.nan
+    with pytest.raises(NeverSeenError, match="'box'"):
+        fill_missing(z, ["ball", "box"])

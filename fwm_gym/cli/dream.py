@@ -27,9 +27,22 @@ def add(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--first-steps", type=int_at_least(1), default=500, help="random real steps before the first fit")
     p.add_argument("--round-steps", type=int_at_least(1), default=500, help="real steps per round after the first")
     p.add_argument("--imagined-steps", type=int_at_least(1), default=8192, help="imagined training steps per round")
-    p.add_argument("--members", type=int_at_least(1), default=3, help="world models in the ensemble (1: a single MLP)")
+    p.add_argument("--members", type=int_at_least(1), default=1, help="world models in the ensemble (1: a single MLP)")
     p.add_argument("--penalty", type=float, default=0.0, help="reward subtracted per px of the ensemble's disagreement")
-    p.add_argument("--gamma", type=probability, default=None, help="the agent's discount (default: the algorithm's; PPO: rl-zoo's 0.98)")
+    p.add_argument(
+        "--gamma", type=probability, default=None, help="the agent's discount (default: the algorithm's; PPO: 0.995, fwm_gym.dream.DREAM_PPO)"
+    )
+    p.add_argument("--lr", type=float, default=None, help="the agent's learning rate (default: the algorithm's; PPO: 3e-4, fwm_gym.dream.DREAM_PPO)")
+    p.add_argument("--anneal", action="store_true", help="the learning rate (and PPO's clip range) fall linearly to 0 over the run's imagined steps")
+    p.add_argument("--horizon", type=int_at_least(1), default=200, help="imagined steps before an imagined episode is cut")
+    p.add_argument("--first-share", type=probability, default=0.0, help="share of imagined episodes started from a real reset state")
+    p.add_argument("--freeze-norm", action="store_true", help="the observation normalisation stops learning after the first round")
+    p.add_argument(
+        "--keep",
+        choices=("last", "best"),
+        default="best",
+        help="the agent saved: the last round's, or the one whose own real episodes of the budget scored best",
+    )
     p.add_argument("--explore", type=probability, default=0.1, help="probability of a random real action")
     p.add_argument("--eval-episodes", type=int_at_least(0), default=5, help="real episodes scoring each round (not trained on)")
     p.add_argument("--threads", type=int_at_least(1), default=1, help="torch threads")
@@ -60,7 +73,12 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         "penalty": args.penalty,
         "explore": args.explore,
         "eval_episodes": args.eval_episodes,
-        "agent_kwargs": {} if args.gamma is None else {"gamma": args.gamma},
+        "anneal": args.anneal,
+        "horizon": args.horizon,
+        "first_share": args.first_share,
+        "freeze_norm": args.freeze_norm,
+        "keep": args.keep,
+        "agent_kwargs": {k: v for k, v in (("gamma", args.gamma), ("learning_rate", args.lr)) if v is not None},
     }
     result = dream(args.world, args.real_steps, args.seed, args.out, algo=args.algo, **settings)
     last = result.rows[-1]

@@ -8,7 +8,9 @@ Layout of a dataset folder::
                          safe (N, m+k) bool, seeds (N,), split (N,) str, latents (N, m+k, n, 2)
                          (coverage-weighted colour-segmentation centroids, as the envs'
                          latents, so that training the centroid baselines need not load the
-                         frames; manifest format 2, a format-1 dataset's frames are segmented again)
+                         frames; manifest format 2, a format-1 dataset's frames are segmented again;
+                         a missing object filled by :func:`fwm_gym.perception.fill_missing`, a
+                         sequence with an object never seen all NaN)
 
 Sequence ``i`` is generated from seed ``seed + i`` alone (burn-in length, controller noise,
 physics), so an interrupted collection resumed later gives the same dataset as one run without
@@ -41,7 +43,7 @@ import gymnasium as gym
 import numpy as np
 
 from fwm_gym.dataset import DATA_FORMAT, Dataset, DatasetError, load_dataset, sha256_file, write_json
-from fwm_gym.perception import gather
+from fwm_gym.perception import NeverSeenError, gather, sequence_latents
 from fwm_gym.registration import headless_pygame
 from fwm_gym.worlds import World, get_world
 
@@ -194,8 +196,6 @@ def record_sequence(world: str | World, index: int, seed: int, length: int, nois
 def _record_shard(world_name: str, first: int, count: int, seed: int, length: int, noise: float | None) -> dict[str, np.ndarray]:
     """The arrays of the shard of sequences ``first .. first + count - 1``. A top-level
     function, so that worker processes and Ray tasks can run it."""
-    from fwm_gym.predict.learned import sequence_latents
-
     world = get_world(world_name)
     records = [record_sequence(world, i, seed + i, length, noise) for i in range(first, first + count)]
     return {
@@ -205,8 +205,17 @@ def _record_shard(world_name: str, first: int, count: int, seed: int, length: in
         "safe": np.stack([r["safe"] for r in records]),
         "seeds": np.asarray([seed + i for i in range(first, first + count)]),
         "split": np.asarray([r["split"] for r in records]),
-        "latents": np.stack([sequence_latents(r["frames"], world.world_spec) for r in records]).astype(np.float32),
+        "latents": np.stack([_recorded_latents(r["frames"], world.world_spec) for r in records]).astype(np.float32),
     }
+
+
+def _recorded_latents(frames: np.ndarray, spec: Any) -> np.ndarray:
+    """The latents a shard records for one sequence (:func:`fwm_gym.perception.sequence_latents`,
+    missing objects filled); all NaN where an object is never seen (its readers leave it out)."""
+    try:
+        return sequence_latents(frames, spec)[0]
+    except NeverSeenError:
+        return np.full((len(frames), len(spec.object_names), 2), np.nan)
 
 
 def _save_shard(arrays: dict[str, Any], first: int, out: str, shard_size: int) -> dict[str, Any]:

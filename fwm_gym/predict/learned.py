@@ -33,7 +33,6 @@ __all__ = [
     "tensorboard_writer",
     "load_baseline",
     "dataset_latents",
-    "sequence_latents",
     "ModelFileError",
 ]
 
@@ -167,31 +166,23 @@ def tensorboard_writer(log_dir: str | None):
 
 
 def dataset_latents(dataset, spec) -> np.ndarray:
-    """Centroids ``(N, T, n, 2)`` of every frame of a dataset (colour segmentation; a missing
-    object keeps its previous position): the ones recorded by ``collect`` where the dataset has
-    them, else segmented here."""
+    """Centroids ``(N, T, n, 2)`` of every sequence of a dataset: the ones recorded by
+    ``collect`` where the dataset has them, else segmented here
+    (:func:`fwm_gym.perception.sequence_latents`); a missing object is filled by the rule of
+    :func:`fwm_gym.perception.fill_missing`. A sequence with an object never seen is all NaN:
+    it has no latent, and its readers leave it out."""
+    from fwm_gym.perception import NeverSeenError, fill_missing, sequence_latents
+
     latents = getattr(dataset, "latents", None)
-    if latents is not None and len(latents) == len(dataset):
-        return np.asarray(latents, float)
-    return np.stack([sequence_latents(seq, spec) for seq in dataset.frames])
-
-
-def sequence_latents(frames, spec) -> np.ndarray:
-    """``(T, n, 2)`` colour-segmentation centroids of one sequence's frames, coverage-weighted
-    as the envs' latents (:meth:`fwm_gym.perception.Perception.points`); a missing object keeps
-    its previous position (NaN before it is first seen)."""
-    from fwm_gym.perception import Perception
-    from fwm_gym.segment import ColorSegmenter
-
-    eye = Perception(spec, ColorSegmenter.from_spec(spec))
-    names = spec.object_names
-    out = np.zeros((len(frames), len(names), 2))
-    last = None
-    for t, seg in enumerate(eye.segment(list(frames))):
-        for j, p in enumerate(eye.points(seg)):
-            out[t, j] = p if p is not None else (last[j] if last is not None else (np.nan, np.nan))
-        last = out[t]
-    return out
+    recorded = latents if latents is not None and len(latents) == len(dataset) else None
+    out = []
+    for i in range(len(dataset)):
+        try:
+            out.append(fill_missing(recorded[i], spec.object_names)[0] if recorded is not None else sequence_latents(dataset.frames[i], spec)[0])
+        except NeverSeenError:
+            t = len(recorded[i]) if recorded is not None else len(dataset.frames[i])
+            out.append(np.full((t, len(spec.object_names), 2), np.nan))
+    return np.stack(out)
 
 
 def train_baseline(

@@ -3,7 +3,8 @@
 :func:`make_agent` builds any stable-baselines3 algorithm by its class name (``"PPO"``,
 ``"A2C"``, ``"DQN"``, ...) with an ``MlpPolicy``; PPO gets rl-zoo's CartPole-v1 settings with
 constant learning rate and clip range (the agent learns in several calls, one per round, and
-SB3's schedules restart in each). The imagined world's observations are normalised by SB3's
+SB3's schedules restart in each; :func:`fwm_gym.dream.dream`'s ``anneal`` gives them a schedule
+over the whole run). The imagined world's observations are normalised by SB3's
 ``VecNormalize``; :func:`save_agent` writes the model (``agent.zip``) and what acting on the
 real world needs beside it (``agent.json``: the algorithm, the world, how its centroids are
 measured, the normalisation's mean and variance), and :class:`RealAgent` loads both and acts on
@@ -21,7 +22,9 @@ import stable_baselines3
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
+from fwm_gym.observation import latent_space
 from fwm_gym.training.real import real_env
+from fwm_gym.worlds import get_world
 
 __all__ = ["RealAgent", "algorithm", "discrete_algorithm", "make_agent", "save_agent"]
 
@@ -90,7 +93,9 @@ class RealAgent:
     """A saved agent (:func:`save_agent`) acting on the real world.
 
     Raises:
-        ValueError: ``path`` holds no saved agent (naming what is missing), or a broken one.
+        ValueError: ``path`` holds no saved agent (naming what is missing), a broken one, or
+            one whose observation is not its world's latent vector now (an agent saved before
+            the latent gained the hinged objects' angles).
     """
 
     def __init__(self, path: str | Path):
@@ -105,6 +110,12 @@ class RealAgent:
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
             raise ValueError(f"{path / META_FILE} is not an agent description ({exc})") from None
         self.model = algorithm(self.algo).load(path / AGENT_FILE, device="cpu")
+        saw, now = self.model.observation_space.shape, latent_space(get_world(self.world).world_spec).shape
+        if saw != now:
+            raise ValueError(
+                f"The agent in {path} observes vectors of shape {saw}, but world {self.world!r}'s latent now has shape {now} "
+                f"(it was saved by an older fwm-gym); train it again with: fwm-gym dream --world {self.world} --out {path} ..."
+            )
         self.mean = self.var = None
         if norm:
             self.mean, self.var = np.asarray(norm["mean"], np.float32), np.asarray(norm["var"], np.float32)

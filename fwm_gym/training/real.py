@@ -73,12 +73,14 @@ def real_env(world: str, observe: str = "true") -> LatentObservation:
 class Episode:
     """One real episode: ``xy`` ``(T + 1, n, 2)`` the centroids after reset and after each step,
     ``actions`` the ``T`` actions (``actions[t]`` taken at ``xy[t]``), the real return, and
-    whether it ended by termination (its last state then starts no imagined episode)."""
+    whether it ended by termination (its last state then starts no imagined episode) or was cut
+    short by ``max_steps``."""
 
     xy: np.ndarray
     actions: np.ndarray
     ret: float
     terminated: bool
+    cut: bool = False  # ended by ``max_steps`` (a budget's end), not by the env
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -110,7 +112,8 @@ def run_episode(
         xy.append([info["latent"][n] for n in names])
         actions.append(action)
         ret += float(reward)
-    return Episode(np.asarray(xy, float), np.asarray(actions, np.int64), ret, bool(terminated))
+    cut = not (terminated or truncated)
+    return Episode(np.asarray(xy, float), np.asarray(actions, np.int64), ret, bool(terminated), cut)
 
 
 @dataclass
@@ -155,13 +158,14 @@ class Experience:
             raise ValueError("Expected at least one real transition in the experience")
         return TrackData(np.asarray(lat, float), np.asarray(act, np.int64), {"world": self.world})
 
-    def starts(self, m: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    def starts(self, m: int, first: bool = False) -> list[tuple[np.ndarray, np.ndarray]]:
         """Every real state an imagined episode can start from: its last ``<= m`` centroids and
-        the actions between them (a terminated episode's last state is left out)."""
+        the actions between them (a terminated episode's last state is left out); with
+        ``first``, only each episode's reset state (the real task's starts)."""
         out = []
         for e in self.episodes:
             last = len(e.xy) - (1 if e.terminated else 0)
-            for t in range(last):
+            for t in range(min(last, 1) if first else last):
                 lo = max(0, t - m + 1)
                 out.append((e.xy[lo : t + 1], e.actions[lo:t]))
         return out

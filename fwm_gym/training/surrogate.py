@@ -4,7 +4,9 @@ An SB3 ``VecEnv`` of ``n_envs`` imagined episodes stepped together on the centro
 ensemble call per step for all of them (:class:`~fwm_gym.training.ensemble.Ensemble`). Each
 episode starts from a real state of the experience (its last ``m`` centroids and the actions
 between them, :meth:`~fwm_gym.training.real.Experience.starts`: Dyna's and MBPO's starts, so
-that imagination begins where the policy has been and the reset costs no real step), and
+that imagination begins where the policy has been and the reset costs no real step; a share
+``first_share`` of them starts instead from a real episode's reset state, so that some imagined
+episodes are the real task from its start to the ``horizon``), and
 every step does what :class:`~fwm_gym.imagination.Imagination` does on a centroid track: one
 member's answer (a member drawn per env and step, MBPO's choice) through the package's guard
 and the world's constraints (the pole's rigid link), then the spec's termination, reward and
@@ -54,6 +56,8 @@ class DreamVecEnv(VecEnv):
         penalty: reward subtracted per px of disagreement.
         max_disagreement: px of disagreement that truncate an episode (``inf``: never).
         seed: seeds the start and member draws.
+        first_starts: real reset states (the same form as ``starts``).
+        first_share: probability that an episode starts from ``first_starts``.
     """
 
     def __init__(
@@ -67,9 +71,13 @@ class DreamVecEnv(VecEnv):
         penalty: float = 0.0,
         max_disagreement: float = float("inf"),
         seed: int = 0,
+        first_starts: Sequence[Start] = (),
+        first_share: float = 0.0,
     ):
         if n_envs < 1 or horizon < 1:
             raise ValueError(f"Expected n_envs >= 1 and horizon >= 1, got {n_envs!r} and {horizon!r}")
+        if not 0.0 <= first_share <= 1.0 or (first_share > 0 and not first_starts):
+            raise ValueError(f"Expected first_share in [0, 1], and first_starts when it is above 0, got {first_share!r}")
         if penalty < 0 or not max_disagreement > 0:
             raise ValueError(f"Expected penalty >= 0 and max_disagreement > 0, got {penalty!r} and {max_disagreement!r}")
         self.render_mode = None
@@ -78,22 +86,24 @@ class DreamVecEnv(VecEnv):
         self.names = spec.object_names
         self.keep = max(ensemble.m, 3)  # rows the predictor (m) and the reward (3) read
         self.rng = np.random.default_rng([seed, 11])
-        self.ensemble, self.starts = ensemble, list(starts)
-        self.set_world(ensemble, starts)
+        self.first_share = float(first_share)
+        self.set_world(ensemble, starts, first_starts)
         self.hist: list[np.ndarray] = [np.zeros((1, len(self.names), 2))] * n_envs
         self.acts: list[list[int]] = [[] for _ in range(n_envs)]
         self.lengths: list[list[float]] = [[] for _ in range(n_envs)]
         self.t = np.zeros(n_envs, int)
         self.actions = np.zeros(n_envs, int)
 
-    def set_world(self, ensemble: Ensemble, starts: Sequence[Start]) -> None:
-        """Use a refitted ``ensemble`` and new ``starts`` from the next reset of each episode on."""
-        if not starts:
-            raise ValueError("Expected at least one real start state")
-        self.ensemble, self.starts = ensemble, list(starts)
+    def set_world(self, ensemble: Ensemble, starts: Sequence[Start], first_starts: Sequence[Start] = ()) -> None:
+        """Use a refitted ``ensemble`` and new ``starts`` (and ``first_starts``) from the next
+        reset of each episode on."""
+        if not starts or (self.first_share > 0 and not first_starts):
+            raise ValueError("Expected at least one real start state (and one reset state when first_share > 0)")
+        self.ensemble, self.starts, self.first_starts = ensemble, list(starts), list(first_starts)
 
     def _start(self, i: int) -> np.ndarray:
-        xy, acts = self.starts[int(self.rng.integers(len(self.starts)))]
+        pool = self.first_starts if self.first_share > 0 and self.rng.random() < self.first_share else self.starts
+        xy, acts = pool[int(self.rng.integers(len(pool)))]
         self.hist[i], self.acts[i], self.t[i] = np.array(xy, float), [int(a) for a in acts], 0
         spec = self.world_spec
         self.lengths[i] = measure_all(spec.constraints, self.names, self.hist[i], spec.frame_size)
