@@ -23,11 +23,12 @@ The loop alternates, until ``real_steps`` real transitions are spent:
    own. These real steps never enter the experience or the budget (they only draw the curve;
    ``eval_steps`` in the CSV counts them).
 
-The saved agent is the last round's, or with ``keep="best"`` the round's whose own real
-episodes of the next round (the budget's, with their exploration) had the highest mean return
+The saved agent is, with ``keep="best"`` (the default), the round's whose own real episodes
+of the next round (the budget's, with their exploration) had the highest mean return
 (``collected_return`` in the CSV; the latest round among equals; episodes cut short by the
 budget count only where a round has no other). The last round's agent has no such episodes
-and is kept only when no round was scored. Nothing outside the budget chooses.
+and is kept only when no round was scored. Nothing outside the budget chooses. With
+``keep="last"`` it is the last round's.
 
 ``out`` receives ``curve.csv`` (one row per round: real transitions, real return, model
 error, disagreement, seconds), ``curve.png`` (real return against real transitions),

@@ -13,10 +13,10 @@ their velocities, so that MLP policies train fast:
 * **angles**: for every object hinged to another (its spec's ``pivot``: the cart pole's pole),
   its angle about the pivot in radians (0 upright, positive leaning to the right of the image)
   and that angle's per-step change times :data:`VELOCITY_SCALE` (radians per second at 50 steps
-  per second; 0 with a single latent). They say nothing the positions do not, but a policy would
-  otherwise have to find the lean as a small difference of two large, correlated coordinates
-  (the pole's x less the cart's): PPO on Gymnasium's CartPole-v1 observed without them stays
-  near 200 after 100,000 real steps, and with them balances it as on the true state.
+  per second; 0 with a single latent). They say nothing the positions do not, but without them
+  a policy has to find the lean as a small difference of two large, correlated coordinates
+  (the pole's x less the cart's), which normalising each coordinate by its own spread hides;
+  ``docs/lab/dream.md`` measures what that costs PPO.
 
 :class:`LatentObservation` gives a real pixel env the same observation (its frames segmented
 as at reset), so that a policy trained in imagination runs on the real world.
