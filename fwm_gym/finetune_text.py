@@ -5,8 +5,9 @@ followed by that step's answer (:func:`build_chunks`); since the prompt only gro
 step, every earlier step's prompt and answer are prefixes of it, token for token (checked:
 where one is not, the window is split into another forward pass, counted as ``breaks``). The
 prompt is tokenised with the first template piece, each number one character token at a time,
-the next piece encoded alone, as the backend decodes them. :func:`dataset_sequence_latents`
-gives the centroids the predictor would see for each recorded sequence.
+the next piece encoded alone, as the backend decodes them.
+:func:`~fwm_gym.predict.learned.dataset_sequence_latents` (re-exported here) gives the
+centroids the predictor would see for each recorded sequence.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from fwm_gym.perception import NeverSeenError, fill_missing, sequence_latents
+from fwm_gym.predict.learned import dataset_sequence_latents
 from fwm_gym.predict.llm.adapter import NUMBER_CHARS
 from fwm_gym.predict.llm.canonical import ask, prompt_writer
 from fwm_gym.predict.llm.prompt import PromptFormat, format_number
@@ -136,27 +137,3 @@ def build_chunks(
         values = {(f.obj, f.index): float(row[names.index(f.obj), f.index]) for f in fmt.fields}
         text.answer(current, fmt, values, f"sequence {sequence}, frame {j}")
     return chunks, breaks
-
-
-def dataset_sequence_latents(data: Any, spec: WorldSpec) -> tuple[list[np.ndarray | None], int]:
-    """The ``(T, n, 2)`` centroids of each sequence of a dataset as the predictor sees them
-    (:func:`fwm_gym.perception.sequence_latents`: colour segmentation, coverage-weighted
-    centroids), ``None`` where an object is never seen; and how many entries were filled.
-
-    A missing object is filled by the one rule of :func:`fwm_gym.perception.fill_missing`
-    (before it is first seen it takes its first seen position, after that it keeps its last
-    seen one). A dataset that recorded its ``latents`` (``fwm-gym collect``, same segmentation
-    and rule) is not segmented again: the rule runs again on them, which counts only what the
-    recording left missing (an older dataset's entries before an object was first seen)."""
-    recorded = getattr(data, "latents", None)
-    out: list[np.ndarray | None] = []
-    filled = 0
-    for i in range(len(recorded) if recorded is not None else len(data.frames)):
-        try:
-            xy, n = fill_missing(recorded[i], spec.object_names) if recorded is not None else sequence_latents(data.frames[i], spec)
-        except NeverSeenError:
-            out.append(None)
-            continue
-        out.append(xy)
-        filled += n
-    return out, filled

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -33,6 +34,7 @@ __all__ = [
     "tensorboard_writer",
     "load_baseline",
     "dataset_latents",
+    "dataset_sequence_latents",
     "ModelFileError",
 ]
 
@@ -165,24 +167,48 @@ def tensorboard_writer(log_dir: str | None):
     return SummaryWriter(log_dir)
 
 
-def dataset_latents(dataset, spec) -> np.ndarray:
-    """Centroids ``(N, T, n, 2)`` of every sequence of a dataset: the ones recorded by
-    ``collect`` where the dataset has them, else segmented here
-    (:func:`fwm_gym.perception.sequence_latents`); a missing object is filled by the rule of
-    :func:`fwm_gym.perception.fill_missing`. A sequence with an object never seen is all NaN:
-    it has no latent, and its readers leave it out."""
+def _sequences(data: Any) -> tuple[Any, bool]:
+    """A dataset's sequences to read centroids from: its recorded latents (``True``) where it
+    has them for every sequence, else its frames (``False``)."""
+    recorded, frames = getattr(data, "latents", None), getattr(data, "frames", None)
+    if recorded is not None and (frames is None or len(recorded) == len(frames)):
+        return recorded, True
+    return frames, False
+
+
+def dataset_sequence_latents(data: Any, spec) -> tuple[list[np.ndarray | None], int]:
+    """The ``(T, n, 2)`` centroids of each sequence of a dataset as the predictor sees them
+    (:func:`fwm_gym.perception.sequence_latents`: colour segmentation, coverage-weighted
+    centroids), ``None`` where an object is never seen; and how many entries were filled.
+
+    A missing object is filled by the one rule of :func:`fwm_gym.perception.fill_missing`
+    (before it is first seen it takes its first seen position, after that it keeps its last
+    seen one). A dataset that recorded its ``latents`` (``fwm-gym collect``, same segmentation
+    and rule) is not segmented again: the rule runs again on them, which counts only what the
+    recording left missing (an older dataset's entries before an object was first seen)."""
     from fwm_gym.perception import NeverSeenError, fill_missing, sequence_latents
 
-    latents = getattr(dataset, "latents", None)
-    recorded = latents if latents is not None and len(latents) == len(dataset) else None
-    out = []
-    for i in range(len(dataset)):
+    items, recorded = _sequences(data)
+    out: list[np.ndarray | None] = []
+    filled = 0
+    for item in items:
         try:
-            out.append(fill_missing(recorded[i], spec.object_names)[0] if recorded is not None else sequence_latents(dataset.frames[i], spec)[0])
+            xy, n = fill_missing(item, spec.object_names) if recorded else sequence_latents(item, spec)
         except NeverSeenError:
-            t = len(recorded[i]) if recorded is not None else len(dataset.frames[i])
-            out.append(np.full((t, len(spec.object_names), 2), np.nan))
-    return np.stack(out)
+            out.append(None)
+            continue
+        out.append(xy)
+        filled += n
+    return out, filled
+
+
+def dataset_latents(dataset, spec) -> np.ndarray:
+    """Centroids ``(N, T, n, 2)`` of every sequence of a dataset (:func:`dataset_sequence_latents`).
+    A sequence with an object never seen is all NaN: it has no latent, and its readers leave
+    it out."""
+    latents, _ = dataset_sequence_latents(dataset, spec)
+    items, _ = _sequences(dataset)
+    return np.stack([np.full((len(item), len(spec.object_names), 2), np.nan) if xy is None else xy for xy, item in zip(latents, items)])
 
 
 def train_baseline(
