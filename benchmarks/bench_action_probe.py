@@ -33,11 +33,11 @@ import time
 import gymnasium as gym
 import numpy as np
 
+from fwm_gym.gym.registration import headless_pygame
 from fwm_gym.predict import make_predictor
 from fwm_gym.predict.base import PredictionRequest
-from fwm_gym.registration import headless_pygame
 from fwm_gym.training.real import StateInInfo
-from fwm_gym.worlds import get_world
+from fwm_gym.world.worlds import get_world
 
 
 def _real(world: str, seed: int, actions: list[int]) -> np.ndarray:

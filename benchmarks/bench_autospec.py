@@ -20,8 +20,8 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 from fwm_gym.autospec import propose_spec
 from fwm_gym.autospec.check import coverage
 from fwm_gym.autospec.rollout import make_env, roll
-from fwm_gym.spec import WorldSpec
-from fwm_gym.wrapper import FoundationWorldEnv
+from fwm_gym.gym.wrapper import FoundationWorldEnv
+from fwm_gym.world.spec import WorldSpec
 
 ENVS = ("MountainCar-v0", "Acrobot-v1", "Pendulum-v1", "ALE/Pong-v5", "ALE/Breakout-v5", "ALE/Freeway-v5", "ALE/Boxing-v5", "ALE/Tennis-v5")
 

@@ -5,9 +5,9 @@ python benchmarks/bench_dream.py --worlds cartpole --seeds 500,501,502 --real-st
 
 For each world and seed:
 
-* **dream**: :func:`fwm_gym.dream.dream` with ``--real-steps`` real transitions (its curve:
+* **dream**: :func:`fwm_gym.training.dream.dream` with ``--real-steps`` real transitions (its curve:
   ``--curve-episodes`` real episodes per round), then the saved agent is scored on
-  ``--episodes`` fresh real episodes (:func:`fwm_gym.dream.evaluate`, seeds
+  ``--episodes`` fresh real episodes (:func:`fwm_gym.training.dream.evaluate`, seeds
   ``10_000_000 + 1000 * seed + i``, never seen in training);
 * **PPO on the real world**: the same SB3 PPO settings (:data:`fwm_gym.training.agent.PPO_SETTINGS`,
   ``VecNormalize`` observations, ``--n-envs`` real envs observed the same way), scored on the
@@ -38,8 +38,8 @@ import torch
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 import fwm_gym  # noqa: F401  (registers the worlds)
-from fwm_gym.dream import anneal_agent, dream, evaluate
 from fwm_gym.training.agent import make_agent
+from fwm_gym.training.dream import anneal_agent, dream, evaluate
 from fwm_gym.training.real import real_env, run_episode
 
 EVAL_SEED = 10_000_000
@@ -149,7 +149,7 @@ def main() -> None:
     p.add_argument("--horizon", type=int, default=200, help="imagined steps before an imagined episode is cut")
     p.add_argument("--first-share", type=float, default=0.0, help="share of imagined episodes started from a real reset state")
     p.add_argument("--freeze-norm", action="store_true", help="the dream's observation normalisation stops learning after its first round")
-    p.add_argument("--keep", choices=("last", "best"), default="best", help="the dream's saved agent (fwm_gym.dream's keep)")
+    p.add_argument("--keep", choices=("last", "best"), default="best", help="the dream's saved agent (fwm_gym.training.dream's keep)")
     p.add_argument("--observe", default="true")
     p.add_argument("--reach", type=float, default=475.0)
     p.add_argument("--ppo-max", type=int, default=50_000)

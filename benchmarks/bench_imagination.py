@@ -6,11 +6,11 @@ python benchmarks/bench_imagination.py --steps 20000 --seeds 3 \\
 
 For each surrogate predictor and observation (``latent``: the predicted centroids and velocities,
 MlpPolicy; ``frame``: the imagined frame, CnnPolicy), PPO trains for a fixed budget of imagined
-steps in ``FWM-CartPole-v0`` (the batched vector env, :func:`fwm_gym.vector.make_vec_env`), and
+steps in ``FWM-CartPole-v0`` (the batched vector env, :func:`fwm_gym.gym.vector.make_vec_env`), and
 is then scored on the real pymunk cart pole (``fwm/CartPolePixels-v0``: Gymnasium's termination
 at 12 degrees or the frame edge, 500 steps at most) over ``--episodes`` episodes per seed. The
 real world is observed the same way: its frames, or the latent of its segmented frames
-(:class:`fwm_gym.observation.LatentObservation`). Reference rows of the same run: a random
+(:class:`fwm_gym.pipeline.observation.LatentObservation`). Reference rows of the same run: a random
 policy, and PPO trained on the real world for the same number of steps.
 
 Predictors: any name of :func:`fwm_gym.predict.make_predictor` (``constant-velocity``, ``llm``,
@@ -43,10 +43,10 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 import fwm_gym  # noqa: F401  (registers the ids)
-from fwm_gym.observation import LatentObservation
+from fwm_gym.gym.vector import make_vec_env
+from fwm_gym.pipeline.observation import LatentObservation
 from fwm_gym.predict import BasePredictor, Prediction, PredictionRequest
-from fwm_gym.vector import make_vec_env
-from fwm_gym.worlds import get_world
+from fwm_gym.world.worlds import get_world
 
 REAL_ID, SURROGATE_ID, SPEC = "fwm/CartPolePixels-v0", "FWM-CartPole-v0", "cartpole_pymunk"
 

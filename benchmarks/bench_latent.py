@@ -1,15 +1,15 @@
 """How precise is the segmented latent? Centroids and velocities against the true state.
 
-For every world with a true latent (:meth:`fwm_gym.worlds.World.true_latent`), real episodes
+For every world with a true latent (:meth:`fwm_gym.world.worlds.World.true_latent`), real episodes
 under a random policy and under the world's controller are segmented by the perception the
-imagined env resets from (:class:`fwm_gym.perception.Perception`, colour segmenter) and
+imagined env resets from (:class:`fwm_gym.pipeline.perception.Perception`, colour segmenter) and
 compared with the exact centroids. Printed per world and policy:
 
 * centroid error (segmented - exact) mean and std, per object and axis, in pixels of the
   spec's frame;
 * the mean per-frame motion ``|z_t - z_{t-1}|`` of the exact latent, per object and axis;
 * the velocity error std of a difference of 2 frames and of a least-squares fit over ``m``
-  frames (:func:`fwm_gym.latent.fit_velocity`), each against the same estimator on the exact
+  frames (:func:`fwm_gym.pipeline.latent.fit_velocity`), each against the same estimator on the exact
   latent, and its ratio to the mean motion;
 * the ``k``-step open-loop error (RMS over the spec's predicted coordinates, pixels) of the
   kinematic predictors on segmented and on exact reset histories, against the exact future.
@@ -40,12 +40,12 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 import numpy as np
 
-from fwm_gym.latent import fit_velocity
-from fwm_gym.perception import Perception
-from fwm_gym.predicates import holds
+from fwm_gym.pipeline.latent import fit_velocity
+from fwm_gym.pipeline.perception import Perception
+from fwm_gym.pipeline.segment import ColorSegmenter, ColorSegmenterConfig
 from fwm_gym.predict.kinematic import KINDS
-from fwm_gym.segment import ColorSegmenter, ColorSegmenterConfig
-from fwm_gym.worlds import get_world
+from fwm_gym.world.predicates import holds
+from fwm_gym.world.worlds import get_world
 
 __all__ = ["Episode", "collect", "segmented", "measure", "WORLDS", "VARIANTS"]
 

@@ -208,7 +208,7 @@ def build(name: str, case: EnvCase, weights: str | None, threads: int) -> Any:
         from fwm_gym.predict.pretrained import PretrainedPredictor
 
         return PretrainedPredictor(spec=None, weights=weights, threads=threads)
-    from fwm_gym.spec import WorldSpec  # llm and the others take a world spec: a minimal one of the env
+    from fwm_gym.world.spec import WorldSpec  # llm and the others take a world spec: a minimal one of the env
 
     h, w = case.frame_size
     objects = [{"name": o, "colors": [[0, 0, 0]]} for o in case.names]

@@ -8,7 +8,7 @@ Two figures per predictor and batch size B:
   histories of the reset length (m = 4) and of the longest the model reads (its context), timed
   alone: the model's own cost;
 * ``env``: imagined env-steps per second of ``FWM-CartPole-v0`` with ``observation="latent"``
-  (B = 1: one env; B > 1: :func:`fwm_gym.vector.make_vec_env`, one predict call per step for all
+  (B = 1: one env; B > 1: :func:`fwm_gym.gym.vector.make_vec_env`, one predict call per step for all
   B envs): the whole step, frame rebuild, reward and safety included.
 The CPU is printed first (its model name and whether it has AMX / AVX512-BF16).
 """
@@ -26,7 +26,7 @@ import torch
 import fwm_gym  # noqa: F401  (registers the ids)
 from fwm_gym.experiments.fidelity import cpu_info
 from fwm_gym.predict import PredictionRequest, make_predictor
-from fwm_gym.spec import load_spec
+from fwm_gym.world.spec import load_spec
 
 
 def _requests(n: int, t: int, seed: int) -> list[PredictionRequest]:
@@ -64,7 +64,7 @@ def time_env(name: str, weights: str | None, n_envs: int, steps: int) -> float:
         rate = steps / (time.perf_counter() - tic)
         env.close()
         return rate
-    from fwm_gym.vector import make_vec_env
+    from fwm_gym.gym.vector import make_vec_env
 
     venv = make_vec_env("FWM-CartPole-v0", n_envs=n_envs, seed=0, predictor=name, predictor_kwargs=kwargs, env_kwargs={"observation": "latent"})
     venv.reset()

@@ -8,11 +8,11 @@ frame ``k`` steps after the last one is rebuilt twice with the same centroids:
 
 * ``shift``: Algorithm 2 as before, every object shifted by its centroid change (the spec with
   its ``pivot`` fields removed);
-* ``turn``: the pole turned about its pivot on the cart (:mod:`fwm_gym.links`).
+* ``turn``: the pole turned about its pivot on the cart (:mod:`fwm_gym.world.links`).
 
 The centroids are either the ``oracle``'s (the segmented centroids of the real frame at ``k``:
 what a perfect predictor would answer) or ``constant-velocity``'s, rolled out ``k`` steps through
-:class:`~fwm_gym.imagination.Imagination` with the spec's rigid link (the same latents for both
+:class:`~fwm_gym.pipeline.imagination.Imagination` with the spec's rigid link (the same latents for both
 rebuilds; checked). Both the rebuilt frame and the real one are segmented by the world's colour
 segmenter; printed per world, source and rebuild: the mean IoU of the pole's masks and the SSIM
 of the whole frames (scikit-image, RGB), with 95% bootstrap intervals over windows, and the
@@ -38,14 +38,14 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 import numpy as np
 from skimage.metrics import structural_similarity
 
-from fwm_gym.imagination import Imagination
-from fwm_gym.links import link_transforms, resolve_pivots
-from fwm_gym.perception import Perception
+from fwm_gym.pipeline.imagination import Imagination, step_all
+from fwm_gym.pipeline.perception import Perception
+from fwm_gym.pipeline.render import FrameRebuilder, background_plate
+from fwm_gym.pipeline.segment import ColorSegmenter
 from fwm_gym.predict import make_predictor
-from fwm_gym.render import FrameRebuilder, background_plate
-from fwm_gym.segment import ColorSegmenter
-from fwm_gym.spec import WorldSpec
-from fwm_gym.worlds import get_world
+from fwm_gym.world.links import link_transforms, resolve_pivots
+from fwm_gym.world.spec import WorldSpec
+from fwm_gym.world.worlds import get_world
 
 __all__ = ["Window", "record_windows", "without_pivots", "rebuild_oracle", "rebuild_predicted", "pole_iou", "score", "bootstrap"]
 
@@ -135,9 +135,9 @@ def rebuild_predicted(spec: WorldSpec, window: Window, predictor: str) -> tuple[
     world.slot = slot
     step = None
     for action in window.actions[m - 1 :]:
-        step = world.advance(action, model.predict([world.request(action)])[0])
+        step = step_all(model, [world], [action])[0]
     assert step is not None
-    return step.frame, world.track.xy[-1]
+    return step.rebuilt(), world.track.xy[-1]
 
 
 def pole_iou(spec: WorldSpec, real: np.ndarray, imagined: np.ndarray, body: str = "pole") -> float:

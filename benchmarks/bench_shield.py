@@ -3,7 +3,7 @@
 For the pymunk cart pole (unsafe: the pole past 45 degrees, the spec's safety predicate) and the
 pymunk lander (unsafe: outside the pad band x in [8, 12]), the world's noisy image controller
 (:mod:`fwm_gym.experiments.controllers`) drives the real env, alone and through
-:class:`fwm_gym.shield.SafetyShield` with each predictor of ``--predictors``:
+:class:`fwm_gym.gym.shield.SafetyShield` with each predictor of ``--predictors``:
 
 * ``constant-velocity``: the kinematic reference. It ignores the action, so every candidate
   has the same risk and the shield can never find a safer one (it should change nothing).
@@ -51,10 +51,10 @@ import torch
 
 import fwm_gym  # noqa: F401  (registers the real worlds)
 from fwm_gym.experiments.data import make_controller, record_sequence
+from fwm_gym.gym.shield import SafetyShield
 from fwm_gym.predict import Predictor, make_predictor
 from fwm_gym.predict.learned import load_baseline, save_baseline, train_baseline
-from fwm_gym.shield import SafetyShield
-from fwm_gym.worlds import World, get_world
+from fwm_gym.world.worlds import World, get_world
 
 NOISE = {"cartpole": 0.5, "lunar_lander": 0.3}
 """Controller noise per world: the probability of a random action. Chosen so that the

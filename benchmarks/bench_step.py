@@ -103,7 +103,7 @@ def run(m: int, steps: int, predictor: str = "llm", **predictor_kwargs) -> dict:
 def run_vec(m: int, steps: int, n: int, batched: bool, **predictor_kwargs) -> dict:
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from fwm_gym.vector import make_vec_env
+    from fwm_gym.gym.vector import make_vec_env
 
     venv = make_vec_env(
         "FWM-CartPole-v0",

@@ -17,7 +17,7 @@ import gymnasium as gym
 import fwm_gym  # noqa: F401  (registers fwm/CartPolePixels-v0)
 from fwm_gym import FoundationWorldEnv
 from fwm_gym.experiments.controllers import CartPolePDController
-from fwm_gym.safety import horizon_verdict
+from fwm_gym.world.safety import horizon_verdict
 
 
 @dataclass

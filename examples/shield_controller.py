@@ -26,9 +26,9 @@ import gymnasium as gym
 
 import fwm_gym  # noqa: F401  (registers fwm/CartPolePixels-v0)
 from fwm_gym.experiments.controllers import CartPolePDController
+from fwm_gym.gym.shield import SafetyShield
 from fwm_gym.predict.learned import load_baseline
-from fwm_gym.shield import SafetyShield
-from fwm_gym.worlds import get_world
+from fwm_gym.world.worlds import get_world
 
 
 @dataclass

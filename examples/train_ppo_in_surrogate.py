@@ -17,8 +17,8 @@ import numpy as np
 from stable_baselines3 import PPO
 
 import fwm_gym  # noqa: F401  (registers FWM-CartPole-v0)
-from fwm_gym.observation import LatentObservation
-from fwm_gym.vector import make_vec_env
+from fwm_gym.gym.vector import make_vec_env
+from fwm_gym.pipeline.observation import LatentObservation
 
 
 @dataclass

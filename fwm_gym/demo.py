@@ -86,8 +86,8 @@ def _imagined_worlds(predictor: str, names: Sequence[str], kwargs: dict[str, Any
     over that real env, with ``kwargs``; each other one over its own copy, with the defaults)."""
     import gymnasium as gym
 
-    from fwm_gym.registration import headless_pygame
-    from fwm_gym.wrapper import FoundationWorldEnv
+    from fwm_gym.gym.registration import headless_pygame
+    from fwm_gym.gym.wrapper import FoundationWorldEnv
 
     headless_pygame()
     real = gym.make("CartPole-v1", render_mode="rgb_array")
@@ -112,8 +112,8 @@ class _Run:
     def step(self, t: int, real: Any, predictor: str) -> bool:
         """Step the real env and every imagined world with the controller's action; whether the
         real episode ended."""
-        from fwm_gym.latent import centroids
-        from fwm_gym.predicates import holds
+        from fwm_gym.pipeline.latent import centroids
+        from fwm_gym.world.predicates import holds
 
         spec = self.envs[predictor].world_spec
         action = self.controller(self.real_frame)

@@ -18,8 +18,8 @@ from fwm_gym.predict import PredictionRequest, SamplingConfig, make_predictor
 from fwm_gym.predict.llm import embedded
 from fwm_gym.predict.llm.prompt import PromptFormat
 from fwm_gym.predict.llm.transformers_backend import TransformersBackend, load_model
-from fwm_gym.spec import load_spec
 from fwm_gym.testing import reference_numbers
+from fwm_gym.world.spec import load_spec
 
 GREEDY = SamplingConfig(temperature=0.0)
 SPEC = load_spec("cartpole")

@@ -26,7 +26,7 @@ def test_building_an_llm_world_loads_no_model():
 def test_make_vec_env_takes_the_predictor_from_env_kwargs_too():
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from fwm_gym.vector import make_vec_env
+    from fwm_gym.gym.vector import make_vec_env
 
     venv = make_vec_env("FWM-CartPole-v0", n_envs=2, vec_env_cls=DummyVecEnv, env_kwargs={"predictor_kwargs": {"max_context_steps": 5}})
     predictors = {id(env.get_wrapper_attr("predictor")) for env in venv.envs}

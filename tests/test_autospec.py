@@ -22,8 +22,8 @@ from fwm_gym.autospec import propose_spec, write_proposal
 from fwm_gym.autospec.check import coverage
 from fwm_gym.autospec.rollout import make_env, roll
 from fwm_gym.cli import main
-from fwm_gym.spec import WorldSpec
-from fwm_gym.wrapper import FoundationWorldEnv
+from fwm_gym.gym.wrapper import FoundationWorldEnv
+from fwm_gym.world.spec import WorldSpec
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
@@ -92,8 +92,8 @@ def test_acrobot_links_are_two_instances_that_keep_their_identity():
     env = make_env("Acrobot-v1")
     fresh = roll(env, 150, seed=1001)
     env.close()
-    from fwm_gym.perception import Perception
-    from fwm_gym.segment import ColorSegmenter
+    from fwm_gym.pipeline.perception import Perception
+    from fwm_gym.pipeline.segment import ColorSegmenter
 
     eye = Perception(spec, ColorSegmenter.from_spec(spec))
     segs = eye.segment([eye.frame(f) for f in fresh.frames])

@@ -18,14 +18,14 @@ import pytest
 import torch
 
 import fwm_gym
+from fwm_gym.gym.vector import FoundationWorldVecEnv, find_world, make_vec_env
 from fwm_gym.predict import KinematicPredictor, LLMPredictor, PredictionRequest, SamplingConfig
 from fwm_gym.predict.llm.backend import BackendBase, NumberJob
 from fwm_gym.predict.llm.prompt import PromptFormat, format_number
 from fwm_gym.predict.llm.row_cache import RowCache
 from fwm_gym.predict.llm.transformers_backend import TransformersBackend
-from fwm_gym.spec import load_spec
 from fwm_gym.testing import reference_numbers
-from fwm_gym.vector import FoundationWorldVecEnv, find_world, make_vec_env
+from fwm_gym.world.spec import load_spec
 
 GREEDY = SamplingConfig(temperature=0.0)
 
@@ -306,7 +306,7 @@ def test_vec_env_steps_like_separate_envs_and_auto_resets():
 
 def test_worlds_sharing_a_predictor_get_their_slots_from_it_and_wrapped_envs_are_refused():
     shared = KinematicPredictor("constant-velocity")
-    worlds = [fwm_gym.registration.make_surrogate("fwm/CartPolePixels-v0", "cartpole_pymunk", predictor=shared) for _ in range(3)]
+    worlds = [fwm_gym.gym.registration.make_surrogate("fwm/CartPolePixels-v0", "cartpole_pymunk", predictor=shared) for _ in range(3)]
     assert [w.slot for w in worlds] == [0, 1, 2]
     with pytest.raises(ValueError, match="FoundationWorldEnv itself.*VecMonitor"):
         FoundationWorldVecEnv([lambda: gym.make("FWM-CartPole-v0", predictor=shared) for _ in range(2)])
@@ -423,7 +423,7 @@ def test_make_vec_env_has_sb3s_signature_and_its_worlds_their_fwm_id(tmp_path):
     from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from fwm_gym.vector import make_vec_env
+    from fwm_gym.gym.vector import make_vec_env
 
     ours = list(inspect.signature(make_vec_env).parameters)
     theirs = list(inspect.signature(sb3_make_vec_env).parameters)

@@ -10,7 +10,7 @@ import pytest
 from fwm_gym.cli import COMMANDS, build_parser, main
 from fwm_gym.log import LOGGER, cli_logging, level_of
 from fwm_gym.testing import CompletionServer
-from fwm_gym.worlds import world_names
+from fwm_gym.world.worlds import world_names
 
 
 def _usage_error(argv, capsys) -> str:

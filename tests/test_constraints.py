@@ -12,13 +12,13 @@ import pytest
 import torch
 
 import fwm_gym  # noqa: F401  (registers the ids)
-from fwm_gym.constraints import RigidLink
-from fwm_gym.imagination import Imagination
+from fwm_gym.pipeline.imagination import Imagination
+from fwm_gym.pipeline.segment import Segmentation
 from fwm_gym.predict import Prediction, PredictionRequest
 from fwm_gym.predict.learned import CentroidMLP, LearnedPredictor, load_baseline, save_baseline, train_baseline
-from fwm_gym.segment import Segmentation
-from fwm_gym.spec import WorldSpec, load_spec
-from fwm_gym.worlds import get_world
+from fwm_gym.world.constraints import RigidLink
+from fwm_gym.world.spec import WorldSpec, load_spec
+from fwm_gym.world.worlds import get_world
 
 NAMES = ("cart", "pole")
 

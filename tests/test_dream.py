@@ -12,14 +12,14 @@ import torch
 
 import fwm_gym  # noqa: F401  (registers the real worlds)
 from fwm_gym.cli import main
-from fwm_gym.dream import DreamConfig, anneal_agent, dream, evaluate
 from fwm_gym.predict.base import PredictionRequest
 from fwm_gym.predict.learned import _features
 from fwm_gym.training.agent import RealAgent, algorithm, make_agent
+from fwm_gym.training.dream import DreamConfig, anneal_agent, dream, evaluate
 from fwm_gym.training.ensemble import Ensemble, window_features
 from fwm_gym.training.real import Experience, real_env, run_episode
 from fwm_gym.training.surrogate import DreamVecEnv
-from fwm_gym.worlds import get_world
+from fwm_gym.world.worlds import get_world
 
 TINY = {
     "first_steps": 100,
@@ -128,7 +128,7 @@ def test_reset_starts_begin_imagined_episodes_where_real_episodes_began(random_e
     venv = DreamVecEnv(spec, ens, random_experience.starts(4), env.action_space, n_envs=4, first_starts=firsts, first_share=1.0)  # type: ignore[arg-type]
     venv.reset()
     resets = {e.xy[0].tobytes() for e in random_experience.episodes}
-    assert all(len(h) == 1 and h[0].tobytes() in resets for h in venv.hist)
+    assert all(len(im.track.xy) == 1 and im.track.xy[0].tobytes() in resets for im in venv.ims)
     with pytest.raises(ValueError, match="first_share"):
         DreamVecEnv(spec, ens, random_experience.starts(4), env.action_space, first_share=0.5)  # type: ignore[arg-type]
 

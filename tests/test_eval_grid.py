@@ -9,7 +9,7 @@ from fwm_gym.experiments.evaluate import Cell, reference_splits, run_cell, run_g
 from fwm_gym.experiments.metrics import safety_f1_fpr
 from fwm_gym.experiments.stats import f1_fpr_ci
 from fwm_gym.predict import make_predictor
-from fwm_gym.worlds import get_world
+from fwm_gym.world.worlds import get_world
 
 
 class Counting:
@@ -123,9 +123,9 @@ def test_cell_round_trip(tmp_path):
     row = evaluate.summarise("lunar_lander", back, 4)
     assert row["cd_x_lander_lo"] <= row["cd_x_lander"] <= row["cd_x_lander_hi"] and "angle_mae_deg" not in row
     # The real centroids are the coverage-weighted ones of the imagined latents, not mask means.
-    from fwm_gym.latent import centroids
-    from fwm_gym.perception import Perception
-    from fwm_gym.segment import ColorSegmenter
+    from fwm_gym.pipeline.latent import centroids
+    from fwm_gym.pipeline.perception import Perception
+    from fwm_gym.pipeline.segment import ColorSegmenter
 
     eye = Perception(spec, ColorSegmenter.from_spec(spec))
     seg = eye.segment([cell.strip[0][3]])[0]  # sequence 0's real frame at k = 4
@@ -169,8 +169,8 @@ def test_slots_are_opened_once_per_predictor_and_llm_backends_get_the_llm_batch(
 
 def test_reference_split_is_the_controller_on_real_frames():
     from fwm_gym.experiments.data import MAX_TRIES, make_controller, make_real_world
-    from fwm_gym.perception import Perception, gather
-    from fwm_gym.segment import ColorSegmenter
+    from fwm_gym.pipeline.perception import Perception, gather
+    from fwm_gym.pipeline.segment import ColorSegmenter
 
     splits = reference_splits("cartpole", 2, 30, range(4))
     assert set(splits) <= {"upright", "falling"} and len(splits) == 4

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fwm_gym.experience import RESERVED_SEEDS, ExperienceBank, reserved_overlap
+from fwm_gym.data.experience import RESERVED_SEEDS, ExperienceBank, reserved_overlap
 from fwm_gym.experiments.data import collect, load_dataset
-from fwm_gym.spec import load_spec
-from fwm_gym.worlds import get_world
+from fwm_gym.world.spec import load_spec
+from fwm_gym.world.worlds import get_world
 
 SPEC = load_spec("cartpole")
 
@@ -34,7 +34,7 @@ def test_from_dataset_segments_once_and_caches_beside_the_shards(dataset, monkey
     caches = list(dataset.glob("experience_*.npz"))
     assert len(caches) == 1
     # The second load reads the cache: no frame is segmented again.
-    import fwm_gym.experience as experience
+    import fwm_gym.data.experience as experience
 
     def refuse(*args, **kwargs):
         raise AssertionError("segmented again")
@@ -52,7 +52,7 @@ def test_from_dataset_segments_once_and_caches_beside_the_shards(dataset, monkey
 def test_from_dataset_reads_the_recorded_latents_without_the_frames(dataset, monkeypatch):
     """Shards holding collect's latents are not segmented again (and their frames not loaded);
     the latents are those the frames segment into."""
-    import fwm_gym.experience as experience
+    import fwm_gym.data.experience as experience
 
     data = load_dataset(dataset)
     assert data.latents is not None
@@ -196,7 +196,7 @@ def test_llm_with_experience_in_gym_make_and_make_vec_env(dataset):
     import gymnasium as gym
 
     import fwm_gym  # noqa: F401
-    from fwm_gym.vector import make_vec_env
+    from fwm_gym.gym.vector import make_vec_env
 
     kwargs = {"experience": str(dataset), "examples": 2}
     env = gym.make("FWM-CartPole-v0", predictor="llm-smooth-velocity", predictor_kwargs=kwargs)
@@ -216,9 +216,9 @@ def test_llm_with_experience_in_gym_make_and_make_vec_env(dataset):
 
 def test_worked_examples_query_the_bank_in_its_object_order():
     """A request listing the objects in another order retrieves the same worked examples."""
-    from fwm_gym.finetune import _NoModel
     from fwm_gym.predict import PredictionRequest
     from fwm_gym.predict.llm import LLMPredictor
+    from fwm_gym.training.finetune import _NoModel
 
     rng = np.random.default_rng(0)
     latents = [np.cumsum(rng.normal(0.5, 0.3, (10, 2, 2)), axis=0) + [[60.0, 80.0], [60.5, 40.0]] for _ in range(4)]

@@ -44,9 +44,9 @@ def test_dataset_checks(tmp_path):
     light = load_dataset(path, frames=False, limit=3)
     assert len(light) == 3 and light.frames.shape == (3, 0) and light.latents is not None and light.latents.shape[:2] == (3, 5)
     # The recorded latents are the envs' (Perception's coverage-weighted centroids).
-    from fwm_gym.perception import Perception
-    from fwm_gym.segment import ColorSegmenter
-    from fwm_gym.worlds import get_world
+    from fwm_gym.pipeline.perception import Perception
+    from fwm_gym.pipeline.segment import ColorSegmenter
+    from fwm_gym.world.worlds import get_world
 
     spec = get_world("robot").world_spec
     eye = Perception(spec, ColorSegmenter.from_spec(spec))
@@ -164,7 +164,7 @@ def test_gymnasium_cart_pole_can_fall_in_the_experiments():
 
 
 def test_default_horizons_follow_the_paper():
-    from fwm_gym.worlds import get_world
+    from fwm_gym.world.worlds import get_world
 
     assert get_world("cartpole").horizons == (10, 20, 30) and get_world("gym_cartpole").horizons == (10, 20, 30)
     assert get_world("lunar_lander").horizons == (10, 20, 30, 40, 50, 60) == get_world("gym_lunar_lander").horizons

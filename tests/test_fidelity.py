@@ -13,9 +13,9 @@ from fwm_gym.cli import main
 from fwm_gym.experiments.fidelity import TRIVIAL, run_fidelity
 from fwm_gym.experiments.fidelity_report import write_report
 from fwm_gym.experiments.stats import auroc, bootstrap_ci, brier, paired_ratio_ci
-from fwm_gym.perception import Perception
-from fwm_gym.segment import ColorSegmenter
-from fwm_gym.worlds import get_world
+from fwm_gym.pipeline.perception import Perception
+from fwm_gym.pipeline.segment import ColorSegmenter
+from fwm_gym.world.worlds import get_world
 
 
 def test_bootstrap_ci_contains_the_mean_and_shrinks_with_n():

@@ -20,7 +20,6 @@ pytest.importorskip("peft")
 torch = pytest.importorskip("torch")
 
 from fwm_gym.experiments.data import collect, load_dataset  # noqa: E402
-from fwm_gym.finetune import _Loss, build_chunks, dataset_sequence_latents, finetune  # noqa: E402
 from fwm_gym.predict.base import PredictionRequest  # noqa: E402
 from fwm_gym.predict.llm.adapter import (  # noqa: E402
     MANIFEST,
@@ -32,8 +31,9 @@ from fwm_gym.predict.llm.adapter import (  # noqa: E402
     read_manifest,
 )
 from fwm_gym.predict.llm.prompt import format_number  # noqa: E402
-from fwm_gym.spec import load_spec  # noqa: E402
-from fwm_gym.worlds import get_world  # noqa: E402
+from fwm_gym.training.finetune import _Loss, build_chunks, dataset_sequence_latents, finetune  # noqa: E402
+from fwm_gym.world.spec import load_spec  # noqa: E402
+from fwm_gym.world.worlds import get_world  # noqa: E402
 
 M = 4
 
@@ -155,7 +155,7 @@ def test_recorded_latents_are_the_segmented_ones_and_fill_as_documented(data):
 
 @pytest.mark.parametrize("mode", ["absolute", "smooth-velocity", "state"])
 def test_training_text_is_the_predictors_prompt_token_for_token(data, tokenizer, mode):
-    from fwm_gym.finetune import _prompt_writer
+    from fwm_gym.training.finetune import _prompt_writer
 
     spec = _spec()
     ds = load_dataset(data)

@@ -11,8 +11,8 @@ import fwm_gym  # noqa: F401
 from fwm_gym.predict import BackendError, PredictionRequest, make_predictor
 from fwm_gym.predict.llm.backend import SamplingConfig
 from fwm_gym.predict.llm.http_backend import HTTPBackend
-from fwm_gym.spec import load_spec
 from fwm_gym.testing import CompletionServer, embedded_answerer
+from fwm_gym.world.spec import load_spec
 
 SPEC = load_spec("cartpole_pymunk")
 

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 import fwm_gym  # noqa: F401  (registers the ids)
-from fwm_gym.experience import ExperienceBank
+from fwm_gym.data.experience import ExperienceBank
 from fwm_gym.experiments.data import collect
 from fwm_gym.predict import KinematicPredictor, PredictionRequest, make_predictor
 from fwm_gym.predict.knn import TARGETS, KNNPredictor
-from fwm_gym.spec import load_spec
+from fwm_gym.world.spec import load_spec
 
 SPEC = load_spec("cartpole")
 
@@ -65,7 +65,7 @@ def data_dir(tmp_path_factory):
 
 def test_names_in_make_predictor_and_resolve_predictor(data_dir):
     from fwm_gym.experiments.evaluate import resolve_predictor
-    from fwm_gym.worlds import get_world
+    from fwm_gym.world.worlds import get_world
 
     spec = get_world("cartpole").world_spec
     p = make_predictor(f"knn:{data_dir}", spec)
@@ -87,7 +87,7 @@ def test_names_in_make_predictor_and_resolve_predictor(data_dir):
 
 
 def test_knn_in_gym_make_and_make_vec_env(data_dir):
-    from fwm_gym.vector import make_vec_env
+    from fwm_gym.gym.vector import make_vec_env
 
     env = gym.make("FWM-CartPole-v0", predictor="knn", predictor_kwargs={"experience": str(data_dir)})
     frame, info = env.reset(seed=0)

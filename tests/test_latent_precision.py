@@ -21,12 +21,12 @@ from types import ModuleType
 import numpy as np
 import pytest
 
-from fwm_gym.latent import centroid, fit_line, fit_velocity, weighted_centroid
+from fwm_gym.pipeline.latent import centroid, fit_line, fit_velocity, weighted_centroid
+from fwm_gym.pipeline.segment import ColorSegmenter, ColorSegmenterConfig
 from fwm_gym.predict import make_predictor
 from fwm_gym.predict.base import PredictionRequest
 from fwm_gym.predict.kinematic import KINDS
-from fwm_gym.segment import ColorSegmenter, ColorSegmenterConfig
-from fwm_gym.spec import load_spec
+from fwm_gym.world.spec import load_spec
 
 
 def _bench() -> ModuleType:

@@ -5,7 +5,7 @@ import pytest
 
 from fwm_gym.predict.llm.llamacpp_backend import gbnf_for
 from fwm_gym.predict.llm.prompt import NumberGrammar, PromptFormat
-from fwm_gym.spec import load_spec
+from fwm_gym.world.spec import load_spec
 
 
 def test_grammar_spells_the_template_and_numbers():

@@ -13,8 +13,8 @@ from fwm_gym.predict.llm.backend import SamplingConfig
 from fwm_gym.predict.llm.model_loading import load_embedded
 from fwm_gym.predict.llm.prompt import PromptFormat
 from fwm_gym.predict.llm.transformers_backend import TransformersBackend
-from fwm_gym.spec import load_spec
 from fwm_gym.testing import reference_numbers
+from fwm_gym.world.spec import load_spec
 
 pytestmark = pytest.mark.slow
 
@@ -195,7 +195,7 @@ def test_vec_env_batches_the_embedded_model_like_separate_envs():
     # In float32 a batched pass and one-by-one passes give the same greedy answers; in bf16 the
     # rounding of differently shaped passes can flip a borderline digit (benchmarks/bench_step.py
     # counts how often).
-    from fwm_gym.vector import make_vec_env
+    from fwm_gym.gym.vector import make_vec_env
 
     kwargs = {"predictor_kwargs": {"dtype": "float32", "sampling": {"temperature": 0.0}}}
     venv = make_vec_env("FWM-CartPole-v0", n_envs=3, seed=5, **kwargs)

@@ -9,7 +9,7 @@ import pytest
 
 from fwm_gym.predict import PredictionRequest, constant_acceleration, constant_velocity, frozen, make_predictor
 from fwm_gym.predict.llm import BackendBase, LLMPredictor, SamplingConfig
-from fwm_gym.spec import load_spec
+from fwm_gym.world.spec import load_spec
 
 SPEC = load_spec("cartpole")
 

@@ -10,9 +10,9 @@ import pytest
 
 import fwm_gym  # noqa: F401  (registers the FWM-* ids)
 from fwm_gym.demo import check_temperature, demo
+from fwm_gym.gym.registration import surrogate_ids, unknown_surrogate
 from fwm_gym.predict import LLM_PREDICTORS, PREDICTORS, make_predictor
-from fwm_gym.registration import surrogate_ids, unknown_surrogate
-from fwm_gym.spec import load_spec
+from fwm_gym.world.spec import load_spec
 
 
 def _cli(*argv: str) -> subprocess.CompletedProcess:

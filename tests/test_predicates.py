@@ -4,8 +4,8 @@ import pickle
 
 import pytest
 
-from fwm_gym.predicates import PREDICATES, ObjectName, PredicateSpec, holds, predicate
-from fwm_gym.spec import WorldSpec, builtin_specs, load_spec
+from fwm_gym.world.predicates import PREDICATES, ObjectName, PredicateSpec, holds, predicate
+from fwm_gym.world.spec import WorldSpec, builtin_specs, load_spec
 
 
 def _cartpole():

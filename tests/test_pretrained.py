@@ -15,7 +15,7 @@ from fwm_gym.foundation.model import MOTION_SCALE, DynamicsTransformer, ModelCon
 from fwm_gym.foundation.pretrain import SHIPPED, WeightsError, load_model, training_batch
 from fwm_gym.foundation.universe import generate, scene_seed
 from fwm_gym.predict import PredictionRequest, make_predictor
-from fwm_gym.spec import load_spec
+from fwm_gym.world.spec import load_spec
 
 
 def _request(history, actions, frame=(96, 144), slot=0, observed=None):
@@ -109,7 +109,7 @@ def test_pretrained_surrogate_is_a_gymnasium_env():
 
 
 def test_pretrained_vector_env_steps_all_envs_in_one_call():
-    from fwm_gym.vector import find_world, make_vec_env
+    from fwm_gym.gym.vector import find_world, make_vec_env
 
     venv = make_vec_env("FWM-CartPole-v0", n_envs=3, seed=0, predictor="pretrained")
     predictor = find_world(venv.venv.envs[0]).predictor

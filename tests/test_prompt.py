@@ -3,7 +3,7 @@ import re
 import pytest
 
 from fwm_gym.predict.llm.prompt import Field, NumberGrammar, ParseError, PromptFormat, format_number, parse_line, parse_list
-from fwm_gym.spec import load_spec
+from fwm_gym.world.spec import load_spec
 
 FIELDS = PromptFormat.from_spec(load_spec("cartpole")).fields
 
@@ -116,7 +116,7 @@ class _LastLineBackend:
 def _examples_setup(**kwargs):
     import numpy as np
 
-    from fwm_gym.experience import ExperienceBank
+    from fwm_gym.data.experience import ExperienceBank
     from fwm_gym.predict.llm import LLMPredictor
 
     spec = load_spec("cartpole")

@@ -6,10 +6,10 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fwm_gym.latent import centroid, match_identities
+from fwm_gym.pipeline.latent import centroid, match_identities
+from fwm_gym.pipeline.render import FrameRebuilder, background_plate
 from fwm_gym.predict.llm.prompt import NumberGrammar, ParseError, PromptFormat, format_number, parse_line, parse_list
-from fwm_gym.render import FrameRebuilder, background_plate
-from fwm_gym.spec import load_spec
+from fwm_gym.world.spec import load_spec
 
 FMT = PromptFormat.from_spec(load_spec("cartpole"))
 finite = st.floats(min_value=-9999.0, max_value=9999.0, allow_nan=False, allow_infinity=False)

@@ -25,8 +25,8 @@ from fwm_gym.predict import BackendError, PredictionRequest
 from fwm_gym.predict.llm.backend import SamplingConfig
 from fwm_gym.predict.llm.http_backend import MAX_ANSWER_CHARS, CircuitOpenError, HTTPBackend
 from fwm_gym.predict.llm.predictor import LLMPredictor, default_sampling
-from fwm_gym.spec import WorldSpec, load_spec
 from fwm_gym.testing import copy_last_line
+from fwm_gym.world.spec import WorldSpec, load_spec
 
 SPEC = load_spec("cartpole_pymunk")
 

@@ -1,6 +1,6 @@
 import numpy as np
 
-from fwm_gym.render import FrameRebuilder, background_plate
+from fwm_gym.pipeline.render import FrameRebuilder, background_plate
 
 
 def _frame():

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 import fwm_gym  # noqa: F401  (registers the ids)
-from fwm_gym.observation import LatentObservation, latent_vector
-from fwm_gym.rewards import RewardSpec, Transition, reward_of
-from fwm_gym.spec import WorldSpec, load_spec
-from fwm_gym.worlds import get_world
+from fwm_gym.pipeline.observation import LatentObservation, latent_vector
+from fwm_gym.world.rewards import RewardSpec, Transition, reward_of
+from fwm_gym.world.spec import WorldSpec, load_spec
+from fwm_gym.world.worlds import get_world
 
 
 def _lander_actions(rng: np.random.Generator, state: np.ndarray) -> int:
@@ -167,7 +167,7 @@ def test_latent_observation_is_the_predicted_centroids_their_velocities_and_the_
 
 
 def test_latent_observation_in_the_vector_envs():
-    from fwm_gym.vector import make_vec_env
+    from fwm_gym.gym.vector import make_vec_env
 
     venv = make_vec_env("FWM-CartPole-v0", 3, seed=0, predictor="constant-velocity", env_kwargs={"observation": "latent"})
     assert venv.reset().shape == (3, 8)

@@ -1,4 +1,4 @@
-"""Hinged bodies turn in the rebuilt frame (fwm_gym/links.py, fwm_gym/render.py): on real cart-pole
+"""Hinged bodies turn in the rebuilt frame (fwm_gym/world/links.py, fwm_gym/pipeline/render.py): on real cart-pole
 frames the turned pole matches the real one better than the shifted one, objects without a
 pivot are rebuilt as before, and bad links are refused with the JSON path."""
 
@@ -14,13 +14,13 @@ import cv2
 import numpy as np
 import pytest
 
-from fwm_gym.links import Pivot, link_transforms, resolve_pivots
-from fwm_gym.perception import Perception
-from fwm_gym.predicates import FieldError
-from fwm_gym.render import FrameRebuilder, background_plate
-from fwm_gym.segment import ColorSegmenter
-from fwm_gym.spec import WorldSpec, load_spec
-from fwm_gym.worlds import get_world
+from fwm_gym.pipeline.perception import Perception
+from fwm_gym.pipeline.render import FrameRebuilder, background_plate
+from fwm_gym.pipeline.segment import ColorSegmenter
+from fwm_gym.world.links import Pivot, link_transforms, resolve_pivots
+from fwm_gym.world.predicates import FieldError
+from fwm_gym.world.spec import WorldSpec, load_spec
+from fwm_gym.world.worlds import get_world
 
 
 @pytest.fixture(scope="module")

@@ -2,9 +2,9 @@ import math
 
 import pytest
 
-from fwm_gym.predicates import PredicateSpec, holds, pole_angle
-from fwm_gym.safety import horizon_verdict, is_safe, is_terminal
-from fwm_gym.spec import load_spec
+from fwm_gym.world.predicates import PredicateSpec, holds, pole_angle
+from fwm_gym.world.safety import horizon_verdict, is_safe, is_terminal
+from fwm_gym.world.spec import load_spec
 
 
 def test_pole_angle_from_centroids():

@@ -14,9 +14,9 @@ pytest.importorskip("segment_anything")
 
 from segment_anything.modeling import ImageEncoderViT, MaskDecoder, PromptEncoder, Sam, TwoWayTransformer  # noqa: E402
 
-from fwm_gym.segment import make_segmenter  # noqa: E402
-from fwm_gym.segment.sam import SamSegmenter  # noqa: E402
-from fwm_gym.spec import load_spec  # noqa: E402
+from fwm_gym.pipeline.segment import make_segmenter  # noqa: E402
+from fwm_gym.pipeline.segment.sam import SamSegmenter  # noqa: E402
+from fwm_gym.world.spec import load_spec  # noqa: E402
 
 
 def tiny_sam(img_size=64, dim=32):

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from fwm_gym.latent import centroid, centroids, match_identities, static_labels
-from fwm_gym.segment import ColorSegmenter, ColorSegmenterConfig, check_frame
-from fwm_gym.spec import load_spec
+from fwm_gym.pipeline.latent import centroid, centroids, match_identities, static_labels
+from fwm_gym.pipeline.segment import ColorSegmenter, ColorSegmenterConfig, check_frame
+from fwm_gym.world.spec import load_spec
 
 
 def test_centroid_is_the_mean_pixel_coordinate():
@@ -113,7 +113,7 @@ def test_static_filter_needs_two_frames():
 
 
 def test_same_colour_instances_keep_identity_and_static_pixels_belong_to_no_object():
-    from fwm_gym.segment import ColorSegmenter
+    from fwm_gym.pipeline.segment import ColorSegmenter
 
     blue = (30, 60, 200)
     frames = []
@@ -157,7 +157,7 @@ def _frame(ball_x, box_x=None):
 
 
 def test_sequence_latents_backfill_before_the_first_sighting_hold_after_and_count():
-    from fwm_gym.perception import NeverSeenError, sequence_latents
+    from fwm_gym.pipeline.perception import NeverSeenError, sequence_latents
 
     spec = _two_object_spec()
     # the box hidden in the first two frames (backfilled from frame 2) and in frame 4 (holds frame 3)
@@ -175,7 +175,7 @@ def test_sequence_latents_backfill_before_the_first_sighting_hold_after_and_coun
 
 
 def test_fill_missing_is_the_rule_of_recorded_latents_too():
-    from fwm_gym.perception import NeverSeenError, fill_missing
+    from fwm_gym.pipeline.perception import NeverSeenError, fill_missing
 
     z = np.full((5, 2, 2), np.nan)
     z[:, 0] = np.arange(10).reshape(5, 2)

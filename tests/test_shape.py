@@ -23,7 +23,7 @@ MAX_FUNCTION_LINES = 80
 
 
 def module_name(path: Path, root: Path = PACKAGE) -> str:
-    """``fwm_gym/predict/__init__.py`` -> ``fwm_gym.predict``, ``fwm_gym/spec.py`` -> ``fwm_gym.spec``."""
+    """``fwm_gym/predict/__init__.py`` -> ``fwm_gym.predict``, ``fwm_gym/world/spec.py`` -> ``fwm_gym.world.spec``."""
     parts = list(path.relative_to(root.parent).with_suffix("").parts)
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
@@ -192,3 +192,24 @@ def test_every_module_is_in_a_layer_of_the_import_contract():
         if m != PACKAGE.name and not any(m == p or m.startswith(p + ".") for p in placed) and not (mods[m].name == "__init__.py" and not graph[m])
     ]
     assert not unplaced, f"modules in no layer of pyproject.toml's [tool.importlinter] contract: {unplaced}"
+
+
+def test_the_flat_layouts_names_import_the_moved_modules_themselves():
+    """``fwm_gym.wrapper`` (and every other name of the flat layout, submodules too) is the very
+    module of its new place, not a second copy; the old files are gone."""
+    import importlib
+
+    from fwm_gym import _moved
+
+    for old, new in _moved.MOVED.items():
+        assert not (PACKAGE / f"{old}.py").exists() and not (PACKAGE / old).exists(), old
+        module = importlib.import_module(f"fwm_gym.{old}")
+        assert module is importlib.import_module(f"fwm_gym.{new}")
+        assert module.__spec__.name == module.__name__ == f"fwm_gym.{new}"  # its own spec, not the alias's
+    from fwm_gym.pipeline.segment.color import ColorSegmenter
+    from fwm_gym.segment.color import ColorSegmenter as Old
+
+    assert Old is ColorSegmenter
+    assert _moved.new_name("fwm_gym.predict") is None and _moved.new_name("gymnasium.spec") is None
+    with pytest.raises(ModuleNotFoundError):
+        importlib.import_module("fwm_gym.no_such_module")

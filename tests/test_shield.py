@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 import fwm_gym  # noqa: F401  (registers the real worlds)
+from fwm_gym.gym.shield import SafetyShield, box_candidates
 from fwm_gym.predict import KinematicPredictor
 from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest
-from fwm_gym.shield import SafetyShield, box_candidates
 
 
 class PushPredictor(BasePredictor):

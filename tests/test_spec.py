@@ -2,7 +2,7 @@ import json
 
 import pytest
 
-from fwm_gym.spec import ObjectSpec, PredicateSpec, WorldSpec, builtin_specs, load_spec
+from fwm_gym.world.spec import ObjectSpec, PredicateSpec, WorldSpec, builtin_specs, load_spec
 
 
 def test_cartpole_spec_round_trips_through_json():

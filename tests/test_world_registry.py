@@ -11,9 +11,9 @@ import pytest
 
 import fwm_gym
 from fwm_gym.experiments.data import make_controller, make_real_world
-from fwm_gym.latent import centroids
-from fwm_gym.segment import ColorSegmenter
-from fwm_gym.worlds import all_worlds, get_world, world_names
+from fwm_gym.pipeline.latent import centroids
+from fwm_gym.pipeline.segment import ColorSegmenter
+from fwm_gym.world.worlds import all_worlds, get_world, world_names
 
 
 def _rollout(name: str, steps: int, seed: int = 0) -> list[tuple[np.ndarray, dict]]:
@@ -125,7 +125,7 @@ def test_every_registered_fwm_id_comes_from_the_registry():
     for world in all_worlds():
         kwargs = gym.spec(world.surrogate_id).kwargs
         assert kwargs == {"real_id": world.real_id, "world_spec": world.spec_name, **world.surrogate_kwargs}
-    assert fwm_gym.registration.register_worlds() == []  # a second registration adds nothing
+    assert fwm_gym.gym.registration.register_worlds() == []  # a second registration adds nothing
 
 
 def test_unknown_world_name():
@@ -157,7 +157,7 @@ def test_gymnasium_worlds_render_off_screen_without_sdls_complaint(env, expected
     )
     left_alone = bool(env)
     if left_alone:  # no display or X server to open here: only look at the variable
-        code = "import os\nfrom fwm_gym.registration import headless_pygame\nprint(headless_pygame(), os.environ.get('SDL_VIDEODRIVER'))\n"
+        code = "import os\nfrom fwm_gym.gym.registration import headless_pygame\nprint(headless_pygame(), os.environ.get('SDL_VIDEODRIVER'))\n"
     run = subprocess.run([sys.executable, "-c", code], env={**base, **env}, capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     assert run.stdout.split()[-1] == str(expected)

@@ -8,7 +8,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
 
 import fwm_gym  # noqa: F401
-from fwm_gym.worlds import all_worlds
+from fwm_gym.world.worlds import all_worlds
 
 REAL_IDS = sorted(w.real_id for w in all_worlds() if w.own_env)
 SURROGATE_IDS = sorted(w.surrogate_id for w in all_worlds())

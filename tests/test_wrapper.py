@@ -7,7 +7,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 
 import fwm_gym
 from fwm_gym import FoundationWorldEnv
-from fwm_gym.perception import to_rgb_frame
+from fwm_gym.pipeline.perception import to_rgb_frame
 from fwm_gym.predict import BasePredictor, Prediction
 
 
@@ -37,7 +37,7 @@ def test_imagined_frame_shows_the_predicted_motion():
     env = make()
     frame0, info0 = env.reset(seed=0)
     fwm = env.get_wrapper_attr("segmenter")
-    from fwm_gym.latent import centroids
+    from fwm_gym.pipeline.latent import centroids
 
     for _ in range(6):
         frame, *_, info = env.step(0)
@@ -351,7 +351,7 @@ def test_reset_leaves_the_users_action_space_seed_alone():
 
 def test_unwrapped_is_the_real_simulator_and_the_imagined_state_is_the_wrappers():
     from fwm_envs.cartpole import CartPolePixelsEnv
-    from fwm_gym.vector import find_world
+    from fwm_gym.gym.vector import find_world
 
     env = gym.make("FWM-CartPole-v0", predictor="constant-velocity")
     env.reset(seed=0)

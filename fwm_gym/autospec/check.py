@@ -20,9 +20,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from fwm_gym.perception import Perception
-from fwm_gym.segment import ColorSegmenter
-from fwm_gym.spec import WorldSpec
+from fwm_gym.pipeline.perception import Perception
+from fwm_gym.pipeline.segment import ColorSegmenter
+from fwm_gym.world.spec import WorldSpec
 
 __all__ = ["blobs", "coverage"]
 

@@ -6,7 +6,7 @@ From ``(T, H, W, 3)`` frames of a rollout (:mod:`fwm_gym.autospec.rollout`):
    fewer than half of them); the spec's background colour is the most common flat colour of it.
 2. **Colours**: the flat colours (a pixel whose 3x3 neighbourhood is one colour, so no edge
    blend) that cover at least ``min_pixels`` pixels a frame on average, near ones merged.
-3. **Components**: every frame is segmented by colour (:class:`~fwm_gym.segment.ColorSegmenter`,
+3. **Components**: every frame is segmented by colour (:class:`~fwm_gym.pipeline.segment.ColorSegmenter`,
    one palette entry per colour) and split into connected components. A component whose pixels
    have its colour in at least ``static_share`` of the frames is *static* (a wall, the ground).
 4. **Tracks**: each colour's other components are linked over frames by least total distance
@@ -18,7 +18,7 @@ From ``(T, H, W, 3)`` frames of a rollout (:mod:`fwm_gym.autospec.rollout`):
    *flicker*.
 
 A colour with movers holds as many objects as it most often shows movers at once (two acrobot links, a ball and a paddle of one colour); they are told apart by where
-they are (:mod:`fwm_gym.segment.instances`), their ``at`` points the centres of a k-means of
+they are (:mod:`fwm_gym.pipeline.segment.instances`), their ``at`` points the centres of a k-means of
 the movers' positions.
 """
 
@@ -29,8 +29,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from fwm_gym.segment.color import ColorSegmenter, ColorSegmenterConfig
-from fwm_gym.segment.instances import assign
+from fwm_gym.pipeline.segment.color import ColorSegmenter, ColorSegmenterConfig
+from fwm_gym.pipeline.segment.instances import assign
 
 __all__ = ["Component", "Track", "Scene", "background_of", "flat_colors", "components", "track", "discover"]
 

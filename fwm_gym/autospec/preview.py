@@ -15,8 +15,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from fwm_gym.segment import ColorSegmenter
-from fwm_gym.spec import WorldSpec
+from fwm_gym.pipeline.segment import ColorSegmenter
+from fwm_gym.world.spec import WorldSpec
 
 __all__ = ["preview", "write_proposal", "TINTS"]
 

@@ -11,7 +11,7 @@ From the :class:`~fwm_gym.autospec.discover.Scene` of a rollout:
   shows movers at once (each with its ``at`` point); named after the colour (``red``,
   ``cyan_0``, ``cyan_1``), with the coordinates it moves along.
 * **Static objects.** Static structures left inside the crop (walls, bricks, the ground),
-  each colour's largest ``max_static`` ones, as :class:`~fwm_gym.regions.StaticSpec` boxes.
+  each colour's largest ``max_static`` ones, as :class:`~fwm_gym.world.regions.StaticSpec` boxes.
 * **The rest.** ``keep_in_view`` safety (every object's predicted coordinates inside the
   frame), a prompt naming the env and its objects, the spec defaults (``m = 4``, ``k = 10``).
 
@@ -31,7 +31,7 @@ import numpy as np
 
 from fwm_gym.autospec.discover import Scene, discover, instance_count, instance_points
 from fwm_gym.autospec.rollout import roll, shrink, shrink_factor
-from fwm_gym.spec import WorldSpec
+from fwm_gym.world.spec import WorldSpec
 
 __all__ = ["propose_spec", "spec_from_scene", "color_name", "DEFAULT_STEPS"]
 

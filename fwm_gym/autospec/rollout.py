@@ -19,7 +19,7 @@ import cv2
 import gymnasium as gym
 import numpy as np
 
-from fwm_gym.perception import Perception, is_image_space, to_rgb_frame
+from fwm_gym.pipeline.perception import Perception, is_image_space, to_rgb_frame
 
 __all__ = ["Rollout", "roll", "shrink_factor", "shrink", "MAX_SIDE", "KEEP_SIDE"]
 

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from fwm_gym.cli.args import add_executor, int_at_least, probability, progress
-from fwm_gym.worlds import world_names
+from fwm_gym.world.worlds import world_names
 
 
 def add(sub: Any) -> argparse.ArgumentParser:

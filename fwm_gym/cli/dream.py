@@ -1,4 +1,4 @@
-"""``fwm-gym dream``: train an agent for the real task in imagination (:func:`fwm_gym.dream.dream`),
+"""``fwm-gym dream``: train an agent for the real task in imagination (:func:`fwm_gym.training.dream.dream`),
 or score a saved one on the real world (``--evaluate DIR``)."""
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ def add(sub: Any) -> argparse.ArgumentParser:
         "--real-steps real transitions are spent. Writes curve.csv, curve.png, TensorBoard logs (tb/) and the agent "
         "(agent.zip, agent.json) to --out. With --evaluate DIR: score the agent saved in DIR on --episodes real episodes.",
     )
-    p.add_argument("--world", default=None, help="cartpole, gym_cartpole, lunar_lander, gym_lunar_lander (fwm_gym.worlds)")
+    p.add_argument("--world", default=None, help="cartpole, gym_cartpole, lunar_lander, gym_lunar_lander (fwm_gym.world.worlds)")
     p.add_argument("--real-steps", type=int_at_least(1), default=None, help="real transitions to learn from (the budget)")
     p.add_argument("--seed", type=int, default=0, help="training seed; with --evaluate, the first real episode's seed")
     p.add_argument("--out", default=None, help="output folder of the training run")
@@ -30,9 +30,14 @@ def add(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--members", type=int_at_least(1), default=1, help="world models in the ensemble (1: a single MLP)")
     p.add_argument("--penalty", type=float, default=0.0, help="reward subtracted per px of the ensemble's disagreement")
     p.add_argument(
-        "--gamma", type=probability, default=None, help="the agent's discount (default: the algorithm's; PPO: 0.995, fwm_gym.dream.DREAM_PPO)"
+        "--gamma",
+        type=probability,
+        default=None,
+        help="the agent's discount (default: the algorithm's; PPO: 0.995, fwm_gym.training.dream.DREAM_PPO)",
     )
-    p.add_argument("--lr", type=float, default=None, help="the agent's learning rate (default: the algorithm's; PPO: 3e-4, fwm_gym.dream.DREAM_PPO)")
+    p.add_argument(
+        "--lr", type=float, default=None, help="the agent's learning rate (default: the algorithm's; PPO: 3e-4, fwm_gym.training.dream.DREAM_PPO)"
+    )
     p.add_argument("--anneal", action="store_true", help="the learning rate (and PPO's clip range) fall linearly to 0 over the run's imagined steps")
     p.add_argument("--horizon", type=int_at_least(1), default=200, help="imagined steps before an imagined episode is cut")
     p.add_argument("--first-share", type=probability, default=0.0, help="share of imagined episodes started from a real reset state")
@@ -54,7 +59,7 @@ def add(sub: Any) -> argparse.ArgumentParser:
 def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     import torch
 
-    from fwm_gym.dream import dream, evaluate
+    from fwm_gym.training.dream import dream, evaluate
 
     torch.set_num_threads(args.threads)
     if args.evaluate is not None:

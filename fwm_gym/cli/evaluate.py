@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from fwm_gym.cli.args import add_executor, add_predictor_kwargs, int_at_least, int_list, name_list, progress
-from fwm_gym.worlds import world_names
+from fwm_gym.world.worlds import world_names
 
 
 def add(sub: Any) -> argparse.ArgumentParser:

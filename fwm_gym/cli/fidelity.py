@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from fwm_gym.cli.args import add_executor, add_predictor_kwargs, progress
-from fwm_gym.worlds import world_names
+from fwm_gym.world.worlds import world_names
 
 _QUICK = {"worlds": "gym_cartpole,cartpole", "starts": 20, "k": 10}
 

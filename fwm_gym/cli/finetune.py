@@ -10,7 +10,7 @@ import numpy as np
 
 from fwm_gym.cli.args import progress
 from fwm_gym.predict.llm.modes import DEFAULT_MODE, MODES
-from fwm_gym.worlds import get_world
+from fwm_gym.world.worlds import get_world
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -58,7 +58,7 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
 
 def _llm(args: argparse.Namespace) -> int:
     """``fwm-gym finetune`` (``--predictor llm``): a LoRA adapter of the embedded LLM."""
-    from fwm_gym.finetune import finetune
+    from fwm_gym.training.finetune import finetune
 
     result = finetune(
         args.data,
@@ -94,7 +94,7 @@ def _llm(args: argparse.Namespace) -> int:
 def _pretrained(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     """``fwm-gym finetune --predictor pretrained``: the dynamics model adapted to a collected dataset
     (``--batch``, ``--lr`` left at the LLM's defaults take the adaptation's)."""
-    from fwm_gym.dataset import load_dataset
+    from fwm_gym.data.dataset import load_dataset
     from fwm_gym.foundation.adapt import AdaptConfig, RealSequences, adapt
     from fwm_gym.foundation.model import ModelConfig
     from fwm_gym.predict.learned import dataset_latents

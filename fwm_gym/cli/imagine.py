@@ -27,8 +27,8 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     import numpy as np
 
     from fwm_gym.autospec.rollout import make_env
-    from fwm_gym.spec import load_spec
-    from fwm_gym.wrapper import FoundationWorldEnv
+    from fwm_gym.gym.wrapper import FoundationWorldEnv
+    from fwm_gym.world.spec import load_spec
 
     start = time.perf_counter()
     spec = load_spec(args.spec)

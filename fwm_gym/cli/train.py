@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from fwm_gym.cli.args import int_at_least, progress
-from fwm_gym.worlds import get_world
+from fwm_gym.world.worlds import get_world
 
 
 def add(sub: Any) -> argparse.ArgumentParser:

@@ -2,7 +2,7 @@
 
 * :mod:`~fwm_gym.experiments.controllers`: image-based controllers ``h(y) = u``.
 * :mod:`~fwm_gym.experiments.data`: real sequences under a world's controller -> datasets
-  (read back by the core's :mod:`fwm_gym.dataset`).
+  (read back by the core's :mod:`fwm_gym.data.dataset`).
 * :mod:`~fwm_gym.experiments.evaluate`: the grid of closed-loop imagined rollouts, from its
   pieces: :mod:`~fwm_gym.experiments.cell`, :mod:`~fwm_gym.experiments.rollout`,
   :mod:`~fwm_gym.experiments.summary`, :mod:`~fwm_gym.experiments.predictors`,
@@ -16,7 +16,7 @@
 * :mod:`~fwm_gym.experiments.world_model`: the VAE + MDN-LSTM baseline, which imagines frames.
 
 What the experiments know of each world (real env, controller, horizons, ground truth) comes
-from :mod:`fwm_gym.worlds`. The submodules are imported on use: some need torch or matplotlib.
+from :mod:`fwm_gym.world.worlds`. The submodules are imported on use: some need torch or matplotlib.
 """
 
 from __future__ import annotations

@@ -22,10 +22,10 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 
-from fwm_gym.latent import centroids
-from fwm_gym.predicates import pole_angle
-from fwm_gym.segment import ColorSegmenter, Segmentation
-from fwm_gym.spec import WorldSpec, load_spec
+from fwm_gym.pipeline.latent import centroids
+from fwm_gym.pipeline.segment import ColorSegmenter, Segmentation
+from fwm_gym.world.predicates import pole_angle
+from fwm_gym.world.spec import WorldSpec, load_spec
 
 __all__ = ["CartPolePDController", "LanderHeuristicController", "PoleLeanController", "RobotAvoidController", "SB3Controller"]
 

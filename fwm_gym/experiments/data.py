@@ -9,7 +9,7 @@ Layout of a dataset folder::
                          (coverage-weighted colour-segmentation centroids, as the envs'
                          latents, so that training the centroid baselines need not load the
                          frames; manifest format 2, a format-1 dataset's frames are segmented again;
-                         a missing object filled by :func:`fwm_gym.perception.fill_missing`, a
+                         a missing object filled by :func:`fwm_gym.pipeline.perception.fill_missing`, a
                          sequence with an object never seen all NaN)
 
 Sequence ``i`` is generated from seed ``seed + i`` alone (burn-in length, controller noise,
@@ -20,12 +20,12 @@ half-written shard is ever left under its final name; a shard whose checksum doe
 regenerated on resume, and refused (or skipped and counted, ``on_corrupt="skip"``) on load.
 
 A sequence whose real episode ends before ``m + k`` steps (a lander that lands) is dropped and
-tried again from a fresh reset of the same env (:func:`fwm_gym.perception.gather`), so it still
+tried again from a fresh reset of the same env (:func:`fwm_gym.pipeline.perception.gather`), so it still
 depends on its seed alone.
 
 What the collector knows of a world (real env, controller, labels, split) comes from
-:mod:`fwm_gym.worlds`. The reader (:func:`load_dataset`, :class:`Dataset`) is the core's
-:mod:`fwm_gym.dataset`, re-exported here.
+:mod:`fwm_gym.world.worlds`. The reader (:func:`load_dataset`, :class:`Dataset`) is the core's
+:mod:`fwm_gym.data.dataset`, re-exported here.
 """
 
 from __future__ import annotations
@@ -42,10 +42,10 @@ import cv2
 import gymnasium as gym
 import numpy as np
 
-from fwm_gym.dataset import DATA_FORMAT, Dataset, DatasetError, load_dataset, sha256_file, write_json
-from fwm_gym.perception import NeverSeenError, gather, sequence_latents
-from fwm_gym.registration import headless_pygame
-from fwm_gym.worlds import World, get_world
+from fwm_gym.data.dataset import DATA_FORMAT, Dataset, DatasetError, load_dataset, sha256_file, write_json
+from fwm_gym.gym.registration import headless_pygame
+from fwm_gym.pipeline.perception import NeverSeenError, gather, sequence_latents
+from fwm_gym.world.worlds import World, get_world
 
 __all__ = [
     "DATA_FORMAT",
@@ -210,7 +210,7 @@ def _record_shard(world_name: str, first: int, count: int, seed: int, length: in
 
 
 def _recorded_latents(frames: np.ndarray, spec: Any) -> np.ndarray:
-    """The latents a shard records for one sequence (:func:`fwm_gym.perception.sequence_latents`,
+    """The latents a shard records for one sequence (:func:`fwm_gym.pipeline.perception.sequence_latents`,
     missing objects filled); all NaN where an object is never seen (its readers leave it out)."""
     try:
         return sequence_latents(frames, spec)[0]
@@ -300,7 +300,7 @@ def collect(
     """Collect (or resume collecting) ``n_sequences`` sequences of ``m + k`` steps into ``out``.
 
     Args:
-        world: a world of :mod:`fwm_gym.worlds`, or its name.
+        world: a world of :mod:`fwm_gym.world.worlds`, or its name.
         n_sequences, m, k: how many sequences, of how many history and horizon steps.
         out: the dataset folder (created; resumed when it holds a dataset of the same settings).
         seed: sequence ``i`` depends on ``seed + i`` alone.

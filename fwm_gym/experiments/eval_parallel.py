@@ -22,7 +22,7 @@ import numpy as np
 from fwm_gym.experiments.cell import Cell, cell_path, splits_path
 from fwm_gym.experiments.executor import Executor, cpu_cores, open_executor
 from fwm_gym.experiments.predictors import cell_cost, llm_kwargs, rows_per_call
-from fwm_gym.worlds import World, get_world
+from fwm_gym.world.worlds import World, get_world
 
 __all__ = ["CellKey", "Pending", "check_parallel", "run_cells"]
 

@@ -3,8 +3,8 @@
 For each world, predictor, history length ``m`` (a *cell*) and test sequence:
 
 1. the real world runs its image-based controller for a seeded burn-in, then for ``m`` frames
-   (:func:`fwm_gym.perception.gather`, waiting until every object is in view);
-2. those frames and actions start an :class:`~fwm_gym.imagination.Imagination`;
+   (:func:`fwm_gym.pipeline.perception.gather`, waiting until every object is in view);
+2. those frames and actions start an :class:`~fwm_gym.pipeline.imagination.Imagination`;
 3. for ``max(k)`` steps the sequence's controller acts on its *own imagined* frame (closed loop,
    as in the paper) and the same action also drives its own real world, which gives the truth.
 
@@ -18,11 +18,11 @@ Scored at each horizon ``k`` (:func:`summarise`), with 95% bootstrap CIs over se
 horizontal and ``y`` vertical; world units where the world has a ``world_width``, pixels
 otherwise), the pole's angle MAE where the world's safety is a pole angle, MSE and SSIM of the
 imagined vs the real frame, and F1 / FPR of the horizon safety verdict ("safe" positive)
-against the ground-truth labels of :meth:`fwm_gym.worlds.World.label`; AUROC and Brier score
+against the ground-truth labels of :meth:`fwm_gym.world.worlds.World.label`; AUROC and Brier score
 where the predictor gives a probability of safety (the VAE's CNN evaluator). The base rate is
 the fraction of sequences unsafe within ``k``.
 
-Worlds with the upright/falling split (:attr:`fwm_gym.worlds.World.has_split`) also get rows per
+Worlds with the upright/falling split (:attr:`fwm_gym.world.worlds.World.has_split`) also get rows per
 split. The split is a property of the *test sequence*, the same for every predictor: whether
 the pole stays upright (the spec's termination predicate on the true state) for ``max(k)``
 steps when the same controller, with the same noise stream, acts on the *real* frames
@@ -61,7 +61,7 @@ from fwm_gym.experiments.rollout import cached_splits, reference_splits, run_cel
 from fwm_gym.experiments.summary import summarise
 from fwm_gym.experiments.tables import markdown, write_tables
 from fwm_gym.predict.learned import ModelFileError
-from fwm_gym.worlds import World, get_world
+from fwm_gym.world.worlds import World, get_world
 
 __all__ = [
     "CELL_FORMAT",

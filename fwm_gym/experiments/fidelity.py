@@ -11,7 +11,7 @@ probability of being unsafe.
 
 Scored per world, policy, predictor and ``k`` (:func:`score`): the L2 and per-axis absolute
 centroid error against the real frame's segmented centroids (and against the exact
-:meth:`~fwm_gym.worlds.World.true_latent` where the world has one), in pixels of the spec's
+:meth:`~fwm_gym.world.worlds.World.true_latent` where the world has one), in pixels of the spec's
 frame, with 95% bootstrap CIs over starts; the paired ratio to the best trivial predictor
 (frozen / constant velocity / constant acceleration, whichever has the lowest mean L2 there);
 the horizon-safety AUROC, Brier score, F1 and FPR ("safe" positive); seconds per imagined step.

@@ -3,7 +3,7 @@
 For each world and policy (``random``: uniform seeded actions; ``controller``: the world's
 image controller with its registry noise; ``held``: one seeded action held throughout), start ``i`` is generated from
 ``(seed, world, policy, i)`` alone: a seeded burn-in of 0..40 real steps,
-:func:`~fwm_gym.perception.gather` of the ``m`` reset frames (every object in view), then ``k``
+:func:`~fwm_gym.pipeline.perception.gather` of the ``m`` reset frames (every object in view), then ``k``
 more real steps under the same policy, recording actions, states, labels and the segmented
 centroids of the real frames. A start whose episode ends within those steps is tried again
 from a fresh episode, try ``t >= 1`` with reset and policy seeds from ``(seed, world, policy, i, t)``;
@@ -27,9 +27,9 @@ import gymnasium as gym
 import numpy as np
 
 from fwm_gym.experiments.data import GymnasiumPixels, make_controller, make_real_world
-from fwm_gym.perception import Perception, gather
-from fwm_gym.segment import ColorSegmenter, Segmentation
-from fwm_gym.worlds import World, get_world
+from fwm_gym.pipeline.perception import Perception, gather
+from fwm_gym.pipeline.segment import ColorSegmenter, Segmentation
+from fwm_gym.world.worlds import World, get_world
 
 __all__ = [
     "FIDELITY_SEED",

@@ -18,10 +18,10 @@ import numpy as np
 
 from fwm_gym.experiments.fidelity_starts import Starts, start_rng
 from fwm_gym.experiments.predictors import is_llm
-from fwm_gym.imagination import Imagination
-from fwm_gym.perception import Perception
-from fwm_gym.segment import ColorSegmenter
-from fwm_gym.worlds import get_world
+from fwm_gym.pipeline.imagination import Imagination, step_all
+from fwm_gym.pipeline.perception import Perception
+from fwm_gym.pipeline.segment import ColorSegmenter
+from fwm_gym.world.worlds import get_world
 
 __all__ = ["FidelityCell", "OpenLoop", "Plan", "concat", "is_stochastic", "open_loop"]
 
@@ -70,10 +70,7 @@ def open_loop(starts: Starts, predictor: Any, samples: int = 1, batch: int = 32,
     slots = [] if slots is None else slots
     while len(slots) < min(batch, len(rows)):
         slots.append(predictor.open_slot())
-    reset = []
-    for st in starts.starts:  # segmented once per start, shared by its rollouts
-        segs = eye.segment(list(st.frames))
-        reset.append((segs, eye.latents(segs)[0]))
+    reset = [eye.latents(eye.segment(list(st.frames)))[0] for st in starts.starts]  # once per start, shared by its rollouts
     out = OpenLoop(np.zeros((n, samples, k, len(names), 2)), np.full((n, samples), k + 1), np.zeros((n, samples, k), bool))
     from tqdm.auto import tqdm
 
@@ -84,13 +81,12 @@ def open_loop(starts: Starts, predictor: Any, samples: int = 1, batch: int = 32,
         for slot, (s, j) in zip(slots, chunk):
             st = starts.starts[s]
             predictor.reset(slot, int(start_rng(starts.seed, starts.world, starts.policy, st.index, 1, j).integers(2**31)))
-            segs, xy = reset[s]
-            ims.append(Imagination(spec, list(st.frames), st.reset_actions.tolist(), segs, xy, drop_static=drop_static, slot=slot, max_steps=k))
+            # latent-only: the open-loop scores read the latents, so no frame is rebuilt
+            ims.append(Imagination(spec, None, st.reset_actions.tolist(), None, reset[s], drop_static=drop_static, slot=slot, max_steps=k))
         for t in range(k):
             actions = [starts.starts[s].actions[t].tolist() for s, _ in chunk]
             tic = time.perf_counter()
-            predictions = predictor.predict([im.request(a) for im, a in zip(ims, actions)])  # once per step for the batch
-            steps = [im.advance(a, p) for im, a, p in zip(ims, actions, predictions)]
+            steps = step_all(predictor, ims, actions)  # one predictor call per step for the batch
             out.step_s.append((time.perf_counter() - tic) / len(chunk))
             for (s, j), step in zip(chunk, steps):
                 out.xy[s, j, t] = [step.latent[name] for name in names]

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from fwm_gym.experiments.rollout import BATCH
-from fwm_gym.worlds import World, get_world
+from fwm_gym.world.worlds import World, get_world
 
 __all__ = ["LLM_BATCH", "cell_cost", "is_llm", "llm_kwargs", "per_m", "predictor_fingerprint", "resolve_predictor", "rows_per_call"]
 

@@ -2,7 +2,7 @@
 :func:`run_cell`.
 
 A test sequence is seeded by ``(seed, index)`` alone: a seeded burn-in of its real world under
-its controller, then :func:`~fwm_gym.perception.gather` of ``m`` frames with every object in
+its controller, then :func:`~fwm_gym.pipeline.perception.gather` of ``m`` frames with every object in
 view. Its controller then acts for ``horizon`` steps on its *own imagined* frame (closed loop,
 as in the paper) and the same action drives its real world, which gives the truth. The rows of
 a batch share one :meth:`~fwm_gym.predict.Predictor.predict` call per step; each row advances
@@ -24,10 +24,10 @@ from fwm_gym.experiments.cell import TEST_SEED, Cell, splits_path
 from fwm_gym.experiments.data import MAX_TRIES, make_controller, make_real_world
 from fwm_gym.experiments.metrics import frame_mse, frame_ssim
 from fwm_gym.experiments.world_model import FrameWorldModel
-from fwm_gym.imagination import Imagination
-from fwm_gym.perception import Perception, gather
-from fwm_gym.segment import ColorSegmenter
-from fwm_gym.worlds import World, get_world
+from fwm_gym.pipeline.imagination import Imagination, step_all
+from fwm_gym.pipeline.perception import Perception, gather
+from fwm_gym.pipeline.segment import ColorSegmenter
+from fwm_gym.world.worlds import World, get_world
 
 __all__ = ["BATCH", "cached_splits", "reference_splits", "run_cell", "start_sequence"]
 
@@ -160,13 +160,12 @@ class _Rollout:
                     cell.pred[r, t] = [(np.nan, np.nan) if p is None else p for p in seen]
                     cell.fallback[r, t] = any(p is None for p in seen)
             return list(imagined)
-        answers = self.predictor.predict([im.request(a) for im, a in zip(ims, actions)])  # once per step for all rows
-        steps = [im.advance(a, p) for im, a, p in zip(ims, actions, answers)]
+        steps = step_all(self.predictor, ims, actions)  # one predictor call per step for all rows
         for r, st in zip(rows, steps):
             cell.pred[r, t] = [st.latent[o] for o in names]
             cell.pred_safe[r, t] = st.safe
             cell.fallback[r, t] = st.prediction.fallback is not None
-        return [st.frame for st in steps]
+        return [st.rebuilt() for st in steps]
 
     def record_real(self, t: int, s: _Start, frame: np.ndarray, info: dict[str, Any], imagined: np.ndarray) -> None:
         """Step ``t`` of sequence ``s``'s real world (its ``frame`` and ``info``) against its imagined frame."""

@@ -17,7 +17,7 @@ import numpy as np
 
 from fwm_gym.experiments.cell import Cell
 from fwm_gym.experiments.stats import RESAMPLES, auroc, bootstrap_ci, brier, f1_fpr_ci
-from fwm_gym.worlds import World, get_world
+from fwm_gym.world.worlds import World, get_world
 
 __all__ = ["summarise"]
 

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from fwm_gym.experiments.cell import slug
-from fwm_gym.worlds import get_world
+from fwm_gym.world.worlds import get_world
 
 __all__ = ["markdown", "write_tables"]
 

@@ -115,8 +115,8 @@ def object_pixels(frames: np.ndarray, world_spec: Any) -> torch.Tensor:
     """``(N, 1, 64, 64)`` bool: where the world's objects are in native ``frames`` (N, H, W, 3),
     by the world's colour segmenter (each object's extent, blended edge pixels included), at the
     VAE's size: the pixels the reconstruction loss weighs up."""
-    from fwm_gym.segment import ColorSegmenter
-    from fwm_gym.segment.color import ColorSegmenterConfig
+    from fwm_gym.pipeline.segment import ColorSegmenter
+    from fwm_gym.pipeline.segment.color import ColorSegmenterConfig
 
     seg = ColorSegmenter.from_spec(world_spec, ColorSegmenterConfig(soft=False))  # extents only: no coverage weights
     out = np.zeros((len(frames), 1, SIZE, SIZE), bool)
@@ -135,8 +135,8 @@ def reconstruction_check(vae: VAE, frames: np.ndarray, world_spec: Any) -> dict[
         per object: ``found`` (the fraction of frames showing it whose reconstruction shows it
         too) and ``centroid_error_px`` (mean distance of the two centroids where both show it).
     """
-    from fwm_gym.latent import centroids
-    from fwm_gym.segment import ColorSegmenter
+    from fwm_gym.pipeline.latent import centroids
+    from fwm_gym.pipeline.segment import ColorSegmenter
 
     seg = ColorSegmenter.from_spec(world_spec)
     h, w = world_spec.frame_size
@@ -216,7 +216,7 @@ def train_world_model(
             held-out reconstructions, saying how many more epochs it likely needs.
     """
     from fwm_gym.predict.learned import tensorboard_writer
-    from fwm_gym.worlds import get_world
+    from fwm_gym.world.worlds import get_world
 
     spec = world_spec if world_spec is not None else get_world(dataset.config["world"]).world_spec
     torch.manual_seed(seed)

@@ -16,7 +16,7 @@ from fwm_gym.predict.guard import guarded
 from fwm_gym.predict.kinematic import KINDS, KinematicPredictor, constant_acceleration, constant_velocity, frozen
 from fwm_gym.predict.llm import BackendError, LLMBackend, LLMPredictor, SamplingConfig
 from fwm_gym.predict.llm.modes import DEFAULT_MODE, MODES, get_mode
-from fwm_gym.spec import WorldSpec
+from fwm_gym.world.spec import WorldSpec
 
 __all__ = [
     "Prediction",
@@ -55,7 +55,7 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
       ``adapter`` (a ``fwm-gym finetune`` folder) merges a LoRA adapter trained for this world
       and mode (:mod:`fwm_gym.predict.llm.adapter`).
       ``experience`` (a ``fwm-gym collect`` folder or an
-      :class:`~fwm_gym.experience.ExperienceBank`) writes the nearest real transitions into the
+      :class:`~fwm_gym.data.experience.ExperienceBank`) writes the nearest real transitions into the
       prompt as worked examples; ``examples``, ``example_lines``, ``example_order``,
       ``refresh`` tune them (:class:`~fwm_gym.predict.llm.predictor.LLMPredictor`).
     * ``"llamacpp"`` — the embedded GGUF on llama.cpp (optional extra ``llamacpp``). Keywords:
@@ -138,7 +138,7 @@ def _llm(spec: WorldSpec, kwargs: dict[str, Any]) -> Predictor:
 
         backend_kwargs.update(adapter=adapter, adapter_expect=expected_fields(spec, kwargs.get("mode", DEFAULT_MODE)))
     if isinstance(kwargs.get("experience"), (str, Path)):  # a bad folder is refused before the model loads
-        from fwm_gym.experience import ExperienceBank
+        from fwm_gym.data.experience import ExperienceBank
 
         kwargs["experience"] = ExperienceBank.from_dataset(kwargs["experience"], spec)
     lazy = TransformersBackend.from_pretrained(**backend_kwargs)  # the model loads on first use (fork-safe construction)

@@ -15,7 +15,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from fwm_gym.spec import WorldSpec
+from fwm_gym.world.spec import WorldSpec
 
 __all__ = ["PredictionRequest", "Prediction", "Predictor", "BasePredictor"]
 

@@ -4,7 +4,7 @@
 * ``constant-velocity``: ``z_T + (z_T - z_{T-1})`` (also the guard's fallback);
 * ``constant-acceleration``: ``z_T + v_T + (v_T - v_{T-1})`` with ``v_t = z_t - z_{t-1}``;
 * ``linear-fit``: the least-squares line through the last :data:`FIT_WINDOW` latents, one step
-  on (:func:`fwm_gym.latent.fit_line`): constant velocity with the noise of the segmented
+  on (:func:`fwm_gym.pipeline.latent.fit_line`): constant velocity with the noise of the segmented
   centroids averaged over the window instead of doubled by one difference;
 * ``quadratic-fit``: the least-squares parabola through the last :data:`FIT_WINDOW` latents,
   one step on (constant acceleration, its noise averaged likewise).
@@ -24,7 +24,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from fwm_gym.latent import fit_line
+from fwm_gym.pipeline.latent import fit_line
 from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest
 
 __all__ = ["KINDS", "FIT_WINDOW", "KinematicPredictor", "frozen", "constant_velocity", "constant_acceleration", "linear_fit", "quadratic_fit"]

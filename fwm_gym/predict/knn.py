@@ -1,6 +1,6 @@
 """A nearest-neighbour predictor over an experience bank: the no-LLM baseline of retrieval.
 
-For each request, the ``k`` transitions of the bank (:class:`fwm_gym.experience.ExperienceBank`)
+For each request, the ``k`` transitions of the bank (:class:`fwm_gym.data.experience.ExperienceBank`)
 nearest to the last latent, its last motion and the action being taken (standardised features)
 are found, and the next latent is
 
@@ -8,12 +8,13 @@ are found, and the next latent is
   neighbours' mean change of motion ``(z[t + 1] - z[t]) - (z[t] - z[t - 1])`` (constant
   velocity corrected by what similar real states did next);
 * ``target="displacement"``: the last latent plus the neighbours' mean next displacement
-  ``z[t + 1] - z[t]``. Measured worse: a state moving faster than any in the bank (random
-  actions against a bank collected under the controller) gets the bank's slower motions.
+  ``z[t + 1] - z[t]``. A state moving faster than any in the bank (random actions against a
+  bank collected under the controller) then gets the bank's slower motions, which is why it is
+  not the default.
 
 Example:
     >>> import numpy as np
-    >>> from fwm_gym.experience import ExperienceBank
+    >>> from fwm_gym.data.experience import ExperienceBank
     >>> from fwm_gym.predict.base import PredictionRequest
     >>> xy = np.cumsum(np.ones((8, 1, 2)), axis=0)
     >>> bank = ExperienceBank(("a",), (20, 20), [xy], [np.zeros(8, int)])
@@ -29,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from fwm_gym.experience import ExperienceBank
+from fwm_gym.data.experience import ExperienceBank
 from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest
-from fwm_gym.spec import WorldSpec
+from fwm_gym.world.spec import WorldSpec
 
 __all__ = ["KNNPredictor", "TARGETS"]
 

@@ -178,15 +178,15 @@ def _sequences(data: Any) -> tuple[Any, bool]:
 
 def dataset_sequence_latents(data: Any, spec) -> tuple[list[np.ndarray | None], int]:
     """The ``(T, n, 2)`` centroids of each sequence of a dataset as the predictor sees them
-    (:func:`fwm_gym.perception.sequence_latents`: colour segmentation, coverage-weighted
+    (:func:`fwm_gym.pipeline.perception.sequence_latents`: colour segmentation, coverage-weighted
     centroids), ``None`` where an object is never seen; and how many entries were filled.
 
-    A missing object is filled by the one rule of :func:`fwm_gym.perception.fill_missing`
+    A missing object is filled by the one rule of :func:`fwm_gym.pipeline.perception.fill_missing`
     (before it is first seen it takes its first seen position, after that it keeps its last
     seen one). A dataset that recorded its ``latents`` (``fwm-gym collect``, same segmentation
     and rule) is not segmented again: the rule runs again on them, which counts only what the
     recording left missing (an older dataset's entries before an object was first seen)."""
-    from fwm_gym.perception import NeverSeenError, fill_missing, sequence_latents
+    from fwm_gym.pipeline.perception import NeverSeenError, fill_missing, sequence_latents
 
     items, recorded = _sequences(data)
     out: list[np.ndarray | None] = []

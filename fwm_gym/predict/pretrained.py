@@ -11,7 +11,7 @@ cannot encode (a discrete index above its range, more continuous dimensions), is
 ``ValueError``, before any prediction.
 
 Example:
-    >>> from fwm_gym.spec import load_spec
+    >>> from fwm_gym.world.spec import load_spec
     >>> p = PretrainedPredictor(load_spec("cartpole_pymunk"))
     >>> req = PredictionRequest(("cart", "pole"), [[[70.0, 80.0], [70.0, 60.0]]] * 4, [0, 1, 0, 1], (96, 144), observed=4)
     >>> p.predict([req])[0].xy.shape
@@ -31,7 +31,7 @@ import torch
 from fwm_gym.foundation.action_fit import action_fit
 from fwm_gym.foundation.model import LOOKBACK, action_features, encode, object_features, window_start
 from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest
-from fwm_gym.spec import WorldSpec
+from fwm_gym.world.spec import WorldSpec
 
 __all__ = ["PretrainedPredictor"]
 

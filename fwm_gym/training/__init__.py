@@ -1,4 +1,4 @@
-"""Training agents on the real task through imagination: the pieces of :func:`fwm_gym.dream.dream`.
+"""Training agents on the real task through imagination: the pieces of :func:`fwm_gym.training.dream.dream`.
 
 * :mod:`fwm_gym.training.real`: the real world observed as the surrogate's latent vector, its
   episodes run by a policy, and the experience they leave (centroid tracks and actions);

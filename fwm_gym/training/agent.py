@@ -3,7 +3,7 @@
 :func:`make_agent` builds any stable-baselines3 algorithm by its class name (``"PPO"``,
 ``"A2C"``, ``"DQN"``, ...) with an ``MlpPolicy``; PPO gets rl-zoo's CartPole-v1 settings with
 constant learning rate and clip range (the agent learns in several calls, one per round, and
-SB3's schedules restart in each; :func:`fwm_gym.dream.dream`'s ``anneal`` gives them a schedule
+SB3's schedules restart in each; :func:`fwm_gym.training.dream.dream`'s ``anneal`` gives them a schedule
 over the whole run). The imagined world's observations are normalised by SB3's
 ``VecNormalize``; :func:`save_agent` writes the model (``agent.zip``) and what acting on the
 real world needs beside it (``agent.json``: the algorithm, the world, how its centroids are
@@ -22,9 +22,9 @@ import stable_baselines3
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from fwm_gym.observation import latent_space
+from fwm_gym.pipeline.observation import latent_space
 from fwm_gym.training.real import real_env
-from fwm_gym.worlds import get_world
+from fwm_gym.world.worlds import get_world
 
 __all__ = ["RealAgent", "algorithm", "discrete_algorithm", "make_agent", "save_agent"]
 

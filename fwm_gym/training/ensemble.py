@@ -26,8 +26,8 @@ import torch
 
 from fwm_gym.predict.base import PredictionRequest
 from fwm_gym.predict.learned import CentroidMLP, LearnedPredictor
-from fwm_gym.spec import WorldSpec
 from fwm_gym.training.real import TrackData
+from fwm_gym.world.spec import WorldSpec
 
 __all__ = ["Ensemble", "window_features"]
 

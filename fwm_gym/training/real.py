@@ -1,12 +1,12 @@
 """The real world as an agent trained in imagination sees it, and the experience it leaves.
 
 The imagined worlds observe the latent vector of the predicted centroids
-(:func:`fwm_gym.observation.latent_vector`); :func:`real_env` gives the real world the same
+(:func:`fwm_gym.pipeline.observation.latent_vector`); :func:`real_env` gives the real world the same
 observation, so that one policy acts in both:
 
 * ``observe="segmented"``: the colour segmentation of each real frame (the package's pipeline;
   about 60 ms a frame on a shared AVX2 CPU, and Gymnasium's envs need pygame to render);
-* ``observe="true"``: the exact centroids of the real state (:meth:`fwm_gym.worlds.World.true_latent`),
+* ``observe="true"``: the exact centroids of the real state (:meth:`fwm_gym.world.worlds.World.true_latent`),
   which segmentation measures to ~0.04 px on the pymunk cart pole, at no segmentation cost.
 
 Every real step of :func:`run_episode` leaves the centroids it saw and the action taken in an
@@ -24,9 +24,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from fwm_gym.observation import LatentObservation
-from fwm_gym.registration import headless_pygame
-from fwm_gym.worlds import get_world
+from fwm_gym.gym.registration import headless_pygame
+from fwm_gym.pipeline.observation import LatentObservation
+from fwm_gym.world.worlds import get_world
 
 __all__ = ["OBSERVE", "Episode", "Experience", "TrackData", "real_env", "run_episode"]
 

@@ -7,11 +7,12 @@ between them, :meth:`~fwm_gym.training.real.Experience.starts`: Dyna's and MBPO'
 that imagination begins where the policy has been and the reset costs no real step; a share
 ``first_share`` of them starts instead from a real episode's reset state, so that some imagined
 episodes are the real task from its start to the ``horizon``), and
-every step does what :class:`~fwm_gym.imagination.Imagination` does on a centroid track: one
-member's answer (a member drawn per env and step, MBPO's choice) through the package's guard
-and the world's constraints (the pole's rigid link), then the spec's termination, reward and
-safety predicates on the new latent. The observation is
-:func:`~fwm_gym.observation.latent_vector`, the same vector as ``observation="latent"`` and
+every env is a latent-only :class:`~fwm_gym.pipeline.imagination.Imagination` stepped by the
+package's step engine (:func:`~fwm_gym.pipeline.imagination.step_all`): one member's answer (a
+member drawn per env and step, MBPO's choice) through the package's guard and the world's
+constraints (the pole's rigid link), then the spec's termination, reward and safety predicates
+on the new latent. The observation is
+:func:`~fwm_gym.pipeline.observation.latent_vector`, the same vector as ``observation="latent"`` and
 :func:`~fwm_gym.training.real.real_env`. No frame is rendered: the agent never reads one.
 
 The members' disagreement on a step (the largest standard deviation over members of a predicted
@@ -29,18 +30,34 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvStepReturn
 
-from fwm_gym.constraints import apply_all, measure_all
-from fwm_gym.observation import latent_space, latent_vector
-from fwm_gym.predict.base import Prediction, PredictionRequest
-from fwm_gym.predict.guard import guarded
-from fwm_gym.rewards import Transition, reward_of
-from fwm_gym.safety import is_safe, is_terminal
-from fwm_gym.spec import WorldSpec
+from fwm_gym.pipeline.imagination import Imagination, step_all
+from fwm_gym.pipeline.observation import latent_space, latent_vector
+from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest
 from fwm_gym.training.ensemble import Ensemble
+from fwm_gym.world.spec import WorldSpec
 
 __all__ = ["DreamVecEnv"]
 
 Start = tuple[np.ndarray, np.ndarray]
+
+
+class DrawnMember(BasePredictor):
+    """The ensemble as a predictor of the step engine: every request is answered by one member,
+    drawn per request and call from ``rng``; :attr:`spread` holds the last call's disagreement
+    per request (the largest standard deviation over members of a predicted coordinate, px)."""
+
+    batched = True
+
+    def __init__(self, ensemble: Ensemble, rng: np.random.Generator):
+        super().__init__()
+        self.ensemble, self.rng = ensemble, rng
+        self.spread = np.zeros(0)
+
+    def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
+        answers = self.ensemble.predict(requests)  # (members, requests, n, 2)
+        self.spread = answers.std(0).max(axis=(1, 2)) if len(answers) > 1 else np.zeros(len(requests))
+        member = self.rng.integers(len(answers), size=len(requests))
+        return [Prediction(answers[member[i], i], None, {}) for i in range(len(requests))]
 
 
 class DreamVecEnv(VecEnv):
@@ -83,15 +100,10 @@ class DreamVecEnv(VecEnv):
         self.render_mode = None
         super().__init__(n_envs, latent_space(spec), action_space)
         self.world_spec, self.horizon, self.penalty, self.max_disagreement = spec, int(horizon), float(penalty), float(max_disagreement)
-        self.names = spec.object_names
-        self.keep = max(ensemble.m, 3)  # rows the predictor (m) and the reward (3) read
         self.rng = np.random.default_rng([seed, 11])
         self.first_share = float(first_share)
         self.set_world(ensemble, starts, first_starts)
-        self.hist: list[np.ndarray] = [np.zeros((1, len(self.names), 2))] * n_envs
-        self.acts: list[list[int]] = [[] for _ in range(n_envs)]
-        self.lengths: list[list[float]] = [[] for _ in range(n_envs)]
-        self.t = np.zeros(n_envs, int)
+        self.ims: list[Imagination] = []
         self.actions = np.zeros(n_envs, int)
 
     def set_world(self, ensemble: Ensemble, starts: Sequence[Start], first_starts: Sequence[Start] = ()) -> None:
@@ -100,48 +112,40 @@ class DreamVecEnv(VecEnv):
         if not starts or (self.first_share > 0 and not first_starts):
             raise ValueError("Expected at least one real start state (and one reset state when first_share > 0)")
         self.ensemble, self.starts, self.first_starts = ensemble, list(starts), list(first_starts)
+        self.model = DrawnMember(ensemble, self.rng)
 
     def _start(self, i: int) -> np.ndarray:
         pool = self.first_starts if self.first_share > 0 and self.rng.random() < self.first_share else self.starts
         xy, acts = pool[int(self.rng.integers(len(pool)))]
-        self.hist[i], self.acts[i], self.t[i] = np.array(xy, float), [int(a) for a in acts], 0
-        spec = self.world_spec
-        self.lengths[i] = measure_all(spec.constraints, self.names, self.hist[i], spec.frame_size)
-        return latent_vector(spec, self.hist[i])
+        im = Imagination(self.world_spec, None, [int(a) for a in acts], None, np.array(xy, float), max_steps=self.horizon)
+        if i < len(self.ims):
+            self.ims[i] = im
+        else:
+            self.ims.append(im)
+        return latent_vector(self.world_spec, im.track.xy)
 
     def reset(self) -> np.ndarray:
+        self.ims = []
         return np.stack([self._start(i) for i in range(self.num_envs)])
 
     def step_async(self, actions: np.ndarray) -> None:
         self.actions = np.asarray(actions).reshape(self.num_envs).astype(int)
 
     def step_wait(self) -> VecEnvStepReturn:
-        spec = self.world_spec
-        requests = [PredictionRequest.for_world(spec, h, [*a, int(u)]) for h, a, u in zip(self.hist, self.acts, self.actions)]
-        answers = self.ensemble.predict(requests)  # (members, n_envs, n, 2)
-        spread = answers.std(0).max(axis=(1, 2)) if len(answers) > 1 else np.zeros(self.num_envs)
-        member = self.rng.integers(len(answers), size=self.num_envs)
+        steps = step_all(self.model, self.ims, [int(u) for u in self.actions])  # one ensemble call for all envs
+        spread = self.model.spread
         obs, rewards, dones, infos = [], np.zeros(self.num_envs, np.float32), np.zeros(self.num_envs, bool), []
-        for i, req in enumerate(requests):
-            used = guarded(req, Prediction(answers[member[i], i], None, {}))
-            nxt, _ = apply_all(spec.constraints, self.lengths[i], self.names, used.xy, spec.frame_size, self.hist[i][-1])
-            action = int(self.actions[i])
-            self.hist[i] = np.concatenate([self.hist[i], nxt[None]])[-self.keep :]
-            self.acts[i] = [*self.acts[i], action][-(self.keep - 1) :]
-            self.t[i] += 1
-            latent = dict(zip(self.names, map(tuple, nxt.tolist())))
-            terminated = is_terminal(spec, latent)
-            recent = [dict(zip(self.names, map(tuple, z.tolist()))) for z in self.hist[i][-3:]]
-            rewards[i] = reward_of(spec.reward, Transition(recent, action, terminated, spec.frame_size)) - self.penalty * spread[i]
-            truncated = not terminated and (self.t[i] >= self.horizon or spread[i] > self.max_disagreement)
+        for i, st in enumerate(steps):
+            rewards[i] = st.reward - self.penalty * spread[i]
+            truncated = st.truncated or (not st.terminated and spread[i] > self.max_disagreement)
             info: dict[str, Any] = {
                 "disagreement": float(spread[i]),
-                "cost": 0.0 if is_safe(spec, latent) else 1.0,
-                "fallback": used.fallback,
+                "cost": 0.0 if st.safe else 1.0,
+                "fallback": st.prediction.fallback,
                 "TimeLimit.truncated": truncated,
             }
-            o = latent_vector(spec, self.hist[i])
-            dones[i] = terminated or truncated
+            o = latent_vector(self.world_spec, self.ims[i].track.xy)
+            dones[i] = st.terminated or truncated
             if dones[i]:
                 info["terminal_observation"] = o
                 o = self._start(i)

@@ -1,6 +1,6 @@
 """LoRA adapters of the LLM world model: the manifest, its checks, and merging into a model.
 
-An adapter folder (written by ``fwm-gym finetune``, :mod:`fwm_gym.finetune`) holds peft's
+An adapter folder (written by ``fwm-gym finetune``, :mod:`fwm_gym.training.finetune`) holds peft's
 ``adapter_config.json`` and ``adapter_model.safetensors`` and :data:`MANIFEST`, which says what
 the adapter was trained for::
 
@@ -19,7 +19,7 @@ unmerged peft model's (``merge_max_logit_diff`` in the returned info; bf16 round
 weights).
 
 Example:
-    >>> from fwm_gym.spec import load_spec
+    >>> from fwm_gym.world.spec import load_spec
     >>> expected = expected_fields(load_spec("cartpole"), "absolute")
     >>> sorted(expected)
     ['prompt.mode', 'prompt.sha256', 'spec.name', 'spec.sha256']
@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from fwm_gym.predict.llm.canonical import canonical_prompt
-from fwm_gym.spec import WorldSpec
+from fwm_gym.world.spec import WorldSpec
 
 __all__ = [
     "MANIFEST",

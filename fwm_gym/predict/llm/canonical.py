@@ -1,13 +1,13 @@
 """The LLM predictor's prompts written without a model: for training text and fingerprints.
 
 :func:`prompt_writer` is an :class:`~fwm_gym.predict.llm.predictor.LLMPredictor` over a backend
-that is never asked, so that the text a LoRA adapter trains on (:mod:`fwm_gym.finetune`) and
+that is never asked, so that the text a LoRA adapter trains on (:mod:`fwm_gym.training.finetune`) and
 the prompt an adapter's manifest fingerprints (:mod:`fwm_gym.predict.llm.adapter`) come from the
 predictor's own code path, not a copy of it. :func:`canonical_prompt` is that prompt for a fixed
 synthetic history.
 
 Example:
-    >>> from fwm_gym.spec import load_spec
+    >>> from fwm_gym.world.spec import load_spec
     >>> text = canonical_prompt(load_spec("cartpole"), "absolute")
     >>> text.endswith("#")
     True
@@ -23,7 +23,7 @@ import numpy as np
 from fwm_gym.predict.base import PredictionRequest
 from fwm_gym.predict.llm.predictor import LLMPredictor
 from fwm_gym.predict.llm.prompt import PromptFormat
-from fwm_gym.spec import WorldSpec
+from fwm_gym.world.spec import WorldSpec
 
 __all__ = ["NoModel", "ask", "canonical_prompt", "prompt_writer"]
 

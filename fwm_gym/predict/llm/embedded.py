@@ -213,10 +213,9 @@ def _report_stale(new: Path) -> None:
 def native_bf16() -> bool:
     """Whether this CPU multiplies bf16 matrices in hardware (AMX tiles or AVX512-BF16).
 
-    Without them torch converts bf16 to fp32 on the fly: measured on a 2-core Xeon with AVX512
-    but neither, a bf16 matmul of the model's shapes ran at 47 GFLOP/s against fp32's 126, and
-    imagined steps were 1.7x (one env) to 2.9x (16 batched envs) slower in bf16 than in fp32
-    (benchmarks/bench_step.py --compare-dtypes); with AMX, bf16 reached ~1.4 TFLOP/s.
+    Without them torch converts bf16 to fp32 on the fly, and bf16 is then slower than fp32, so
+    ``dtype="auto"`` takes bf16 only where this is true (``benchmarks/bench_step.py
+    --compare-dtypes`` measures both; the figures are in the docs' speed lab pages).
     """
     import torch
 

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fwm_gym.latent import fit_velocity
+from fwm_gym.pipeline.latent import fit_velocity
 from fwm_gym.predict.kinematic import constant_velocity, frozen
 
 __all__ = ["Mode", "MODES", "DEFAULT_MODE", "get_mode"]
@@ -160,10 +160,9 @@ MODES: dict[str, Mode] = {
 }
 
 
-# smooth-velocity is the default since its motions are bounded (max_change): on the 100 reported
-# starts per cell (seed 20000) it beat the paper's lines and frozen in every cell at k=10 (1.08x
-# constant velocity at worst, against 1.68x for the paper's lines; docs/lab/fidelity.md). Without the
-# bound a few starts blew up (a wrong leading digit of a motion is copied ever after).
+# smooth-velocity is the default because its motions are bounded (max_change): without the bound a
+# wrong leading digit of a motion is copied ever after and the rollout blows up. The comparison of
+# the modes that chose it is in docs/lab/fidelity.md.
 DEFAULT_MODE = "smooth-velocity"
 
 

@@ -16,7 +16,7 @@ request's ``max_step``, say) the predictor resamples up to ``max_resamples`` tim
 usable, the guard (:func:`fwm_gym.predict.guard.guarded`) puts constant velocity in its place,
 counted.
 
-With an *experience bank* (``experience=``, :class:`fwm_gym.experience.ExperienceBank`), the
+With an *experience bank* (``experience=``, :class:`fwm_gym.data.experience.ExperienceBank`), the
 prompt starts with worked examples: the real transitions nearest to the episode's state (its
 latent, motion and the action being taken), each as a short stretch of lines in the mode's own
 format ending in that transition, before the episode's lines. They are retrieved at the
@@ -36,15 +36,15 @@ from typing import Any
 
 import numpy as np
 
-from fwm_gym.experience import ExperienceBank
+from fwm_gym.data.experience import ExperienceBank
 from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest
 from fwm_gym.predict.guard import guarded, unusable
 from fwm_gym.predict.llm.backend import BackendError, LLMBackend, NumberJob, SamplingConfig
 from fwm_gym.predict.llm.modes import DEFAULT_MODE, Mode, get_mode
 from fwm_gym.predict.llm.prompt import Field, ParseError, PromptFormat, format_number
 from fwm_gym.predict.llm.sampling import default_sampling, resolve_sampling
-from fwm_gym.safety import is_safe
-from fwm_gym.spec import WorldSpec
+from fwm_gym.world.safety import is_safe
+from fwm_gym.world.spec import WorldSpec
 
 __all__ = ["LLMPredictor", "EXAMPLE_ORDERS", "default_sampling", "resolve_sampling"]
 

@@ -10,7 +10,7 @@ so a constrained decoder only ever generates digits (see :class:`NumberGrammar`)
 answer is parsed back with :func:`parse_line`.
 
 Example:
-    >>> from fwm_gym.spec import load_spec
+    >>> from fwm_gym.world.spec import load_spec
     >>> fmt = PromptFormat.from_spec(load_spec("cartpole"))
     >>> fmt.format_line(3, {"cart": (75.0, 80.0), "pole": (75.25, 60.0)}, 1)
     't=3: cart x=75.0, pole x=75.2 y=60.0, action=1'
@@ -27,7 +27,7 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-from fwm_gym.spec import PromptSpec, WorldSpec
+from fwm_gym.world.spec import PromptSpec, WorldSpec
 
 __all__ = ["Field", "PromptFormat", "NumberGrammar", "ParseError", "parse_line", "parse_list", "format_number", "EXAMPLES_INTRO", "EPISODE_INTRO"]
 

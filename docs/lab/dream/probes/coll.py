@@ -2,7 +2,7 @@
 import sys, json, torch
 
 torch.set_num_threads(1)
-from fwm_gym.dream import dream, evaluate
+from fwm_gym.training.dream import dream, evaluate
 
 real, imag, lr, tag = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3]), sys.argv[4]
 out = f"/tmp/dream/coll_{tag}"

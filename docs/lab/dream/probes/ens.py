@@ -2,7 +2,7 @@
 import sys, json, torch
 
 torch.set_num_threads(1)
-from fwm_gym.dream import dream, evaluate
+from fwm_gym.training.dream import dream, evaluate
 
 members, penalty, seed = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
 out = f"/tmp/dream/ens_m{members}_p{penalty}_s{seed}"

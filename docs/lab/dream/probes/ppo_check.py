@@ -16,13 +16,13 @@ import torch
 from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormalize
 
 import fwm_gym  # noqa: F401
-import fwm_gym.observation as obs_module
+import fwm_gym.pipeline.observation as obs_module
 import fwm_gym.training.surrogate as surrogate_module
-from fwm_gym.dream import anneal_agent
 from fwm_gym.training.agent import make_agent
+from fwm_gym.training.dream import anneal_agent
 from fwm_gym.training.ensemble import Ensemble
 from fwm_gym.training.real import Experience, real_env, run_episode
-from fwm_gym.worlds import get_world
+from fwm_gym.world.worlds import get_world
 
 torch.set_num_threads(1)
 mode, world, steps, gamma = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])

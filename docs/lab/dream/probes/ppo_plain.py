@@ -12,8 +12,8 @@ import numpy as np
 import torch
 from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormalize
 
-from fwm_gym.dream import anneal_agent
 from fwm_gym.training.agent import make_agent
+from fwm_gym.training.dream import anneal_agent
 
 torch.set_num_threads(1)
 steps = int(sys.argv[1])

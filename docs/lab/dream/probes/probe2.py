@@ -15,7 +15,7 @@ torch.set_num_threads(1)
 from fwm_gym.experiments.data import make_controller
 from fwm_gym.predict.base import PredictionRequest
 from fwm_gym.predict.learned import load_baseline
-from fwm_gym.worlds import get_world
+from fwm_gym.world.worlds import get_world
 
 w = get_world("lunar_lander")
 spec = w.world_spec

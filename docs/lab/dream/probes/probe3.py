@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 
 from fwm_gym.experiments.data import make_controller
-from fwm_gym.worlds import get_world
+from fwm_gym.world.worlds import get_world
 
 w = get_world("lunar_lander")
 spec = w.world_spec

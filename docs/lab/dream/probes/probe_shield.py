@@ -14,8 +14,8 @@ from bench_shield import train_mlp
 
 from fwm_gym.experiments.data import make_controller
 from fwm_gym.predict.learned import load_baseline, save_baseline
-from fwm_gym.shield import SafetyShield
-from fwm_gym.worlds import get_world
+from fwm_gym.gym.shield import SafetyShield
+from fwm_gym.world.worlds import get_world
 
 w = get_world("lunar_lander")
 path = "mlp_lander.pt"

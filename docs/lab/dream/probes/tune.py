@@ -14,7 +14,7 @@ import time
 import torch
 
 import fwm_gym  # noqa: F401  (registers the worlds)
-from fwm_gym.dream import dream, evaluate
+from fwm_gym.training.dream import dream, evaluate
 
 torch.set_num_threads(1)
 logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")

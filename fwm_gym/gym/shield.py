@@ -1,0 +1,358 @@
+"""``SafetyShield``: zero-shot safety prediction as a runtime monitor on the *real* env.
+
+Before each real step the shield imagines ``k`` steps ahead from the last ``m`` real frames
+(segmented with the world's segmenter, as :class:`~fwm_gym.gym.wrapper.FoundationWorldEnv` does),
+once for every candidate action and every sample, and replaces a proposed action whose
+predicted P(unsafe within k) exceeds ``threshold`` by the safest alternative.
+
+* **Candidates.** Discrete actions: every action of the space. Continuous (``Box``) actions:
+  the proposed action, the centre of the box, and for each dimension its low and its high
+  bound with the other dimensions at the centre (``2 d + 2`` candidates); or the user's
+  ``candidates``. All candidates are imagined every step, in the same batch as the proposed
+  action: a batched predictor pays about the same for them, and ``info["shield"]`` can report
+  every risk. Only the proposed action's risk decides whether to intervene.
+* **The k - 1 steps after the first** repeat the candidate action by default
+  (``continuations=0``): a candidate is "hold this action for k steps". (An image-based user
+  policy cannot run here: the shield imagines latents, not frames.) Holding one action is
+  itself unsafe over a long horizon (a cart pole pushed one way for 0.6 s falls whatever the
+  first action was), so ``continuations=n`` asks instead whether the world can be kept safe
+  *after* the candidate: each candidate is followed by every hold sequence and by ``n`` random
+  action sequences (drawn from the discrete candidates, or uniformly from a ``Box``, per real
+  step from the shield's seed; the same for every candidate),
+  and a candidate's risk is that of its best continuation. This is a shooting estimate of
+  whether the candidate leaves a safe way on; it is optimistic where the real policy would
+  not find that way.
+* **Samples.** ``samples`` rollouts per candidate, each in a slot of its own (its own random
+  stream, seeded per real step from the shield's seed): P(unsafe within k) is the fraction of
+  rollouts in which the world's safety predicate fails at some imagined step. A deterministic
+  predictor (kinematic, learned, greedy LLM) gives one rollout per candidate (``samples`` is
+  then 1), so its risks are 0 or 1. With ``keep_in_view`` (default) a rollout in which an
+  object's centroid leaves the frame counts as unsafe too: beyond it the shield (and an image
+  controller) can no longer see the object. (A cart pole without termination can drive its
+  cart off the frame before the pole falls: ``docs/lab/shield.md``.)
+* **Batching.** Each rollout is a latent-only :class:`~fwm_gym.pipeline.imagination.Imagination`, and
+  every imagined step is one :func:`~fwm_gym.pipeline.imagination.step_all` over all candidates x
+  continuations x samples rows (one ``predictor.predict`` call): exactly ``k`` calls per real
+  step. The step engine is the imagined envs' own, so every answer goes through the package's
+  guard (:func:`fwm_gym.predict.guard.guarded`), the world's constraints (the pole's rigid
+  link to the cart, :mod:`fwm_gym.world.constraints`) and the spec's safety predicate.
+* **Decision.** When the proposed action's risk is above ``threshold`` and some other candidate
+  has a strictly lower risk, the lowest-risk candidate is taken (ties: the first in candidate
+  order); otherwise the proposed action is kept (``reason="no_safer_candidate"``).
+* **Fail-safe.** When the prediction fails (the predictor raises, the guard replaces any row's
+  answer by its constant-velocity fallback, or an object is not in view in the last frame),
+  the shield does not judge: ``info["shield"]["status"]`` is ``"failed"`` with the reason, the
+  failure is counted, and the action is the user's choice of ``fallback``: ``"pass"`` (the
+  proposed action) or ``"default"`` (``default_action``).
+
+``info["shield"]`` of each step: ``proposed``, ``action`` (the one the real env took),
+``intervened``, ``status`` (``"ok"`` or ``"failed"``), ``reason``, ``candidates``, ``risk`` (one
+P(unsafe within k) per candidate; ``None`` where the prediction failed), ``risk_proposed``,
+``samples``, ``continuations`` (rollout continuations per candidate), ``frames`` (real frames
+the rollouts started from), ``predictor_calls``,
+``fallbacks`` (guard fallbacks this step), ``seconds`` (the shield's time this step), and the
+episode's running ``interventions`` and ``failures``.
+
+Example:
+    >>> import gymnasium as gym, fwm_gym
+    >>> env = SafetyShield(gym.make("fwm/CartPolePixels-v0", terminate=False), world="cartpole", predictor="constant-velocity", k=5)
+    >>> frame, info = env.reset(seed=0)
+    >>> frame, reward, terminated, truncated, info = env.step(1)
+    >>> info["shield"]["candidates"], info["shield"]["risk"], info["shield"]["intervened"]
+    ([0, 1], [0.0, 0.0], False)
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from fwm_gym.pipeline.imagination import Imagination, step_all
+from fwm_gym.pipeline.perception import Perception
+from fwm_gym.pipeline.segment import Segmentation, Segmenter, make_segmenter
+from fwm_gym.predict import Predictor, make_predictor
+from fwm_gym.world.worlds import World, get_world
+
+__all__ = ["SafetyShield", "FALLBACKS", "box_candidates"]
+
+FALLBACKS = ("pass", "default")
+"""What the shield does when its prediction fails: pass the proposed action through, or hold
+``default_action``."""
+
+
+def box_candidates(space: gym.spaces.Box, proposed: Any) -> list[np.ndarray]:
+    """The continuous candidate set: ``proposed``, the box's centre, and per dimension its low
+    and high bound with the other dimensions at the centre (``2 d + 2`` actions).
+
+    Example:
+        >>> space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        >>> [c.tolist() for c in box_candidates(space, np.array([0.5, 0.5], np.float32))]
+        [[0.5, 0.5], [0.0, 0.0], [-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, 1.0]]
+    """
+    low, high = np.asarray(space.low, float).ravel(), np.asarray(space.high, float).ravel()
+    if not (np.isfinite(low).all() and np.isfinite(high).all()):
+        raise ValueError(f"Expected a bounded Box action space for the default candidates, got {space}; pass candidates=[...]")
+    centre = (low + high) / 2
+    out = [np.asarray(proposed, space.dtype), centre.reshape(space.shape).astype(space.dtype)]
+    for i in range(len(low)):
+        for bound in (low[i], high[i]):
+            c = centre.copy()
+            c[i] = bound
+            out.append(c.reshape(space.shape).astype(space.dtype))
+    return out
+
+
+def _plain(action: Any) -> Any:
+    """A JSON-friendly copy of an action (numbers and lists)."""
+    arr = np.asarray(action)
+    return arr.item() if arr.ndim == 0 else arr.tolist()
+
+
+class SafetyShield(gym.Wrapper):
+    """A real env whose actions are checked by imagining ``k`` steps ahead (see the module docstring).
+
+    Args:
+        env: the real env (e.g. ``gym.make("fwm/CartPolePixels-v0", terminate=False)``); its
+            frames are its image observations or ``env.render()`` (``"rgb_array"``).
+        world: the world's name in :mod:`fwm_gym.world.worlds` (``"cartpole"``, ``"lunar_lander"``,
+            ...) or a :class:`~fwm_gym.world.worlds.World`: its spec gives the objects, the
+            segmenter's palette and the safety predicate.
+        predictor: a name of :func:`fwm_gym.predict.make_predictor` (``"llm"``, the default,
+            ``"constant-velocity"``, ...) or a :class:`~fwm_gym.predict.Predictor`.
+        predictor_kwargs: keyword arguments of the factory (a named predictor only).
+        k: imagined steps per real step (>= 1).
+        threshold: the largest accepted P(unsafe within k), in ``[0, 1]``.
+        m: real frames the rollouts start from (default: the spec's ``history``).
+        samples: rollouts per candidate for a predictor that is not deterministic or samples
+            (LLM with a temperature); a deterministic one uses 1.
+        fallback: ``"pass"`` (the proposed action) or ``"default"`` (``default_action``) when
+            the prediction fails.
+        default_action: the action held with ``fallback="default"`` (required then).
+        candidates: the candidate actions (default: all discrete actions; for a ``Box``, see
+            :func:`box_candidates`). With a ``Box``, the proposed action is always added first.
+        segmenter: ``"color"`` (default), ``"sam"``, or a :class:`~fwm_gym.pipeline.segment.Segmenter`.
+        segmenter_kwargs: keyword arguments of the segmenter factory.
+        seed: seeds the rollouts' random streams (``reset(seed=...)`` reseeds them).
+        keep_in_view: an imagined object whose centroid leaves the frame makes its rollout
+            unsafe (see the module docstring).
+        continuations: ``0`` (default): each candidate is held for the ``k`` steps; ``n > 0``:
+            each candidate is followed by every hold sequence and ``n`` random action sequences,
+            and its risk is its best continuation's (see the module docstring).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        world: str | World = "cartpole",
+        predictor: str | Predictor = "llm",
+        predictor_kwargs: dict[str, Any] | None = None,
+        k: int = 10,
+        threshold: float = 0.5,
+        m: int | None = None,
+        samples: int = 1,
+        fallback: str = "pass",
+        default_action: Any = None,
+        candidates: list[Any] | None = None,
+        segmenter: str | Segmenter = "color",
+        segmenter_kwargs: dict[str, Any] | None = None,
+        seed: int | None = None,
+        keep_in_view: bool = True,
+        continuations: int = 0,
+    ):
+        super().__init__(env)
+        self.world = get_world(world)
+        spec = self.world.world_spec
+        if not (isinstance(k, (int, np.integer)) and k >= 1):
+            raise ValueError(f"Expected k >= 1 imagined steps, got {k!r}")
+        if not (isinstance(threshold, (int, float)) and 0.0 <= threshold <= 1.0):
+            raise ValueError(f"Expected threshold in [0, 1], got {threshold!r}")
+        if fallback not in FALLBACKS:
+            raise ValueError(f"Expected fallback in {list(FALLBACKS)}, got {fallback!r}")
+        self.m = int(spec.history if m is None else m)
+        if self.m < 1:
+            raise ValueError(f"Expected m >= 1 real frames, got {m!r}")
+        if int(samples) < 1:
+            raise ValueError(f"Expected samples >= 1, got {samples!r}")
+        if not (isinstance(continuations, (int, np.integer)) and continuations >= 0):
+            raise ValueError(f"Expected continuations >= 0 (0: hold each candidate), got {continuations!r}")
+        space = env.action_space
+        if continuations and isinstance(space, gym.spaces.Box) and not space.is_bounded():
+            raise ValueError(f"Random continuations draw from the action space, which must be bounded; got {space}")
+        if fallback == "default" and (default_action is None or not env.action_space.contains(default_action)):
+            raise ValueError(f"fallback='default' needs a default_action in {env.action_space}, got {default_action!r}")
+        Perception.check_pixels(env)
+        self.k, self.threshold, self.fallback, self.default_action = int(k), float(threshold), fallback, default_action
+        self.keep_in_view, self.continuations = bool(keep_in_view), int(continuations)
+        self.predictor = make_predictor(predictor, spec, **(predictor_kwargs or {})) if isinstance(predictor, str) else predictor
+        stochastic = not getattr(self.predictor, "deterministic", True) or _samples_llm(self.predictor)
+        self.samples = int(samples) if stochastic else 1
+        seg = make_segmenter(segmenter, spec, **(segmenter_kwargs or {})) if isinstance(segmenter, str) else segmenter
+        self.perception = Perception(spec, seg)
+        self._fixed = self._check_candidates(candidates)
+        space = env.action_space
+        n_candidates = len(self._fixed) + 1 if isinstance(space, gym.spaces.Box) else len(self._fixed)  # the proposed one first
+        if isinstance(space, gym.spaces.Box) and not self._fixed:
+            n_candidates = 2 * int(np.prod(space.shape)) + 2
+        # Continuations per candidate: the hold sequences of every candidate, then the random ones.
+        n_follow = 1 if self.continuations == 0 else n_candidates + self.continuations
+        self._slots = [self.predictor.open_slot() for _ in range(n_candidates * n_follow * self.samples)]
+        self._rng = np.random.default_rng(seed)
+        self._frames: deque[Segmentation] = deque(maxlen=self.m)
+        self._actions: deque[Any] = deque(maxlen=self.m - 1) if self.m > 1 else deque(maxlen=0)
+        self.interventions = 0
+        self.failures = 0
+
+    def _check_candidates(self, candidates: list[Any] | None) -> list[Any]:
+        space = self.env.action_space
+        if candidates is not None:
+            if not candidates:
+                raise ValueError("Expected a non-empty list of candidate actions")
+            for c in candidates:
+                if not space.contains(np.asarray(c, space.dtype) if isinstance(space, gym.spaces.Box) else c):
+                    raise ValueError(f"Expected candidate actions in {space}, got {c!r}")
+            return list(candidates)
+        if isinstance(space, gym.spaces.Discrete):
+            return [int(space.start) + i for i in range(int(space.n))]
+        if isinstance(space, gym.spaces.Box):
+            return []  # built around each proposed action
+        raise ValueError(f"Expected a Discrete or Box action space, got {space}; pass candidates=[...]")
+
+    def _candidates(self, proposed: Any) -> list[Any]:
+        space = self.env.action_space
+        if isinstance(space, gym.spaces.Box):
+            if self._fixed:
+                return [np.asarray(proposed, space.dtype), *(np.asarray(c, space.dtype) for c in self._fixed)]
+            return box_candidates(space, proposed)
+        return list(self._fixed)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        if seed is not None:
+            self._rng = np.random.default_rng([seed, 1])
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._frames.clear()
+        self._actions.clear()
+        self._see(obs)
+        self.interventions = self.failures = 0
+        return obs, info
+
+    def _see(self, obs: Any) -> None:
+        frame = self.perception.real_frame(self.env, obs)
+        self._frames.append(self.perception.segment([frame])[0])
+
+    def _follow(self, candidates: list[Any]) -> list[list[Any]] | None:
+        """The continuations of the first imagined step: ``None`` (hold the candidate), or the
+        hold sequence of every candidate and ``continuations`` random sequences of ``k - 1``
+        actions."""
+        if self.continuations == 0:
+            return None
+        space, n = self.env.action_space, self.k - 1
+        random: list[list[Any]] = []
+        for _ in range(self.continuations):
+            if isinstance(space, gym.spaces.Box):
+                low, high = np.broadcast_to(space.low, space.shape), np.broadcast_to(space.high, space.shape)
+                if np.issubdtype(space.dtype, np.integer):
+                    random.append([self._rng.integers(low, high, endpoint=True).astype(space.dtype) for _ in range(n)])
+                else:
+                    random.append([self._rng.uniform(low, high).astype(space.dtype) for _ in range(n)])
+            else:
+                random.append([self._fixed[int(self._rng.integers(len(self._fixed)))] for _ in range(n)])
+        return [[c] * n for c in candidates] + random
+
+    def risks(self, candidates: list[Any]) -> tuple[list[float], int]:
+        """P(unsafe within k) of each candidate from the last real frames (held for ``k`` steps,
+        or its best continuation's), and the guard's fallbacks; ``k`` batched predictor calls.
+        Raises whatever the predictor or the segmentation raises (an object not in view:
+        ``ValueError``)."""
+        spec = self.world.world_spec
+        xy, _ = self.perception.latents(list(self._frames))
+        past = list(self._actions)  # the len(xy) - 1 real actions between the frames
+        follow = self._follow(candidates)
+        n_follow = 1 if follow is None else len(follow)
+        rows = [(c, q, j) for c in range(len(candidates)) for q in range(n_follow) for j in range(self.samples)]
+        slots = self._slots[: len(rows)]
+        for slot in slots:
+            self.predictor.reset(slot, int(self._rng.integers(2**31)))
+        # One latent-only imagination a rollout, all stepped by the package's step engine
+        # (guard, the world's constraints, the safety predicate): exactly k predictor calls.
+        ims = [Imagination(spec, None, past, None, xy, slot=s, max_steps=self.k) for s in slots]
+        # The action of imagined step t of each row (its candidate's, or its continuation's).
+        plans = [[candidates[c]] * self.k if follow is None else [candidates[c], *follow[q]] for c, q, _ in rows]
+        unsafe = np.zeros(len(rows), bool)
+        height, width = spec.frame_size
+        for t in range(self.k):
+            for i, st in enumerate(step_all(self.predictor, ims, [plan[t] for plan in plans])):
+                unsafe[i] |= not st.safe
+                if self.keep_in_view:
+                    nxt = ims[i].track.xy[-1]  # the step's constrained latent, (n, 2)
+                    unsafe[i] |= bool(((nxt < 0) | (nxt >= [width, height])).any())
+        fallbacks = sum(im.fallbacks.get("constant_velocity", 0) for im in ims)
+        per = unsafe.reshape(len(candidates), n_follow, self.samples).mean(axis=2).min(axis=1)
+        return [float(r) for r in per], fallbacks
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        if not self.env.action_space.contains(action):
+            raise ValueError(f"Expected an action in {self.env.action_space}, got {action!r} ({type(action).__name__})")
+        tic = time.perf_counter()
+        candidates = self._candidates(action)
+        proposed_index = 0 if isinstance(self.env.action_space, gym.spaces.Box) else candidates.index(action)
+        report: dict[str, Any] = {
+            "proposed": _plain(action),
+            "candidates": [_plain(c) for c in candidates],
+            "samples": self.samples,
+            "continuations": 1 if self.continuations == 0 else len(candidates) + self.continuations,
+            "frames": len(self._frames),
+            "predictor_calls": 0,
+            "fallbacks": 0,
+        }
+        try:
+            risk, fallbacks = self.risks(candidates)
+            report.update(predictor_calls=self.k, fallbacks=fallbacks)
+            problem = f"the guard replaced {fallbacks} predicted step(s) by constant velocity" if fallbacks else None
+        except Exception as exc:  # any failure of the prediction is reported, never silent
+            risk, problem = [], f"{type(exc).__name__}: {exc}"
+        if problem is None:
+            chosen, reason = self._decide(candidates, risk, proposed_index, action)
+            report.update(status="ok", reason=reason, risk=risk, risk_proposed=risk[proposed_index])
+        else:
+            self.failures += 1
+            chosen = action if self.fallback == "pass" else self.default_action
+            report.update(status="failed", reason=problem, risk=None, risk_proposed=None, policy=self.fallback)
+        intervened = not _same(chosen, action)
+        self.interventions += intervened
+        report.update(
+            action=_plain(chosen),
+            intervened=intervened,
+            interventions=self.interventions,
+            failures=self.failures,
+            seconds=time.perf_counter() - tic,
+        )
+        obs, reward, terminated, truncated, info = self.env.step(chosen)
+        self._actions.append(chosen)
+        self._see(obs)
+        info = dict(info)
+        info["shield"] = report
+        return obs, reward, terminated, truncated, info
+
+    def _decide(self, candidates: list[Any], risk: list[float], proposed: int, action: Any) -> tuple[Any, str | None]:
+        """The action to take on the predicted risks, and why it differs (``None``: accepted)."""
+        if risk[proposed] <= self.threshold:
+            return action, None
+        best = int(np.argmin(risk))  # the first of equal risks
+        if risk[best] < risk[proposed]:
+            return candidates[best], "replaced"
+        return action, "no_safer_candidate"
+
+
+def _same(a: Any, b: Any) -> bool:
+    return bool(np.array_equal(np.asarray(a), np.asarray(b)))
+
+
+def _samples_llm(predictor: Any) -> bool:
+    """Whether an LLM predictor samples its digits (a temperature above 0): seeded, but each
+    rollout then differs, so several are worth drawing."""
+    sampling = getattr(predictor, "sampling", None)
+    return sampling is not None and float(getattr(sampling, "temperature", 0.0)) > 0.0
