@@ -110,7 +110,7 @@ def rebuild_oracle(spec: WorldSpec, window: Window, timings: list[float] | None 
     future, _ = eye.latents(eye.segment([window.frames[-1]]))
     plate = background_plate(window.frames[:m], [s.extents for s in segs], spec.background)
     rebuilder = FrameRebuilder(window.frames[m - 1], segs[-1].extents, plate, interpolation)
-    pivots = resolve_pivots([(o.name, o.pivot) for o in spec.objects], spec.frame_size)
+    pivots = resolve_pivots([(o.name, o.hinge) for o in spec.objects], spec.frame_size, spec.heading_points)
     best = math.inf
     for _ in range(5 if timings is not None else 1):
         t0 = time.perf_counter()

@@ -76,7 +76,10 @@ def test_the_shipped_cart_poles_are_linked_and_round_trip():
         spec = load_spec(name)
         assert [(c.anchor, c.body) for c in spec.constraints] == [("cart", "pole")]
         assert WorldSpec.from_json(spec.to_json()) == spec
-    assert load_spec("lunar_lander").constraints == ()
+    lander = load_spec("lunar_lander")  # its heading point keeps its distance to the lander
+    assert [(c.anchor, c.body) for c in lander.constraints] == [("lander", "lander_nose")]
+    assert WorldSpec.from_json(lander.to_json()) == lander
+    assert load_spec("gym_lunar_lander").constraints == ()
 
 
 def test_every_imagined_step_keeps_the_pole_length():

@@ -129,8 +129,12 @@ def test_cell_round_trip(tmp_path):
 
     eye = Perception(spec, ColorSegmenter.from_spec(spec))
     seg = eye.segment([cell.strip[0][3]])[0]  # sequence 0's real frame at k = 4
-    assert np.allclose(cell.real[0, 3], eye.points(seg))
-    assert not np.allclose(cell.real[0, 3], [centroids(seg)[o] for o in spec.object_names])
+    got = eye.points(seg)
+    assert np.allclose(cell.real[0, 3, 0], got[0])
+    # The heading point's turn is measured against each eye's own reference view (the grid's eye
+    # took it at an earlier frame), made upright by the lander's symmetry: they agree closely.
+    assert np.allclose(cell.real[0, 3, 1], got[1], atol=0.05)
+    assert not np.allclose(cell.real[0, 3, 0], centroids(seg)["lander"])
 
 
 def test_cells_rerun_when_the_model_file_or_predictor_kwargs_change(tmp_path):

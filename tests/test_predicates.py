@@ -49,7 +49,10 @@ def test_unknown_object_in_nested_all_of():
 @pytest.mark.parametrize(
     "edit, message",
     [
-        (lambda d: d["objects"][1].update(colour=[1, 2, 3]), r"^objects\[1\]\.colour: unknown key; expected one of at, colors, coords, name, pivot$"),
+        (
+            lambda d: d["objects"][1].update(colour=[1, 2, 3]),
+            r"^objects\[1\]\.colour: unknown key; expected one of at, colors, coords, heading, name, pivot$",
+        ),
         (lambda d: d["prompt"].update(r4="x"), r"^prompt\.r4: unknown key"),
         (lambda d: d["safety"].update(extra=1), r"^safety\.extra: unknown key; expected one of kind, params$"),
         (lambda d: d["objects"][0].pop("colors"), r"^objects\[0\]\.colors: missing required key$"),

@@ -102,14 +102,22 @@ def test_reward_spec_errors_name_the_json_path_and_the_old_field_still_reads():
 def test_lander_terminal_reward_is_landing_or_crash():
     spec = load_spec("lunar_lander")
     h, w = spec.frame_size
-    slow = [{"lander": (72.0, 0.69 * h - 0.02)}, {"lander": (72.0, 0.69 * h - 0.01)}, {"lander": (72.0, 0.69 * h)}]
-    fast = [{"lander": (72.0, 0.69 * h - 4)}, {"lander": (72.0, 0.69 * h - 2)}, {"lander": (72.0, 0.69 * h)}]
+
+    def upright(x, y, tilt=0.0):  # the lander and its heading point, 0.1 of the frame height above it
+        return {"lander": (x, y), "lander_nose": (x - 0.1 * h * math.sin(tilt), y - 0.1 * h * math.cos(tilt))}
+
+    slow = [upright(72.0, 0.69 * h - 0.02), upright(72.0, 0.69 * h - 0.01), upright(72.0, 0.69 * h)]
+    fast = [upright(72.0, 0.69 * h - 4), upright(72.0, 0.69 * h - 2), upright(72.0, 0.69 * h)]
     assert reward_of(spec.reward, Transition(slow, 0, True, spec.frame_size)) == 100.0
     assert reward_of(spec.reward, Transition(fast, 0, True, spec.frame_size)) == -100.0
     # Moving towards the pad, slowing down, earns a positive shaped reward; the main engine costs 0.3.
-    falling = [{"lander": (72.0, 20.0)}, {"lander": (72.0, 21.0)}, {"lander": (72.0, 21.9)}]
+    falling = [upright(72.0, 20.0), upright(72.0, 21.0), upright(72.0, 21.9)]
     coast = reward_of(spec.reward, Transition(falling, 0, False, spec.frame_size))
     assert coast > 0 and reward_of(spec.reward, Transition(falling, 2, False, spec.frame_size)) == pytest.approx(coast - 0.3)
+    # Tilting by 0.1 rad in the step costs Gymnasium's 100 per radian, either way.
+    for tilt in (0.1, -0.1):
+        tilting = [*falling[:2], upright(72.0, 21.9, tilt)]
+        assert reward_of(spec.reward, Transition(tilting, 0, False, spec.frame_size)) == pytest.approx(coast - 10.0)
 
 
 @pytest.mark.parametrize("env_id", ["fwm/CartPolePixels-v0", "fwm/LunarLanderPixels-v0", "fwm/RobotObstacles-v0"])

@@ -194,6 +194,16 @@ def test_every_module_is_in_a_layer_of_the_import_contract():
     assert not unplaced, f"modules in no layer of pyproject.toml's [tool.importlinter] contract: {unplaced}"
 
 
+def test_every_package_folder_goes_into_the_wheel():
+    """``[tool.setuptools] packages`` names every folder of the package with an ``__init__.py``:
+    an editable install finds any, a wheel ships only those listed (it once left out ``cli``,
+    ``world`` and five more, so that an installed ``fwm-gym`` could not import)."""
+    tomllib = pytest.importorskip("tomllib")
+    listed = set(tomllib.loads((PACKAGE.parent / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    folders = {".".join(p.parent.relative_to(PACKAGE.parent).parts) for p in PACKAGE.rglob("__init__.py")}
+    assert folders <= listed, f"package folders missing from pyproject.toml's [tool.setuptools] packages: {sorted(folders - listed)}"
+
+
 def test_the_flat_layouts_names_import_the_moved_modules_themselves():
     """``fwm_gym.wrapper`` (and every other name of the flat layout, submodules too) is the very
     module of its new place, not a second copy; the old files are gone."""

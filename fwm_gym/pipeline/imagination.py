@@ -127,7 +127,7 @@ class Imagination:
                 raise ValueError(f"Expected one segmentation per reset frame, got {0 if segs is None else len(segs)} for {len(frames)} frames")
             plate = background_plate(frames, [s.extents for s in segs], world_spec.background)
             self.rebuilder = FrameRebuilder(frames[-1], segs[-1].extents, plate)
-        self.pivots = resolve_pivots([(o.name, o.pivot) for o in world_spec.objects], world_spec.frame_size)
+        self.pivots = resolve_pivots([(o.name, o.hinge) for o in world_spec.objects], world_spec.frame_size, world_spec.heading_points)
         self.slot = slot
         self.max_steps = max_steps or world_spec.max_episode_steps
         self.steps = 0

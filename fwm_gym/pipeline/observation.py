@@ -10,9 +10,10 @@ their velocities, so that MLP policies train fast:
 * **velocities**: the per-step differences of those normalised positions times
   :data:`VELOCITY_SCALE` (50: frame half-widths per second at 50 steps per second), 0 where the
   episode has a single latent;
-* **angles**: for every object hinged to another (its spec's ``pivot``: the cart pole's pole),
-  its angle about the pivot in radians (0 upright, positive leaning to the right of the image)
-  and that angle's per-step change times :data:`VELOCITY_SCALE` (radians per second at 50 steps
+* **angles**: for every object hinged to another (its spec's ``pivot``: the cart pole's pole;
+  a heading point, :mod:`fwm_gym.world.headings`: the lander's nose), its angle about the
+  pivot in radians (0 upright, positive leaning to the right of the image) and that angle's
+  per-step change times :data:`VELOCITY_SCALE` (radians per second at 50 steps
   per second; 0 with a single latent). They say nothing the positions do not, but without them
   a policy has to find the lean as a small difference of two large, correlated coordinates
   (the pole's x less the cart's), which normalising each coordinate by its own spread hides;
@@ -73,9 +74,9 @@ def _hinges(world_spec: WorldSpec) -> list[tuple[int, int, np.ndarray]]:
     h, w = world_spec.frame_size
     names = world_spec.object_names
     return [
-        (i, names.index(o.pivot.parent), np.array([o.pivot.offset[0] * w, o.pivot.offset[1] * h]))
+        (i, names.index(o.hinge.parent), np.array([o.hinge.offset[0] * w, o.hinge.offset[1] * h]))
         for i, o in enumerate(world_spec.objects)
-        if o.pivot is not None
+        if o.hinge is not None
     ]
 
 
@@ -141,9 +142,13 @@ class LatentObservation(gym.Wrapper):
         else:
             points = self.perception.points(self.perception.segment([self.perception.real_frame(self.env, obs)])[0])
         prev = self._xy[-1] if self._xy is not None and not first else None
-        # An object out of view keeps its last position (none yet: the frame centre), as reset backfills.
+        # An object out of view keeps its last position (none yet: the frame centre), as reset
+        # backfills; a heading point unmeasured keeps its body's last turn (none yet: unturned).
         h, w = self.world_spec.frame_size
         now = np.array([p if p is not None else (prev[i] if prev is not None else (w / 2, h / 2)) for i, p in enumerate(points)], float)
+        for i, body, offset in self.perception.headings.links:
+            if points[i] is None:  # it keeps its body's last turn
+                now[i] = now[body] + (offset if prev is None else prev[i] - prev[body])
         self._xy = now[None] if prev is None else np.stack([prev, now])
         info["latent"] = dict(zip(self.world_spec.object_names, map(tuple, now.tolist())))
         return latent_vector(self.world_spec, self._xy)

@@ -42,7 +42,9 @@ import cv2
 import gymnasium as gym
 import numpy as np
 
+from fwm_gym.pipeline.heading import HeadingMeter, with_empty_masks
 from fwm_gym.pipeline.latent import centroid, weighted_centroid
+from fwm_gym.pipeline.reset_options import RESET_OPTIONS, frames_from_options
 from fwm_gym.pipeline.segment import ColorSegmenter, Segmentation, Segmenter
 from fwm_gym.world.regions import apply_crop
 from fwm_gym.world.spec import WorldSpec
@@ -192,6 +194,7 @@ class Perception:
     def __init__(self, world_spec: WorldSpec, segmenter: Segmenter):
         self.world_spec = world_spec
         self.segmenter = segmenter
+        self.headings = HeadingMeter(world_spec)  # the spec's heading points, placed from their bodies' pixels
 
     def frame(self, raw: Any) -> np.ndarray:
         """A rendered frame converted to RGB uint8, cut to the spec's ``crop`` and resized to
@@ -238,17 +241,22 @@ class Perception:
         return got.frames, got.actions, info
 
     def segment(self, frames: Sequence[np.ndarray]) -> list[Segmentation]:
-        """One segmentation per frame, with the spec's object names as labels."""
-        return self._name_objects(self.segmenter.segment_sequence(frames), frames)
+        """One segmentation per frame, with the spec's object names as labels (a heading point's
+        mask is empty: it has no pixels)."""
+        segs = self._name_objects(self.segmenter.segment_sequence(frames), frames)
+        if not self.headings:
+            return segs
+        return [with_empty_masks(s, self.world_spec.object_names) for s in segs]
 
     def in_view(self, frame: np.ndarray) -> bool:
-        """Whether every object of the spec is visible in ``frame``."""
-        return all(mask.any() for mask in self.segment([frame])[0].masks)
+        """Whether every object of the spec is visible in ``frame`` (a heading point has no pixels)."""
+        heads = self.world_spec.heading_points
+        return all(p is not None for n, p in zip(self.world_spec.object_names, self.points(self.segment([frame])[0])) if n not in heads)
 
     def _name_objects(self, segs: list[Segmentation], frames: Sequence[np.ndarray]) -> list[Segmentation]:
         """Name the masks of a segmenter that labels by itself: each spec object takes the mask
         of the first frame whose mean colour is nearest one of its colours, nearest pairs first."""
-        names = list(self.world_spec.object_names)
+        names = [o.name for o in self.world_spec.objects if o.heading is None]
         if all(set(names) <= set(s.labels) for s in segs):
             return segs
         first = segs[0]
@@ -273,12 +281,13 @@ class Perception:
 
     def points(self, seg: Segmentation) -> list[tuple[float, float] | None]:
         """The centroid of each spec object in one segmentation (``None``: not visible): from
-        its coverage weights where the segmenter gives them, else from its mask."""
+        its coverage weights where the segmenter gives them, else from its mask; a heading
+        point from its body's turn (:class:`~fwm_gym.pipeline.heading.HeadingMeter`)."""
         out = []
         for n in self.world_spec.object_names:
             i = seg.labels.index(n)
             out.append(centroid(seg.masks[i]) if seg.weights is None else weighted_centroid(seg.weights[i]))
-        return out
+        return self.headings.place(seg, out) if self.headings else out
 
     def latents(self, segs: Sequence[Segmentation], frames: Sequence[np.ndarray] | None = None, last_in_view: bool = True) -> tuple[np.ndarray, int]:
         """``(T, n, 2)`` centroids of the spec's objects, missing ones filled by
@@ -290,13 +299,14 @@ class Perception:
         """
         points = [self.points(s) for s in segs]
         names = self.world_spec.object_names
-        missing = [n for n, p in zip(names, points[-1]) if p is None]
+        heads = self.world_spec.heading_points  # filled from their bodies' turns
+        missing = [n for n, p in zip(names, points[-1]) if p is None and n not in heads]
         if missing and last_in_view:
             seen = [n for n, p in zip(names, points[-1]) if p is not None]
             why = self._why_missing(frames[-1], missing) if frames else ""
             raise ValueError(f"Segmentation found no {missing} in the last reset frame (objects found: {seen}){why}")
         xy = np.array([[(np.nan, np.nan) if p is None else p for p in row] for row in points], float)
-        return fill_missing(xy, names)
+        return fill_missing(xy, names, self.headings.links)
 
     def _why_missing(self, frame: np.ndarray, missing: Sequence[str]) -> str:
         """A hint at why ``missing`` objects were not found in ``frame`` (or ``""``)."""
@@ -321,12 +331,24 @@ class NeverSeenError(ValueError):
     """An object of the spec is found in no frame of a sequence: it has no latent to fill from."""
 
 
-def fill_missing(xy: np.ndarray, names: Sequence[str] | None = None) -> tuple[np.ndarray, int]:
+def fill_missing(
+    xy: np.ndarray, names: Sequence[str] | None = None, headings: Sequence[tuple[int, int, tuple[float, float]]] = ()
+) -> tuple[np.ndarray, int]:
     """``(T, n, 2)`` centroids with NaN where an object was not found, filled, and how many
     ``(frame, object)`` entries were filled: before an object is first seen it takes its first
     seen position, after that it keeps its last seen one. An object never seen (named with
-    ``names``) is a :class:`NeverSeenError`."""
-    z = np.asarray(xy, float)
+    ``names``) is a :class:`NeverSeenError`.
+
+    ``headings`` (``(point, body, offset px)`` triples, the ``links`` of
+    :class:`~fwm_gym.pipeline.heading.HeadingMeter`) are filled by their turn instead: a heading
+    point keeps its place *relative to its body* (its last measured turn), and one never
+    measured sits at its body's centroid plus ``offset`` (unturned)."""
+    z = np.array(xy, float)
+    filled = 0
+    for i, body, offset in headings:
+        z[:, i] -= z[:, body]
+        if not np.isfinite(z[:, i]).all(axis=1).any():
+            z[:, i], filled = offset, filled + len(z)
     seen = np.isfinite(z).all(axis=2)  # (T, n)
     never = [names[int(j)] if names is not None else int(j) for j in np.flatnonzero(~seen.any(axis=0))]
     if never:
@@ -334,7 +356,10 @@ def fill_missing(xy: np.ndarray, names: Sequence[str] | None = None) -> tuple[np
     t = np.arange(len(z))[:, None]
     last = np.maximum.accumulate(np.where(seen, t, -1), axis=0)  # the last frame each was seen, -1 before
     src = np.where(last >= 0, last, seen.argmax(axis=0)[None, :])
-    return z[src, np.arange(z.shape[1])[None, :]], int((~seen).sum())
+    out = z[src, np.arange(z.shape[1])[None, :]]
+    for i, body, _ in headings:
+        out[:, i] += out[:, body]
+    return out, filled + int((~seen).sum())
 
 
 def sequence_latents(frames: Sequence[np.ndarray] | np.ndarray, spec: WorldSpec) -> tuple[np.ndarray, int]:
@@ -344,56 +369,3 @@ def sequence_latents(frames: Sequence[np.ndarray] | np.ndarray, spec: WorldSpec)
     :class:`NeverSeenError` (a ``ValueError``)."""
     eye = Perception(spec, ColorSegmenter.from_spec(spec))
     return eye.latents(eye.segment(list(frames)), last_in_view=False)
-
-
-RESET_OPTIONS = ("frames", "actions")
-
-
-def frames_from_options(
-    options: dict[str, Any], action_space: gym.Space, to_frame: Callable[[Any], np.ndarray], m: int | None = None
-) -> tuple[list[np.ndarray], list[Any]]:
-    """The frames and actions handed to ``reset`` through ``options``, checked.
-
-    ``options["frames"]`` is a non-empty sequence of frames (or an array of them): at most
-    ``m`` (the env's history; more is a ``ValueError``), and fewer give a shorter history
-    (``info["real_frames"]`` says how many were used). ``options["actions"]`` is the
-    ``len(frames) - 1`` actions between them, each in ``action_space`` (it may be left out
-    with one frame).
-    """
-    if not isinstance(options, dict):
-        raise ValueError(f"Expected reset options to be a dict, got {type(options).__name__}")
-    unknown = sorted(set(options) - set(RESET_OPTIONS), key=str)
-    if unknown:
-        raise ValueError(f"Unknown reset options {unknown}; expected 'frames' and 'actions' (or no options)")
-    if "frames" not in options:
-        raise ValueError("Expected options['frames'] with options['actions']: the actions are those between the frames handed in")
-    raw = options["frames"]
-    if isinstance(raw, np.ndarray) and raw.ndim in (3, 4):
-        raw = list(raw)
-    if not isinstance(raw, (list, tuple)) or not raw:
-        raise ValueError(f"Expected options['frames'] to be a non-empty sequence of frames, got {type(raw).__name__}")
-    if m is not None and len(raw) > m:
-        raise ValueError(
-            f"Expected at most m={m} frames in options['frames'] (the env's history), got {len(raw)}; "
-            f"pass the last {m}, or make the env with history={len(raw)}"
-        )
-    frames = []
-    for i, f in enumerate(raw):
-        try:
-            frames.append(to_frame(f))
-        except ValueError as exc:
-            raise ValueError(f"options['frames'][{i}]: {exc}") from None
-    if "actions" not in options and len(frames) > 1:
-        raise ValueError(f"Expected options['actions']: the {len(frames) - 1} actions between the {len(frames)} frames, got none")
-    given = options.get("actions", [])
-    if given is None:
-        raise ValueError(f"Expected options['actions'] to be the {len(frames) - 1} actions between the {len(frames)} frames, got None")
-    if isinstance(given, (str, bytes)) or not hasattr(given, "__len__") or not hasattr(given, "__iter__"):
-        raise ValueError(f"Expected options['actions'] to be a sequence of {len(frames) - 1} actions, got {type(given).__name__}")
-    actions = list(given)
-    if len(actions) != len(frames) - 1:
-        raise ValueError(f"Expected {len(frames) - 1} actions between {len(frames)} frames in options['actions'], got {len(actions)}")
-    for a in actions:
-        if not action_space.contains(a):
-            raise ValueError(f"Expected actions in {action_space}, got {a!r} in options['actions']")
-    return frames, actions

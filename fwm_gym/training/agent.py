@@ -26,7 +26,7 @@ from fwm_gym.pipeline.observation import latent_space
 from fwm_gym.training.real import real_env
 from fwm_gym.world.worlds import get_world
 
-__all__ = ["RealAgent", "algorithm", "discrete_algorithm", "make_agent", "save_agent"]
+__all__ = ["LANDER_PPO", "PPO_SETTINGS", "RealAgent", "algorithm", "discrete_algorithm", "make_agent", "save_agent"]
 
 AGENT_FILE, META_FILE = "agent.zip", "agent.json"
 
@@ -55,6 +55,18 @@ PPO_SETTINGS: dict[str, Any] = {
     "clip_range": 0.2,
 }
 """rl-zoo's PPO hyperparameters for CartPole-v1 (with its linear schedules' starting values held)."""
+
+LANDER_PPO: dict[str, Any] = {
+    "n_steps": 1024,
+    "batch_size": 64,
+    "gae_lambda": 0.98,
+    "gamma": 0.999,
+    "n_epochs": 4,
+    "ent_coef": 0.01,
+    "learning_rate": 3e-4,
+    "clip_range": 0.2,
+}
+"""rl-zoo's PPO hyperparameters for LunarLander (16 envs; SB3's default learning rate and clip range)."""
 
 
 def discrete_algorithm(name: str) -> type[BaseAlgorithm]:

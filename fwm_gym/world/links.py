@@ -17,7 +17,10 @@ holds both ends, so the body's angle is that of the line from the pivot to its c
 * a parent's own turn carries its children's pivots (a chain of links), so parents are
   transformed first; the links must not form a cycle (:func:`check_pivots`);
 * a body whose centroid sits on its pivot (closer than ``1e-6`` px) has no angle: it is only
-  moved.
+  moved;
+* a heading point (:mod:`fwm_gym.world.headings`) is hinged at its body's centroid and has no
+  pixels: its turn is the body's, so the body's pixels are turned by it about the body's
+  centroid, which lands on the body's predicted centroid.
 
 The offset is taken in the frame's axes at the last real frame: exact for a pivot on a parent
 that does not turn there (the cart), an approximation for a link of a chain that is already
@@ -36,7 +39,7 @@ Example:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,6 +84,7 @@ class ResolvedPivot:
     child: int
     parent: int
     offset_px: tuple[float, float]
+    turns_parent: bool = False  # a heading point: its turn is the parent's own
 
 
 def check_pivots(objects: Sequence[tuple[str, Pivot | None]]) -> None:
@@ -105,9 +109,11 @@ def check_pivots(objects: Sequence[tuple[str, Pivot | None]]) -> None:
             at = parents[at]
 
 
-def resolve_pivots(objects: Sequence[tuple[str, Pivot | None]], frame_size: tuple[int, int]) -> list[ResolvedPivot]:
+def resolve_pivots(
+    objects: Sequence[tuple[str, Pivot | None]], frame_size: tuple[int, int], heading_points: Collection[str] = ()
+) -> list[ResolvedPivot]:
     """The checked links of ``(name, pivot)`` objects, parents before children, offsets in px
-    of a ``(height, width)`` frame."""
+    of a ``(height, width)`` frame; the objects named in ``heading_points`` turn their parent."""
     check_pivots(objects)
     h, w = frame_size
     index = {name: i for i, (name, _) in enumerate(objects)}
@@ -117,8 +123,9 @@ def resolve_pivots(objects: Sequence[tuple[str, Pivot | None]], frame_size: tupl
     children = {c for c, _, _ in pending}
     while pending:  # no cycle (checked), so each pass places at least one link
         ready = [lk for lk in pending if lk[1] not in children or lk[1] in placed]
+        ready.sort(key=lambda lk: objects[lk[0]][0] not in heading_points)  # a body's own turn before its children's
         for child, parent, offset in ready:
-            out.append(ResolvedPivot(child, parent, offset))
+            out.append(ResolvedPivot(child, parent, offset, objects[child][0] in heading_points))
             placed.add(child)
         pending = [lk for lk in pending if lk[0] not in placed]
     return out
@@ -153,4 +160,8 @@ def link_transforms(pivots: Sequence[ResolvedPivot], reference: np.ndarray, xy: 
         tx = new[c][0] - (cos * ref[c][0] - sin * ref[c][1])
         ty = new[c][1] - (sin * ref[c][0] + cos * ref[c][1])
         out[c] = np.array([[cos, -sin, tx], [sin, cos, ty]])
+        if link.turns_parent:  # a heading point: the body turns about its own centroid
+            turns[p] = (cos, sin)
+            tx, ty = new[p][0] - (cos * ref[p][0] - sin * ref[p][1]), new[p][1] - (sin * ref[p][0] + cos * ref[p][1])
+            out[p] = np.array([[cos, -sin, tx], [sin, cos, ty]])
     return out

@@ -139,7 +139,8 @@ def check_reward_objects(spec: RewardSpec, object_names: Collection[str], path: 
     hints = REWARDS[spec.kind].hints
     for name, value in spec.params.items():
         where = f"{path}.params.{name}"
-        if hints[name] is ObjectName and value not in object_names:
+        names_object = hints[name] is ObjectName or hints[name] == (ObjectName | None)
+        if names_object and value is not None and value not in object_names:
             raise ValueError(f"{where}: unknown object {value!r}; objects: {list(object_names)}")
         if isinstance(value, PredicateSpec):
             check_objects(value, object_names, where)
@@ -175,9 +176,13 @@ def lander_shaping(
     speed_y: float,
     distance_weight: float = 100.0,
     speed_weight: float = 100.0,
+    heading: str | None = None,
+    angle_weight: float = 100.0,
 ) -> float:
     """Gymnasium's LunarLander shaping term ``-100 * |position| - 100 * |velocity|`` on the
-    newest latent, with the velocity its per-step difference from the latent before (0 with one).
+    newest latent, with the velocity its per-step difference from the latent before (0 with one),
+    and ``- 100 * |angle|`` where a ``heading`` point of the lander is given (its angle about the
+    lander's centroid, 0 straight above it: :mod:`fwm_gym.world.headings`).
 
     The position in Gymnasium's state units is ``((x / width - pad_x) / half_x, (pad_y -
     y / height) / half_y)`` (``pad_y``: the lander's centroid height when it stands on the pad,
@@ -192,7 +197,11 @@ def lander_shaping(
         vx, vy = speed_x * (x - px) / w, speed_y * (y - py) / h
     else:
         vx = vy = 0.0
-    return -distance_weight * math.hypot(sx, sy) - speed_weight * math.hypot(vx, vy)
+    tilt = 0.0
+    if heading is not None:
+        hx, hy = latents[-1][heading]
+        tilt = abs(math.atan2(hx - x, y - hy))
+    return -distance_weight * math.hypot(sx, sy) - speed_weight * math.hypot(vx, vy) - angle_weight * tilt
 
 
 @reward_kind("lander_shaping")
@@ -213,6 +222,8 @@ def _lander(
     landing_speed: float = 0.5,
     landing_bonus: float = 100.0,
     crash_penalty: float = 100.0,
+    heading: ObjectName | None = None,
+    angle_weight: float = 100.0,
 ) -> float:
     """Gymnasium's LunarLander reward as far as a centroid latent shows it.
 
@@ -220,8 +231,9 @@ def _lander(
     latents, as Gymnasium's first step) minus ``action_costs[action]`` (fuel). On a terminating
     step the reward is ``+landing_bonus`` when the centroid reached the ground (``y / height >=
     ground_y``) at a speed (state units) below ``landing_speed``, else ``-crash_penalty``
-    (a crash, or leaving the frame), as Gymnasium's ``+100`` / ``-100``. The lander's angle and
-    leg contacts are not in the latent, so their shaping terms are left out.
+    (a crash, or leaving the frame), as Gymnasium's ``+100`` / ``-100``. The lander's angle is in
+    the shaping where the spec gives it a ``heading`` point; its leg contacts are not in the
+    latent, so their terms are left out.
     """
     fs = transition.frame_size
     latents = transition.latents
@@ -235,10 +247,12 @@ def _lander(
         "speed_y": speed_y,
         "distance_weight": distance_weight,
         "speed_weight": speed_weight,
+        "heading": heading,
+        "angle_weight": angle_weight,
     }
     if transition.terminated:
         x, y = latents[-1][object]
-        speed = -lander_shaping(latents[-2:], fs, **{**shape, "distance_weight": 0.0, "speed_weight": 1.0})
+        speed = -lander_shaping(latents[-2:], fs, **{**shape, "distance_weight": 0.0, "speed_weight": 1.0, "heading": None})
         landed = y / fs[0] >= ground_y and speed < landing_speed and 0.0 < x < fs[1]
         return landing_bonus if landed else -crash_penalty
     reward = lander_shaping(latents, fs, **shape) - lander_shaping(latents[:-1], fs, **shape) if len(latents) >= 3 else 0.0

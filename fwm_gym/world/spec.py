@@ -36,6 +36,7 @@ from typing import Any
 
 import fwm_gym.world.predicate_kinds  # noqa: F401  (registers the shipped predicate kinds)
 from fwm_gym.world.constraints import RigidLink, check_constraint
+from fwm_gym.world.headings import Heading, check_headings
 from fwm_gym.world.links import Pivot, check_pivots
 from fwm_gym.world.predicates import Axis, FieldError, PredicateSpec, brief, check_depth, check_objects, parse_value
 from fwm_gym.world.regions import StaticSpec, check_crop, check_point, check_statics
@@ -110,6 +111,9 @@ class ObjectSpec:
             apart by the colour segmenter as connected components, the first frame's nearest
             ``at``, later frames' nearest the previous centroid (:mod:`fwm_gym.pipeline.segment.instances`).
             ``None``: the object has colours of its own.
+        heading: this object is a heading point of another, free body (the lander): no
+            colours (``[]``), placed where a point fixed on that body has turned to
+            (:mod:`fwm_gym.world.headings`), so that the latent carries the body's turn.
     """
 
     name: str
@@ -117,14 +121,21 @@ class ObjectSpec:
     coords: tuple[Axis, ...] = _COORDS
     pivot: Pivot | None = None
     at: tuple[float, float] | None = None
+    heading: Heading | None = None
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "colors", named_colors(self.name, self.colors))
+        object.__setattr__(self, "colors", named_colors(self.name, self.colors, required=self.heading is None))
         coords = tuple(self.coords)
         if not coords or any(c not in _COORDS for c in coords) or len(set(coords)) != len(coords):
             raise FieldError("coords", f"expected coords of object {self.name!r} to be a non-empty subset of {_COORDS}, got {brief(self.coords)}")
         object.__setattr__(self, "coords", tuple(c for c in _COORDS if c in coords))
         object.__setattr__(self, "at", check_point(self.at, "at"))
+
+    @property
+    def hinge(self) -> Pivot | None:
+        """Where the object turns about another: its ``pivot``, or for a heading point the
+        body's centroid."""
+        return Pivot(self.heading.of) if self.heading is not None else self.pivot
 
 
 @dataclass(frozen=True)
@@ -227,7 +238,8 @@ class WorldSpec:
             if n in names[:i]:
                 raise FieldError(f"objects[{i}].name", f"expected unique object names, got {n!r} twice")
         object.__setattr__(self, "objects", objects)
-        check_pivots([(o.name, o.pivot) for o in objects])
+        check_headings([(o.name, o.heading, bool(o.colors), o.pivot is not None) for o in objects])
+        check_pivots([(o.name, o.hinge) for o in objects])
         object.__setattr__(self, "crop", check_crop(self.crop))
         object.__setattr__(self, "static", tuple(self.static))
         check_statics(self.static, names, (h, w))
@@ -253,6 +265,11 @@ class WorldSpec:
     @property
     def object_names(self) -> tuple[str, ...]:
         return tuple(o.name for o in self.objects)
+
+    @property
+    def heading_points(self) -> tuple[str, ...]:
+        """The objects that are heading points of another (:mod:`fwm_gym.world.headings`)."""
+        return tuple(o.name for o in self.objects if o.heading is not None)
 
     def object(self, name: str) -> ObjectSpec:
         for o in self.objects:

@@ -36,15 +36,15 @@ def rgb(value: Any, what: str, field: str) -> tuple[int, int, int]:
     return rgb
 
 
-def named_colors(name: Any, colors: Any) -> tuple[tuple[int, int, int], ...]:
+def named_colors(name: Any, colors: Any, required: bool = True) -> tuple[tuple[int, int, int], ...]:
     """``colors`` as RGB triples, after checking ``name`` and the colours' count and range
-    (a ``FieldError`` at ``name`` or ``colors[i]``)."""
+    (a ``FieldError`` at ``name`` or ``colors[i]``); none is an error where ``required``."""
     if not isinstance(name, str) or len(name) > LIMITS["name"] or not NAME.fullmatch(name):
         raise FieldError("name", f"expected a lower-case identifier [a-z_][a-z0-9_]* of at most {LIMITS['name']} characters, got {brief(name)}")
     raw = tuple(colors)
     if len(raw) > LIMITS["colors"]:
         raise FieldError("colors", f"expected at most {LIMITS['colors']} colours for object {name!r}, got {len(raw)}")
     checked = tuple(rgb(c, f"colour of object {name!r}", f"colors[{i}]") for i, c in enumerate(raw))
-    if not checked:
+    if not checked and required:
         raise FieldError("colors", f"expected at least one colour for object {name!r}, got none")
     return checked

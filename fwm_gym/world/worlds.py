@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from fwm_gym.world.headings import Heading, heading_point
 from fwm_gym.world.predicates import PredicateSpec, holds, pole_angle
 from fwm_gym.world.spec import WorldSpec, load_spec
 
@@ -110,6 +111,20 @@ def _lander(state: State, frame_size: tuple[int, int]) -> Latent:
     x = float(state[0]) * _LANDER_W / 2 + _LANDER_W / 2
     y = float(state[1]) * _LANDER_H / 2 + _LANDER_H / 4 + 18.0 / 30.0
     return {"lander": (x * scale, h - y * scale)}
+
+
+@functools.cache
+def _nose() -> Heading:
+    heading = load_spec("lunar_lander").object("lander_nose").heading
+    assert heading is not None  # the shipped spec's heading point
+    return heading
+
+
+def _lander_heading(state: State, frame_size: tuple[int, int]) -> Latent:
+    """:func:`_lander` and the spec's heading point ``lander_nose`` turned by the state's angle
+    (pymunk's counter-clockwise angle is counter-clockwise on screen too)."""
+    body = _lander(state, frame_size)
+    return {**body, "lander_nose": heading_point(body["lander"], float(state[4]), _nose().offset_px(frame_size))}
 
 
 # -- the registry ----------------------------------------------------------------------------
@@ -276,7 +291,7 @@ _WORLDS: dict[str, World] = {
             "LanderHeuristicController",
             0.3,
             _LANDER_KS,
-            _lander,
+            _lander_heading,
             "fwm_envs.lunar_lander:LunarLanderPixelsEnv",
             1000,
             {"max_wait_steps": 300},

@@ -145,7 +145,7 @@ class ColorSegmenter:
         ``at`` points and its static objects included)."""
         instances = {o.name: o.at for o in spec.objects if getattr(o, "at", None) is not None}
         statics = [(s.colors, s.box) for s in getattr(spec, "static", ())]
-        return cls({o.name: o.colors for o in spec.objects}, spec.background, config, instances, statics)
+        return cls({o.name: o.colors for o in spec.objects if o.colors}, spec.background, config, instances, statics)  # a heading point has none
 
     def _set_colors(self, colors: np.ndarray, owner: list[str]) -> None:
         assert self.background is not None  # set before any colour (palette) or by fit

@@ -22,12 +22,19 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack, VecMonitor, VecNormalize
 
 import fwm_gym  # noqa: F401
-from fwm_gym.training.real import real_env
+from fwm_gym.pipeline.observation import LatentObservation
+from fwm_gym.world.spec import WorldSpec, load_spec
 from fwm_gym.world.worlds import get_world
 
 torch.set_num_threads(1)
 what, steps = sys.argv[1], int(sys.argv[2])
 w = get_world("lunar_lander")
+# The lander's spec before its heading point (lander_nose), as when the logs were made: the
+# latent is the centroid and its velocity, no angle.
+_spec = load_spec("lunar_lander").to_dict()
+_spec["objects"], _spec["constraints"] = _spec["objects"][:1], []
+_spec["reward"]["params"].pop("heading")
+OLD = WorldSpec.from_dict(_spec)
 
 
 class State(gym.ObservationWrapper):
@@ -51,7 +58,8 @@ class State(gym.ObservationWrapper):
 
 
 def make():
-    return State(gym.make(w.real_id, render_mode="rgb_array")) if what == "state" else real_env("lunar_lander")
+    env = gym.make(w.real_id, render_mode="rgb_array")
+    return State(env) if what == "state" else LatentObservation(env, OLD, true_latent=lambda info: w.true_latent(info["state"]))
 
 
 def scorer():
