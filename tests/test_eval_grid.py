@@ -131,9 +131,12 @@ def test_cell_round_trip(tmp_path):
     seg = eye.segment([cell.strip[0][3]])[0]  # sequence 0's real frame at k = 4
     got = eye.points(seg)
     assert np.allclose(cell.real[0, 3, 0], got[0])
-    # The heading point's turn is measured against each eye's own reference view (the grid's eye
-    # took it at an earlier frame), made upright by the lander's symmetry: they agree closely.
-    assert np.allclose(cell.real[0, 3, 1], got[1], atol=0.05)
+    # The heading point: not measured (NaN in the cell) while the lander is on the frame's border;
+    # else measured against each eye's own reference view, made upright by the lander's symmetry.
+    if got[1] is None:
+        assert np.isnan(cell.real[0, 3, 1]).all()
+    else:
+        assert np.allclose(cell.real[0, 3, 1], got[1], atol=0.05)
     assert not np.allclose(cell.real[0, 3, 0], centroids(seg)["lander"])
 
 

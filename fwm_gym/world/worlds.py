@@ -154,7 +154,8 @@ class World:
         controller_noise: that controller's probability of a random action in the experiments.
         horizons: the paper's horizons ``k`` of its tables.
         state_to_latent: ``f(state, frame_size) -> latent``, the exact centroids of the real
-            state (see :meth:`true_latent`); ``None`` where the spec's safety predicate cannot
+            state, and its heading points placed from the state's angle (see
+            :meth:`true_latent`); ``None`` where the spec's safety predicate cannot
             be written on the state (the robot: its env measures surface gaps, the spec
             centroid distances), and then the env's own ``info["safe"]`` is the label.
         entry_point: for fwm-gym's own worlds, the env class ``"module:Class"`` registered as
