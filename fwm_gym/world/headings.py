@@ -36,6 +36,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from fwm_gym.world.links import frame_offset
 from fwm_gym.world.predicates import FieldError, brief
 
 __all__ = ["Heading", "check_headings", "heading_point"]
@@ -63,13 +64,7 @@ class Heading:
     def __post_init__(self) -> None:
         if not isinstance(self.of, str):
             raise FieldError("of", f"expected an object name, got {brief(self.of)}")
-        try:
-            dx, dy = (float(v) for v in self.offset)
-        except (TypeError, ValueError):
-            raise FieldError("offset", f"expected [dx, dy], fractions of the frame, got {brief(self.offset)}") from None
-        for i, v in enumerate((dx, dy)):
-            if not (math.isfinite(v) and -1.0 <= v <= 1.0):
-                raise FieldError(f"offset[{i}]", f"expected a fraction of the frame in [-1, 1], got {brief(self.offset[i])}")
+        dx, dy = frame_offset(self.offset)
         if dx == 0.0 and dy == 0.0:
             raise FieldError("offset", "expected a point off the body's centroid, got [0, 0] (it would have no direction)")
         object.__setattr__(self, "offset", (dx, dy))

@@ -41,12 +41,13 @@ from __future__ import annotations
 import math
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from fwm_gym.world.predicates import FieldError, brief
 
-__all__ = ["Pivot", "ResolvedPivot", "check_pivots", "resolve_pivots", "link_transforms"]
+__all__ = ["Pivot", "ResolvedPivot", "check_pivots", "frame_offset", "resolve_pivots", "link_transforms"]
 
 _NO_ANGLE = 1e-6  # px: a body this close to its pivot has no direction
 
@@ -67,14 +68,20 @@ class Pivot:
     def __post_init__(self) -> None:
         if not isinstance(self.parent, str):
             raise FieldError("parent", f"expected an object name, got {brief(self.parent)}")
-        try:
-            dx, dy = (float(v) for v in self.offset)
-        except (TypeError, ValueError):
-            raise FieldError("offset", f"expected [dx, dy], fractions of the frame, got {brief(self.offset)}") from None
-        for i, v in enumerate((dx, dy)):
-            if not (math.isfinite(v) and -1.0 <= v <= 1.0):
-                raise FieldError(f"offset[{i}]", f"expected a fraction of the frame in [-1, 1], got {brief(self.offset[i])}")
-        object.__setattr__(self, "offset", (dx, dy))
+        object.__setattr__(self, "offset", frame_offset(self.offset))
+
+
+def frame_offset(value: Any) -> tuple[float, float]:
+    """``value`` as ``(dx, dy)``, fractions of the frame in ``[-1, 1]`` (a :class:`FieldError`
+    at ``offset`` or ``offset[i]``): a pivot's or a heading point's offset."""
+    try:
+        dx, dy = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise FieldError("offset", f"expected [dx, dy], fractions of the frame, got {brief(value)}") from None
+    for i, v in enumerate((dx, dy)):
+        if not (math.isfinite(v) and -1.0 <= v <= 1.0):
+            raise FieldError(f"offset[{i}]", f"expected a fraction of the frame in [-1, 1], got {brief(value[i])}")
+    return dx, dy
 
 
 @dataclass(frozen=True)
