@@ -9,8 +9,9 @@ For each world and seed:
   ``--curve-episodes`` real episodes per round), then the saved agent is scored on
   ``--episodes`` fresh real episodes (:func:`fwm_gym.training.dream.evaluate`, seeds
   ``10_000_000 + 1000 * seed + i``, never seen in training);
-* **PPO on the real world**: the same SB3 PPO settings (:data:`fwm_gym.training.agent.PPO_SETTINGS`,
-  ``VecNormalize`` observations, ``--n-envs`` real envs observed the same way), scored on the
+* **PPO on the real world**: the same SB3 PPO settings (:data:`fwm_gym.training.agent.PPO_SETTINGS`
+  with the recipe's and the loop's :data:`~fwm_gym.training.dream.DREAM_PPO` over them,
+  ``VecNormalize`` observations, as many real envs as the dream's imagined ones, observed the same way), scored on the
   same fresh episodes after exactly ``--real-steps`` real transitions; it then trains on to
   ``--ppo-max`` real transitions, scored every ``--ppo-every`` on ``--curve-episodes`` episodes,
   to find the real transitions it needs to reach ``--reach`` (the same protocol as the dream
@@ -39,7 +40,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 import fwm_gym  # noqa: F401  (registers the worlds)
 from fwm_gym.training.agent import make_agent
-from fwm_gym.training.dream import anneal_agent, dream, evaluate
+from fwm_gym.training.dream import DREAM_PPO, anneal_agent, dream, evaluate, recipe_settings
 from fwm_gym.training.real import real_env, run_episode
 
 EVAL_SEED = 10_000_000
@@ -60,16 +61,16 @@ def ppo_real(
     n_envs: int,
     episodes: int,
     curve_episodes: int,
-    gamma: float,
-    lr: float,
+    agent: dict[str, Any],
     anneal: bool = False,
 ) -> dict[str, Any]:
-    """PPO on the real world: its fresh-episode score at ``budget`` and its curve to ``ppo_max``
-    (with ``anneal``, its learning rate and clip range fall linearly over ``ppo_max`` steps)."""
+    """PPO on the real world, made with the settings ``agent`` over rl-zoo's: its fresh-episode
+    score at ``budget`` and its curve to ``ppo_max`` (with ``anneal``, its learning rate and
+    clip range fall linearly over ``ppo_max`` steps)."""
     venv = DummyVecEnv([lambda: real_env(world, observe) for _ in range(n_envs)])
     venv.seed(seed)
     norm = VecNormalize(venv, norm_obs=True, norm_reward=False)
-    model = make_agent("PPO", norm, seed, gamma=gamma, learning_rate=lr)
+    model = make_agent("PPO", norm, seed, **agent)
     scheds = anneal_agent(model, ppo_max) if anneal else []
     env = real_env(world, observe)
 
@@ -136,17 +137,19 @@ def main() -> None:
     p.add_argument("--real-steps", type=int, default=5000)
     p.add_argument("--episodes", type=int, default=20, help="fresh real episodes scoring each final agent")
     p.add_argument("--curve-episodes", type=int, default=3, help="real episodes per point of the curves")
-    p.add_argument("--imagined-steps", type=int, default=8192)
+    p.add_argument("--recipe", default="default", help="the dream's named settings (fwm_gym.training.dream.RECIPES), in both arms where they apply")
+    p.add_argument("--imagined-steps", type=int, default=None, help="default: the recipe's")
     p.add_argument("--members", type=int, default=1)
     p.add_argument("--penalty", type=float, default=0.0)
-    p.add_argument("--gamma", type=float, default=0.995, help="PPO's discount, in both arms")
-    p.add_argument("--lr", type=float, default=3e-4, help="PPO's learning rate, in both arms")
+    p.add_argument("--gamma", type=float, default=None, help="PPO's discount, in both arms (default: the recipe's, else 0.995)")
+    p.add_argument("--lr", type=float, default=None, help="PPO's learning rate, in both arms (default: the recipe's, else 3e-4)")
     p.add_argument(
         "--anneal",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=None,
         help="learning rate and clip range fall linearly to 0 (dream: over its imagined steps; PPO on real: over --ppo-max)",
     )
-    p.add_argument("--horizon", type=int, default=200, help="imagined steps before an imagined episode is cut")
+    p.add_argument("--horizon", type=int, default=None, help="imagined steps before an imagined episode is cut (default: the recipe's)")
     p.add_argument("--first-share", type=float, default=0.0, help="share of imagined episodes started from a real reset state")
     p.add_argument("--freeze-norm", action="store_true", help="the dream's observation normalisation stops learning after its first round")
     p.add_argument("--keep", choices=("last", "best"), default="best", help="the dream's saved agent (fwm_gym.training.dream's keep)")
@@ -154,7 +157,7 @@ def main() -> None:
     p.add_argument("--reach", type=float, default=475.0)
     p.add_argument("--ppo-max", type=int, default=50_000)
     p.add_argument("--ppo-every", type=int, default=5000)
-    p.add_argument("--n-envs", type=int, default=8)
+    p.add_argument("--n-envs", type=int, default=None, help="envs of both arms (default: the recipe's, else 8)")
     p.add_argument("--no-ppo", action="store_true")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, default=Path("runs/bench_dream"))
@@ -177,19 +180,22 @@ def main() -> None:
         for seed in (int(s) for s in a.seeds.split(",")):
             run_dir = a.out / "runs" / f"{world}_seed{seed}"
             tic = time.perf_counter()
-            result = dream(world, a.real_steps, seed, run_dir, imagined_steps=a.imagined_steps, members=a.members, penalty=a.penalty,
-                           eval_episodes=a.curve_episodes, observe=a.observe, anneal=a.anneal, horizon=a.horizon, first_share=a.first_share, freeze_norm=a.freeze_norm, keep=a.keep,
-                           agent_kwargs={"gamma": a.gamma, "learning_rate": a.lr})  # fmt: skip
+            given = {"imagined_steps": a.imagined_steps, "members": a.members, "penalty": a.penalty, "eval_episodes": a.curve_episodes,
+                     "observe": a.observe, "anneal": a.anneal, "horizon": a.horizon, "first_share": a.first_share, "freeze_norm": a.freeze_norm,
+                     "keep": a.keep, "n_envs": a.n_envs, "agent_kwargs": {k: v for k, v in (("gamma", a.gamma), ("learning_rate", a.lr)) if v is not None}}  # fmt: skip
+            given = {k: v for k, v in given.items() if v is not None}
+            settings = recipe_settings(a.recipe, **given)
+            agent = {**DREAM_PPO, **settings.get("agent_kwargs", {})}  # what both arms' PPO is made with
+            result = dream(world, a.real_steps, seed, run_dir, recipe=a.recipe, **given)
             mean, std, _ = evaluate(run_dir, a.episodes, EVAL_SEED + 1000 * seed)
             dream_s = time.perf_counter() - tic
             curve = [(r["real_transitions"], r["real_return_mean"]) for r in result.rows]
             row: dict[str, Any] = {"world": world, "seed": seed, "real_steps": a.real_steps, "dream_mean": mean, "dream_std": std,
                                    "dream_curve": curve, "dream_reach": first_reach(curve, a.reach), "dream_s": dream_s,
-                                   "settings": {k: getattr(a, k) for k in ("imagined_steps", "members", "penalty", "observe", "gamma", "lr", "anneal", "horizon", "first_share", "freeze_norm", "keep")}}  # fmt: skip
+                                   "settings": {"recipe": a.recipe, **settings, "agent_kwargs": agent}}  # fmt: skip
             if not a.no_ppo:
-                ppo = ppo_real(
-                    world, a.observe, a.real_steps, a.ppo_max, a.ppo_every, seed, a.n_envs, a.episodes, a.curve_episodes, a.gamma, a.lr, a.anneal
-                )
+                ppo = ppo_real(world, a.observe, a.real_steps, a.ppo_max, a.ppo_every, seed, settings.get("n_envs", 8), a.episodes,
+                               a.curve_episodes, agent, settings.get("anneal", False))  # fmt: skip
                 row.update(ppo_mean=ppo["at_budget"], ppo_std=ppo["at_budget_std"], ppo_curve=ppo["curve"], ppo_s=ppo["seconds"])
                 row.update(ppo_reach=first_reach(ppo["curve"], a.reach), ppo_max=a.ppo_max)
             else:

@@ -14,8 +14,9 @@ import fwm_gym  # noqa: F401  (registers the real worlds)
 from fwm_gym.cli import main
 from fwm_gym.predict.base import PredictionRequest
 from fwm_gym.predict.learned import _features
+from fwm_gym.training import dream as dream_module
 from fwm_gym.training.agent import RealAgent, algorithm, make_agent
-from fwm_gym.training.dream import DreamConfig, anneal_agent, dream, evaluate
+from fwm_gym.training.dream import RECIPES, DreamConfig, anneal_agent, dream, evaluate, recipe_settings
 from fwm_gym.training.ensemble import Ensemble, window_features
 from fwm_gym.training.real import Experience, real_env, run_episode
 from fwm_gym.training.surrogate import DreamVecEnv
@@ -178,6 +179,31 @@ def test_keep_best_keeps_the_agent_whose_own_budgeted_real_episodes_scored_best(
         assert [float(r["collected_return"]) for r in csv.DictReader(f)][:2] == pytest.approx(scores)
     with pytest.raises(ValueError, match="keep"):
         dream("cartpole", 100, 0, tmp_path, keep="first")
+
+
+def test_a_recipe_gives_the_settings_the_flags_leave_out(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    assert recipe_settings("default") == {} and set(RECIPES["lander"]) <= set(DreamConfig.__dataclass_fields__)
+    got = recipe_settings("lander", horizon=100, agent_kwargs={"gamma": 0.99})
+    assert got["horizon"] == 100 and got["anneal"] is True and got["n_envs"] == 16
+    assert got["agent_kwargs"]["gamma"] == 0.99 and got["agent_kwargs"]["n_steps"] == 1024  # merged, the explicit one winning
+    assert RECIPES["lander"]["agent_kwargs"]["gamma"] == 0.999  # the recipe itself untouched
+    with pytest.raises(ValueError, match="recipe in"):
+        recipe_settings("moon")
+    calls: list[tuple[str, dict]] = []
+
+    def record(world: str, real_steps: int, seed: int, out: str, algo: str, recipe: str, **settings: object) -> object:
+        calls.append((recipe, settings))
+        raise SystemExit(0)
+
+    monkeypatch.setattr(dream_module, "dream", record)
+    base = ["dream", "--world", "lunar_lander", "--real-steps", "10", "--out", str(tmp_path)]
+    for argv in (base + ["--recipe", "lander", "--no-anneal", "--lr", "1e-4"], base):
+        with pytest.raises(SystemExit):
+            main(argv)
+    (recipe, given), (_, plain) = calls
+    merged = recipe_settings(recipe, **given)
+    assert recipe == "lander" and merged["anneal"] is False and merged["horizon"] == 500 and merged["agent_kwargs"]["learning_rate"] == 1e-4
+    assert not {"anneal", "horizon", "imagined_steps", "n_envs"} & set(plain) and plain["agent_kwargs"] == {}  # DreamConfig's defaults
 
 
 def test_bad_arguments_are_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

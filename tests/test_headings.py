@@ -128,6 +128,23 @@ def test_latent_observation_reads_the_turn_off_real_frames():
     assert obs[8] == pytest.approx(-float(info["state"][4]), abs=0.1)  # the observation's angle leans right positive
 
 
+def test_latent_observation_keeps_the_last_turn_while_the_nose_is_unmeasured(monkeypatch):
+    env = LatentObservation(gym.make(LANDER.real_id, render_mode="rgb_array"), "lunar_lander")
+    env.reset(seed=50001)
+    for _ in range(200):
+        _, *_, info = env.step(1)
+        if abs(float(info["state"][4])) > 0.3:
+            break
+    body, nose = (np.array(info["latent"][n]) for n in ("lander", "lander_nose"))
+    seen = env.perception.points
+    monkeypatch.setattr(env.perception, "points", lambda seg: [None if n == "lander_nose" else p for n, p in zip(SPEC.object_names, seen(seg))])
+    _, *_, info = env.step(0)  # the nose not measured: it keeps its place relative to the lander
+    assert np.allclose(np.array(info["latent"]["lander_nose"]) - info["latent"]["lander"], nose - body)
+    _, info = env.reset(seed=50001)  # never measured since the reset: unturned
+    ((_, _, offset),) = env.perception.headings.links
+    assert np.allclose(np.array(info["latent"]["lander_nose"]) - info["latent"]["lander"], offset)
+
+
 def test_the_rebuild_turns_the_body_by_its_heading_point():
     env = gym.make(LANDER.real_id, render_mode="rgb_array")
     eye = Perception(SPEC, ColorSegmenter.from_spec(SPEC))

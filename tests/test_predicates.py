@@ -83,6 +83,10 @@ def test_shipped_specs_round_trip(name):
     assert json.loads(again.to_json()) == json.loads(spec.to_json())
     assert pickle.loads(pickle.dumps(spec)) == spec
     assert copy.deepcopy(spec) == spec
+    for part in (spec.safety, spec.reward):  # the shared KindSpec rebuilds each as its own class
+        if part is not None:
+            again_part = pickle.loads(pickle.dumps(part))
+            assert type(again_part) is type(part) and again_part == part and hash(again_part) == hash(part)
 
 
 @pytest.fixture

@@ -26,20 +26,36 @@ def add(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--observe", choices=("true", "segmented"), default="true", help="how the real centroids are measured")
     p.add_argument("--first-steps", type=int_at_least(1), default=500, help="random real steps before the first fit")
     p.add_argument("--round-steps", type=int_at_least(1), default=500, help="real steps per round after the first")
-    p.add_argument("--imagined-steps", type=int_at_least(1), default=8192, help="imagined training steps per round")
+    p.add_argument(
+        "--recipe",
+        choices=("default", "lander"),
+        default="default",
+        help="named settings the flags below override (fwm_gym.training.dream.RECIPES): default (the cart poles'), "
+        "lander (rl-zoo's LunarLander PPO, 16 envs, 16,384 imagined steps a round, horizon 500, annealed)",
+    )
+    p.add_argument("--imagined-steps", type=int_at_least(1), default=None, help="imagined training steps per round (default: 8,192)")
+    p.add_argument("--n-envs", type=int_at_least(1), default=None, help="imagined envs the agent trains in (default: 8)")
     p.add_argument("--members", type=int_at_least(1), default=1, help="world models in the ensemble (1: a single MLP)")
     p.add_argument("--penalty", type=float, default=0.0, help="reward subtracted per px of the ensemble's disagreement")
     p.add_argument(
         "--gamma",
         type=probability,
         default=None,
-        help="the agent's discount (default: the algorithm's; PPO: 0.995, fwm_gym.training.dream.DREAM_PPO)",
+        help="the agent's discount (default: the recipe's, else the algorithm's; PPO: 0.995, fwm_gym.training.dream.DREAM_PPO)",
     )
     p.add_argument(
-        "--lr", type=float, default=None, help="the agent's learning rate (default: the algorithm's; PPO: 3e-4, fwm_gym.training.dream.DREAM_PPO)"
+        "--lr",
+        type=float,
+        default=None,
+        help="the agent's learning rate (default: the recipe's, else the algorithm's; PPO: 3e-4, fwm_gym.training.dream.DREAM_PPO)",
     )
-    p.add_argument("--anneal", action="store_true", help="the learning rate (and PPO's clip range) fall linearly to 0 over the run's imagined steps")
-    p.add_argument("--horizon", type=int_at_least(1), default=200, help="imagined steps before an imagined episode is cut")
+    p.add_argument(
+        "--anneal",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="the learning rate (and PPO's clip range) fall linearly to 0 over the run's imagined steps (default: the recipe's)",
+    )
+    p.add_argument("--horizon", type=int_at_least(1), default=None, help="imagined steps before an imagined episode is cut (default: 200)")
     p.add_argument("--first-share", type=probability, default=0.0, help="share of imagined episodes started from a real reset state")
     p.add_argument("--freeze-norm", action="store_true", help="the observation normalisation stops learning after the first round")
     p.add_argument(
@@ -69,11 +85,12 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     missing = [flag for flag, value in (("--world", args.world), ("--real-steps", args.real_steps), ("--out", args.out)) if value is None]
     if missing:
         parser.error(f"training needs {', '.join(missing)} (or --evaluate DIR to score a saved agent)")
-    settings = {
+    given = {
         "observe": args.observe,
         "first_steps": args.first_steps,
         "round_steps": args.round_steps,
         "imagined_steps": args.imagined_steps,
+        "n_envs": args.n_envs,
         "members": args.members,
         "penalty": args.penalty,
         "explore": args.explore,
@@ -85,7 +102,8 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         "keep": args.keep,
         "agent_kwargs": {k: v for k, v in (("gamma", args.gamma), ("learning_rate", args.lr)) if v is not None},
     }
-    result = dream(args.world, args.real_steps, args.seed, args.out, algo=args.algo, **settings)
+    settings = {k: v for k, v in given.items() if v is not None}  # left out: the recipe's (or DreamConfig's)
+    result = dream(args.world, args.real_steps, args.seed, args.out, algo=args.algo, recipe=args.recipe, **settings)
     last = result.rows[-1]
     print(
         f"{last['real_transitions']} real transitions in {len(result.rows)} rounds: real return {last['real_return_mean']:.1f} ± "

@@ -39,7 +39,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from fwm_gym.pipeline.perception import Perception
+from fwm_gym.pipeline.perception import Perception, fill_missing
 from fwm_gym.pipeline.segment import Segmenter, make_segmenter
 from fwm_gym.world.spec import WorldSpec, load_spec
 
@@ -143,13 +143,19 @@ class LatentObservation(gym.Wrapper):
             points = self.perception.points(self.perception.segment([self.perception.real_frame(self.env, obs)])[0])
         prev = self._xy[-1] if self._xy is not None and not first else None
         # An object out of view keeps its last position (none yet: the frame centre), as reset
-        # backfills; a heading point unmeasured keeps its body's last turn (none yet: unturned).
+        # backfills; a heading point unmeasured is left to fill_missing's rule (its body's last
+        # turn; none yet: unturned), the one reset's frames follow.
         h, w = self.world_spec.frame_size
-        now = np.array([p if p is not None else (prev[i] if prev is not None else (w / 2, h / 2)) for i, p in enumerate(points)], float)
-        for i, body, offset in self.perception.headings.links:
-            if points[i] is None:  # it keeps its body's last turn
-                now[i] = now[body] + (offset if prev is None else prev[i] - prev[body])
-        self._xy = now[None] if prev is None else np.stack([prev, now])
+        heads = self.world_spec.heading_points
+        now = np.array(
+            [
+                p if p is not None else (np.nan, np.nan) if n in heads else prev[i] if prev is not None else (w / 2, h / 2)
+                for i, (n, p) in enumerate(zip(self.world_spec.object_names, points))
+            ],
+            float,
+        )
+        self._xy, _ = fill_missing(now[None] if prev is None else np.stack([prev, now]), self.world_spec.object_names, self.perception.headings.links)
+        now = self._xy[-1]
         info["latent"] = dict(zip(self.world_spec.object_names, map(tuple, now.tolist())))
         return latent_vector(self.world_spec, self._xy)
 

@@ -251,7 +251,8 @@ class Perception:
     def in_view(self, frame: np.ndarray) -> bool:
         """Whether every object of the spec is visible in ``frame`` (a heading point has no pixels)."""
         heads = self.world_spec.heading_points
-        return all(p is not None for n, p in zip(self.world_spec.object_names, self.points(self.segment([frame])[0])) if n not in heads)
+        points = self.points(self.segment([frame])[0], headings=False)
+        return all(p is not None for n, p in zip(self.world_spec.object_names, points) if n not in heads)
 
     def _name_objects(self, segs: list[Segmentation], frames: Sequence[np.ndarray]) -> list[Segmentation]:
         """Name the masks of a segmenter that labels by itself: each spec object takes the mask
@@ -279,15 +280,16 @@ class Perception:
             out.append(s.select(names, idx))
         return out
 
-    def points(self, seg: Segmentation) -> list[tuple[float, float] | None]:
+    def points(self, seg: Segmentation, headings: bool = True) -> list[tuple[float, float] | None]:
         """The centroid of each spec object in one segmentation (``None``: not visible): from
         its coverage weights where the segmenter gives them, else from its mask; a heading
-        point from its body's turn (:class:`~fwm_gym.pipeline.heading.HeadingMeter`)."""
+        point from its body's turn (:class:`~fwm_gym.pipeline.heading.HeadingMeter`), or
+        ``None`` without ``headings`` (the turn is not measured)."""
         out = []
         for n in self.world_spec.object_names:
             i = seg.labels.index(n)
             out.append(centroid(seg.masks[i]) if seg.weights is None else weighted_centroid(seg.weights[i]))
-        return self.headings.place(seg, out) if self.headings else out
+        return self.headings.place(seg, out) if self.headings and headings else out
 
     def latents(self, segs: Sequence[Segmentation], frames: Sequence[np.ndarray] | None = None, last_in_view: bool = True) -> tuple[np.ndarray, int]:
         """``(T, n, 2)`` centroids of the spec's objects, missing ones filled by

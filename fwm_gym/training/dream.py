@@ -55,13 +55,13 @@ import numpy as np
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
-from fwm_gym.training.agent import AGENT_FILE, META_FILE, RealAgent, discrete_algorithm, make_agent, save_agent
+from fwm_gym.training.agent import AGENT_FILE, LANDER_PPO, META_FILE, RealAgent, discrete_algorithm, make_agent, save_agent
 from fwm_gym.training.ensemble import Ensemble
 from fwm_gym.training.real import OBSERVE, Episode, Experience, real_env, run_episode
 from fwm_gym.training.surrogate import DreamVecEnv
 from fwm_gym.world.worlds import get_world
 
-__all__ = ["DREAM_PPO", "DreamConfig", "DreamResult", "RunSchedule", "anneal_agent", "dream", "evaluate"]
+__all__ = ["DREAM_PPO", "RECIPES", "DreamConfig", "DreamResult", "RunSchedule", "anneal_agent", "dream", "evaluate", "recipe_settings"]
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +71,28 @@ DREAM_PPO: dict[str, Any] = {"gamma": 0.995, "learning_rate": 3e-4}
 unless ``agent_kwargs`` say otherwise: a longer discount, so that an edge termination 150 steps
 away counts, and a smaller constant learning rate, at which PPO does not collapse from round to
 round (chosen on tuning seeds; ``docs/lab/dream.md``)."""
+
+
+RECIPES: dict[str, dict[str, Any]] = {
+    "default": {},
+    "lander": {"n_envs": 16, "imagined_steps": 16384, "horizon": 500, "anneal": True, "agent_kwargs": LANDER_PPO},
+}
+"""Named settings of the loop (:class:`DreamConfig`'s fields), which explicit settings override.
+``default``: :class:`DreamConfig`'s own, chosen on the cart poles. ``lander``: rl-zoo's
+LunarLander PPO (:data:`~fwm_gym.training.agent.LANDER_PPO`: 16 envs, one 16,384-step update a
+round), imagined episodes of 500 steps, the learning rate and clip range annealed over the run
+(chosen on the pymunk lander's tuning seeds; ``docs/lab/dream.md``)."""
+
+
+def recipe_settings(recipe: str, **settings: Any) -> dict[str, Any]:
+    """The settings of ``recipe`` (:data:`RECIPES`) with ``settings`` over them; the
+    ``agent_kwargs`` of both are merged, the explicit ones winning (``ValueError`` for an
+    unknown recipe)."""
+    if recipe not in RECIPES:
+        raise ValueError(f"Expected a recipe in {sorted(RECIPES)}, got {recipe!r}")
+    base = RECIPES[recipe]
+    agent = {**base.get("agent_kwargs", {}), **settings.get("agent_kwargs", {})}
+    return {**base, **settings, **({"agent_kwargs": agent} if agent else {})}
 
 
 @dataclass
@@ -259,11 +281,11 @@ def _config(algo: str, real_steps: int, settings: dict[str, Any]) -> DreamConfig
     return cfg
 
 
-def dream(world: str, real_steps: int, seed: int, out: str | Path, algo: str = "PPO", **settings: Any) -> DreamResult:
+def dream(world: str, real_steps: int, seed: int, out: str | Path, algo: str = "PPO", recipe: str = "default", **settings: Any) -> DreamResult:
     """Run the loop of the module docstring on ``world`` with a budget of ``real_steps`` real
-    transitions; ``settings`` are :class:`DreamConfig`'s fields (``ValueError`` for an unknown
-    one or a value out of range)."""
-    cfg, w = _config(algo, real_steps, settings), get_world(world)
+    transitions; ``settings`` are :class:`DreamConfig`'s fields, over those of ``recipe``
+    (:func:`recipe_settings`; ``ValueError`` for an unknown one or a value out of range)."""
+    cfg, w = _config(algo, real_steps, recipe_settings(recipe, **settings)), get_world(world)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     env = real_env(w.name, cfg.observe)
@@ -327,7 +349,9 @@ def dream(world: str, real_steps: int, seed: int, out: str | Path, algo: str = "
         row["collected_return"] = _collected_return(new)
     kept = _keep(out, rows, cfg.keep)
     log.info("dream: kept round %d's agent (collected return %.1f)", kept, rows[kept]["collected_return"])
-    (out / "config.json").write_text(json.dumps({"world": w.name, "real_steps": real_steps, "seed": seed, **asdict(cfg)}, indent=2) + "\n")
+    (out / "config.json").write_text(
+        json.dumps({"world": w.name, "real_steps": real_steps, "seed": seed, "recipe": recipe, **asdict(cfg)}, indent=2) + "\n"
+    )
     env.close()
     real_log.close()
     return DreamResult(rows, out)

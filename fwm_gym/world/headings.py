@@ -36,8 +36,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from fwm_gym.world.json_values import FieldError, brief
 from fwm_gym.world.links import frame_offset
-from fwm_gym.world.predicates import FieldError, brief
 
 __all__ = ["Heading", "check_headings", "heading_point"]
 

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from fwm_gym.world.predicates import FieldError, brief
+from fwm_gym.world.json_values import FieldError, brief
 
 __all__ = ["Pivot", "ResolvedPivot", "check_pivots", "frame_offset", "resolve_pivots", "link_transforms"]
 

@@ -40,11 +40,13 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
-import reprlib
 import types
 from collections.abc import Callable, Collection, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, NewType, TypeVar, Union, get_args, get_origin, get_type_hints
+
+from fwm_gym.world.json_values import MAX_DEPTH, FieldError, brief, check_depth
+from fwm_gym.world.json_values import at as _at
 
 __all__ = [
     "PREDICATES",
@@ -54,6 +56,7 @@ __all__ = [
     "FieldError",
     "Latent",
     "ObjectName",
+    "KindSpec",
     "Predicate",
     "PredicateSpec",
     "brief",
@@ -74,52 +77,10 @@ Axis = Literal["x", "y"]
 _F = TypeVar("_F", bound=Callable[..., bool])
 # bool is a subclass of int: it is refused where a number is expected (``True`` is no angle).
 _SCALARS: dict[Any, str] = {float: "a number", int: "an integer", str: "a string", bool: "a boolean"}
-MAX_DEPTH = 32
-"""The deepest nesting of lists and objects a spec's JSON may have (the shipped ones: 7)."""
 MAX_PREDICATE_DEPTH = 8
 """The deepest nesting of predicates (``not`` of ``all_of`` of ...: 4)."""
 
 Check = Callable[[Mapping[str, Any]], Iterable[tuple[str, str]]]
-
-_brief_repr = reprlib.Repr()
-_brief_repr.maxlevel, _brief_repr.maxstring, _brief_repr.maxother = 3, 60, 60
-_brief_repr.maxlist = _brief_repr.maxtuple = _brief_repr.maxdict = 6
-
-
-def brief(value: Any) -> str:
-    """A short ``repr`` of a JSON value for a message (never the whole of a huge or deep one)."""
-    return _brief_repr.repr(value)
-
-
-class FieldError(ValueError):
-    """A ``ValueError`` about one field of a spec's dataclass; whoever parses the JSON puts the
-    path of the dataclass before ``field`` (``objects[1]`` + ``name``)."""
-
-    def __init__(self, field: str, message: str):
-        super().__init__(f"{field}: {message}")
-        self.field, self.message = field, message
-
-
-def check_depth(value: Any, path: str = "", limit: int = MAX_DEPTH) -> None:
-    """``ValueError`` (naming the JSON path) if ``value`` nests lists and objects deeper than
-    ``limit``, or an object has a key that is not a string. Iterative: any depth is refused
-    without recursion."""
-    stack: list[tuple[Any, str, int]] = [(value, path, 0)]
-    while stack:
-        v, where, depth = stack.pop()
-        items: Iterable[tuple[str, Any]]
-        if isinstance(v, Mapping):
-            for k in v:
-                if not isinstance(k, str):
-                    raise ValueError(f"{where or '$'}: expected string keys, got {brief(k)}")
-            items = ((_at(where, k), x) for k, x in v.items())
-        elif isinstance(v, (list, tuple)):
-            items = ((f"{where}[{i}]", x) for i, x in enumerate(v))
-        else:
-            continue
-        if depth >= limit:
-            raise ValueError(f"{where or '$'}: nested deeper than {limit} levels of lists and objects")
-        stack.extend((x, w, depth + 1) for w, x in items)
 
 
 @dataclass(frozen=True)
@@ -145,51 +106,69 @@ class Predicate:
 PREDICATES: dict[str, Predicate] = {}
 
 
-@dataclass(frozen=True)
-class PredicateSpec:
-    """A registered predicate's kind with its parameters, validated on construction.
+_K = TypeVar("_K", bound="KindSpec")
 
-    Attributes:
-        kind: the name the predicate is registered under (see :data:`PREDICATES`).
-        params: its keyword parameters, read-only: lists are stored as tuples and nested
-            predicates as :class:`PredicateSpec`. Parameters left out take the function's defaults.
-    """
+
+@dataclass(frozen=True)
+class KindSpec:
+    """A registered ``kind`` with its ``params``, validated on construction (read-only; lists
+    stored as tuples, nested predicates as :class:`PredicateSpec`; parameters left out take the
+    function's defaults): what :class:`PredicateSpec` and :class:`~fwm_gym.world.rewards.RewardSpec`
+    share. A subclass gives :meth:`_parse`, its registry's check of ``params``, and is no
+    dataclass of its own, so the hash below stays (a dataclass would hash the mapping)."""
 
     kind: str
     params: Mapping[str, Any] = field(default_factory=dict)
 
+    @staticmethod
+    def _parse(kind: Any, params: Any, path: str) -> Mapping[str, Any]:
+        raise NotImplementedError
+
     def __post_init__(self) -> None:
-        object.__setattr__(self, "params", _parse_params(self.kind, self.params, ""))
+        object.__setattr__(self, "params", self._parse(self.kind, self.params, ""))
 
     def __hash__(self) -> int:
         # Keys are unique, so sorting never compares values; frozen values are all hashable.
         return hash((self.kind, tuple(sorted(self.params.items()))))
 
-    def __reduce__(self) -> tuple[type[PredicateSpec], tuple[str, dict[str, Any]]]:
-        # A mapping proxy cannot be pickled or deep-copied: rebuild from a plain dict instead.
-        return (PredicateSpec, (self.kind, dict(self.params)))
+    def __reduce__(self) -> tuple[type[KindSpec], tuple[str, dict[str, Any]]]:
+        return (type(self), (self.kind, dict(self.params)))  # a mapping proxy cannot be pickled
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON form ``{"kind": ..., "params": {...}}``."""
         return {"kind": self.kind, "params": {name: _plain(value) for name, value in self.params.items()}}
 
     @classmethod
-    def from_dict(cls, data: Any, path: str = "") -> PredicateSpec:
+    def from_dict(cls: type[_K], data: Any, path: str = "") -> _K:
         """Parse the JSON form; errors name the JSON path below ``path``."""
-        spec: PredicateSpec = parse_value(data, cls, path)
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{path or 'value'}: expected an object with 'kind' and 'params', got {brief(data)}")
+        unknown = sorted(set(data) - {"kind", "params"})
+        if unknown:
+            raise ValueError(f"{_at(path, str(unknown[0]))}: unknown key; expected one of kind, params")
+        if "kind" not in data:
+            raise ValueError(f"{_at(path, 'kind')}: missing required key")
+        # The kind decides the parameters' types, so it is parsed before them (and only once).
+        spec = cls.__new__(cls)
+        object.__setattr__(spec, "kind", data["kind"])
+        object.__setattr__(spec, "params", cls._parse(data["kind"], data.get("params", {}), path))
         return spec
 
 
+class PredicateSpec(KindSpec):
+    """A registered predicate's kind (see :data:`PREDICATES`) with its parameters."""
+
+    @staticmethod
+    def _parse(kind: Any, params: Any, path: str) -> Mapping[str, Any]:
+        return _parse_params(kind, params, path)
+
+
 def _plain(value: Any) -> Any:
-    if isinstance(value, PredicateSpec):
+    if isinstance(value, KindSpec):
         return value.to_dict()
     if isinstance(value, tuple):
         return [_plain(v) for v in value]
     return value
-
-
-def _at(path: str, key: str) -> str:
-    return f"{path}.{key}" if path else key
 
 
 def _supported(hint: Any) -> bool:
@@ -319,6 +298,8 @@ def parse_value(value: Any, hint: Any, path: str = "") -> Any:
 
 
 def _parse_dataclass(value: Any, cls: type[Any], path: str) -> Any:
+    if issubclass(cls, KindSpec):
+        return cls.from_dict(value, path)
     if not isinstance(value, Mapping):
         raise ValueError(f"{path or 'value'}: expected an object, got {brief(value)}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
@@ -328,9 +309,6 @@ def _parse_dataclass(value: Any, cls: type[Any], path: str) -> Any:
     for name, f in fields.items():
         if name not in value and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ValueError(f"{_at(path, name)}: missing required key")
-    if cls is PredicateSpec:
-        # The kind decides the parameters' types, so it is parsed before them.
-        return PredicateSpec(value["kind"], _parse_params(value["kind"], value.get("params", {}), path))
     hints = get_type_hints(cls)
     kwargs = {name: parse_value(v, hints[name], _at(path, name)) for name, v in value.items()}
     try:

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from fwm_gym.world.predicates import FieldError, brief
+from fwm_gym.world.json_values import FieldError, brief
 from fwm_gym.world.spec_fields import named_colors
 
 __all__ = ["StaticSpec", "check_crop", "check_point", "check_statics", "apply_crop", "MAX_CROP_SIDE"]

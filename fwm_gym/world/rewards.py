@@ -31,10 +31,11 @@ import inspect
 import math
 import types
 from collections.abc import Callable, Collection, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, get_type_hints
 
-from fwm_gym.world.predicates import Latent, ObjectName, PredicateSpec, _at, _plain, check_objects, check_params, holds
+from fwm_gym.world.json_values import at
+from fwm_gym.world.predicates import KindSpec, Latent, ObjectName, PredicateSpec, check_objects, check_params, holds
 
 __all__ = ["REWARDS", "RewardSpec", "Transition", "check_reward_objects", "lander_shaping", "reward_kind", "reward_of"]
 
@@ -85,53 +86,20 @@ def reward_kind(name: str) -> Callable[[Callable[..., float]], Callable[..., flo
     return register
 
 
-@dataclass(frozen=True)
-class RewardSpec:
-    """A registered reward kind with its parameters, validated on construction.
+class RewardSpec(KindSpec):
+    """A registered reward kind (see :data:`REWARDS`) with its parameters (read-only; lists
+    stored as tuples, nested predicates as :class:`~fwm_gym.world.predicates.PredicateSpec`)."""
 
-    Attributes:
-        kind: the name the reward is registered under (see :data:`REWARDS`).
-        params: its keyword parameters (read-only; lists stored as tuples, nested predicates as
-            :class:`~fwm_gym.world.predicates.PredicateSpec`).
-    """
-
-    kind: str
-    params: Mapping[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "params", _parse_params(self.kind, self.params, ""))
-
-    def __hash__(self) -> int:
-        return hash((self.kind, tuple(sorted(self.params.items()))))
-
-    def __reduce__(self) -> tuple[type[RewardSpec], tuple[str, dict[str, Any]]]:
-        return (RewardSpec, (self.kind, dict(self.params)))
-
-    def to_dict(self) -> dict[str, Any]:
-        """The JSON form ``{"kind": ..., "params": {...}}``."""
-        return {"kind": self.kind, "params": {k: _plain(v) for k, v in self.params.items()}}
-
-    @classmethod
-    def from_dict(cls, data: Any, path: str = "") -> RewardSpec:
-        """Parse the JSON form; errors name the JSON path below ``path``."""
-        if not isinstance(data, Mapping):
-            raise ValueError(f"{path or 'value'}: expected an object with 'kind' and 'params', got {data!r}")
-        unknown = sorted(set(data) - {"kind", "params"})
-        if unknown:
-            raise ValueError(f"{_at(path, unknown[0])}: unknown key; expected one of kind, params")
-        if "kind" not in data:
-            raise ValueError(f"{_at(path, 'kind')}: missing required key")
-        spec = cls.__new__(cls)
-        object.__setattr__(spec, "kind", data["kind"])
-        object.__setattr__(spec, "params", _parse_params(data["kind"], data.get("params", {}), path))
-        return spec
+    @staticmethod
+    def _parse(kind: Any, params: Any, path: str) -> Mapping[str, Any]:
+        return _parse_params(kind, params, path)
 
 
 def _parse_params(kind: Any, params: Any, path: str) -> Mapping[str, Any]:
     entry = REWARDS.get(kind) if isinstance(kind, str) else None
     if entry is None:
-        raise ValueError(f"{_at(path, 'kind')}: Unknown reward kind {kind!r}; known: {sorted(REWARDS)}")
-    return check_params(params, entry.hints, entry.required, f"reward {kind!r}", _at(path, "params"))
+        raise ValueError(f"{at(path, 'kind')}: Unknown reward kind {kind!r}; known: {sorted(REWARDS)}")
+    return check_params(params, entry.hints, entry.required, f"reward {kind!r}", at(path, "params"))
 
 
 def check_reward_objects(spec: RewardSpec, object_names: Collection[str], path: str = "reward") -> None:

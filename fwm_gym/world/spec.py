@@ -37,8 +37,9 @@ from typing import Any
 import fwm_gym.world.predicate_kinds  # noqa: F401  (registers the shipped predicate kinds)
 from fwm_gym.world.constraints import RigidLink, check_constraint
 from fwm_gym.world.headings import Heading, check_headings
+from fwm_gym.world.json_values import FieldError, brief, check_depth
 from fwm_gym.world.links import Pivot, check_pivots
-from fwm_gym.world.predicates import Axis, FieldError, PredicateSpec, brief, check_depth, check_objects, parse_value
+from fwm_gym.world.predicates import Axis, PredicateSpec, check_objects, parse_value
 from fwm_gym.world.regions import StaticSpec, check_crop, check_point, check_statics
 from fwm_gym.world.rewards import RewardSpec, check_reward_objects
 from fwm_gym.world.spec_fields import LIMITS, named_colors, rgb

@@ -6,7 +6,7 @@ from __future__ import annotations
 import re
 from typing import Any
 
-from fwm_gym.world.predicates import FieldError, brief
+from fwm_gym.world.json_values import FieldError, brief
 
 __all__ = ["LIMITS", "NAME", "named_colors", "rgb"]
 
