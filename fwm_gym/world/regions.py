@@ -17,7 +17,7 @@ Example:
     >>> check_crop((10, 0, 5, 20))
     Traceback (most recent call last):
     ...
-    fwm_gym.world.predicates.FieldError: crop: expected top < bottom and left < right, got [10, 0, 5, 20]
+    fwm_gym.world.json_values.FieldError: crop: expected top < bottom and left < right, got [10, 0, 5, 20]
 """
 
 from __future__ import annotations
