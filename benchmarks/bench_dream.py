@@ -40,7 +40,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 import fwm_gym  # noqa: F401  (registers the worlds)
 from fwm_gym.training.agent import make_agent
-from fwm_gym.training.dream import DREAM_PPO, anneal_agent, dream, evaluate, recipe_settings
+from fwm_gym.training.dream import DREAM_PPO, DreamConfig, anneal_agent, dream, evaluate, recipe_settings
 from fwm_gym.training.real import real_env, run_episode
 
 EVAL_SEED = 10_000_000
@@ -194,8 +194,8 @@ def main() -> None:
                                    "dream_curve": curve, "dream_reach": first_reach(curve, a.reach), "dream_s": dream_s,
                                    "settings": {"recipe": a.recipe, **settings, "agent_kwargs": agent}}  # fmt: skip
             if not a.no_ppo:
-                ppo = ppo_real(world, a.observe, a.real_steps, a.ppo_max, a.ppo_every, seed, settings.get("n_envs", 8), a.episodes,
-                               a.curve_episodes, agent, settings.get("anneal", False))  # fmt: skip
+                ppo = ppo_real(world, a.observe, a.real_steps, a.ppo_max, a.ppo_every, seed, settings.get("n_envs", DreamConfig.n_envs), a.episodes,
+                               a.curve_episodes, agent, settings.get("anneal", DreamConfig.anneal))  # fmt: skip
                 row.update(ppo_mean=ppo["at_budget"], ppo_std=ppo["at_budget_std"], ppo_curve=ppo["curve"], ppo_s=ppo["seconds"])
                 row.update(ppo_reach=first_reach(ppo["curve"], a.reach), ppo_max=a.ppo_max)
             else:

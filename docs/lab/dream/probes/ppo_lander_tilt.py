@@ -13,29 +13,20 @@ with a prototype of fwm_gym.pipeline.heading, was stopped before its first score
 """
 
 import sys
-import time
 
 import gymnasium as gym
 import numpy as np
 import torch
-from stable_baselines3 import PPO
-from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormalize
 
 import fwm_gym  # noqa: F401
+from _lander_ppo_loop import OLD, train_and_score  # the OLD spec (no heading point) and the PPO loop
 from fwm_gym.pipeline.observation import LatentObservation
-from fwm_gym.world.spec import WorldSpec, load_spec
 from fwm_gym.world.worlds import get_world
 
 torch.set_num_threads(1)
 what, steps = sys.argv[1], int(sys.argv[2])
 assert what == "true", what
 w = get_world("lunar_lander")
-# The lander's spec before its heading point (lander_nose): the latent is the centroid and its
-# velocity, as when the log was made; the probe adds the simulator's angle and rate to it.
-_spec = load_spec("lunar_lander").to_dict()
-_spec["objects"], _spec["constraints"] = _spec["objects"][:1], []
-_spec["reward"]["params"].pop("heading")
-OLD = WorldSpec.from_dict(_spec)
 
 
 class Tilt(gym.Wrapper):
@@ -64,21 +55,4 @@ def make():
     return Tilt(LatentObservation(env, OLD, true_latent=lambda info: w.true_latent(info["state"])))
 
 
-venv = VecMonitor(DummyVecEnv([make for _ in range(16)]))
-norm = VecNormalize(venv, norm_obs=True, norm_reward=False)
-model = PPO("MlpPolicy", norm, n_steps=1024, batch_size=64, gae_lambda=0.98, gamma=0.999, n_epochs=4, ent_coef=0.01, seed=0, device="cpu")
-env, tic = DummyVecEnv([make]), time.time()
-for k in range(10):
-    model.learn(steps // 10, reset_num_timesteps=False)
-    norm.training = False
-    rets = []
-    for i in range(5):
-        env.seed(5 * 10**8 + 10 * k + i)
-        o = env.reset()
-        ret, done = 0.0, False
-        while not done:
-            o, r, d, _ = env.step(model.predict(norm.normalize_obs(o), deterministic=True)[0])
-            ret, done = ret + float(r[0]), bool(d[0])
-        rets.append(ret)
-    norm.training = True
-    print(what, model.num_timesteps, f"real {np.mean(rets):.1f}", f"{time.time() - tic:.0f}s", flush=True)
+train_and_score(what, steps, make)
