@@ -152,7 +152,9 @@ def main() -> None:
     p.add_argument("--horizon", type=int, default=None, help="imagined steps before an imagined episode is cut (default: the recipe's)")
     p.add_argument("--first-share", type=float, default=0.0, help="share of imagined episodes started from a real reset state")
     p.add_argument("--freeze-norm", action="store_true", help="the dream's observation normalisation stops learning after its first round")
-    p.add_argument("--keep", choices=("last", "best"), default="best", help="the dream's saved agent (fwm_gym.training.dream's keep)")
+    p.add_argument(
+        "--keep", choices=("last", "best"), default=None, help="the dream's saved agent (fwm_gym.training.dream's keep; default: the recipe's)"
+    )
     p.add_argument("--observe", default="true")
     p.add_argument("--reach", type=float, default=475.0)
     p.add_argument("--ppo-max", type=int, default=50_000)

@@ -11,6 +11,7 @@ import pytest
 
 import fwm_gym  # noqa: F401  (registers the ids)
 from fwm_gym.pipeline.observation import LatentObservation, latent_vector
+from fwm_gym.world.rest import at_rest
 from fwm_gym.world.rewards import RewardSpec, Transition, reward_of
 from fwm_gym.world.spec import WorldSpec, load_spec
 from fwm_gym.world.worlds import get_world
@@ -27,23 +28,28 @@ def _lander_actions(rng: np.random.Generator, state: np.ndarray) -> int:
 def test_lander_spec_reward_sign_follows_the_real_reward_on_the_true_latent():
     # The real pymunk lander returns Gymnasium's shaped reward from its true state (angle and
     # legs included); the spec's reward sees only the lander's centroid (true latent of the same
-    # state) and the action's fuel cost. Measured: 95% of 523 steps over 4 episodes agree in sign.
+    # state) and the action's fuel cost; the terminal +100 is the spec's rest rule on the track.
+    # Measured: 97% of 523 steps over 4 episodes agree in sign, correlation 0.91.
     pytest.importorskip("Box2D")  # Gymnasium's heuristic lives in its box2d module
     world = get_world("lunar_lander")
     spec = world.world_spec
     env = gym.make(world.real_id)
     rng = np.random.default_rng(0)
+    assert spec.rest is not None
     agree, real_rewards, spec_rewards = [], [], []
     for episode in range(4):
         _, info = env.reset(seed=episode)
-        latents = [world.true_latent(info["state"])]
+        latents, actions = [world.true_latent(info["state"])], []
         done = False
         while not done:
             action = _lander_actions(rng, info["state"])
             _, real, terminated, truncated, info = env.step(action)
             done = terminated or truncated
             latents.append(world.true_latent(info["state"]))
-            mine = reward_of(spec.reward, Transition(latents[-3:], action, terminated, spec.frame_size))
+            actions.append(action)
+            xy = np.array([[z[n] for n in spec.object_names] for z in latents])
+            rested = terminated and at_rest(spec.rest, spec.object_names, xy, actions, latents[-1], spec.frame_size)
+            mine = reward_of(spec.reward, Transition(latents[-3:], action, terminated, spec.frame_size, rested))
             agree.append(np.sign(mine) == np.sign(real))
             real_rewards.append(real)
             spec_rewards.append(mine)
@@ -108,8 +114,14 @@ def test_lander_terminal_reward_is_landing_or_crash():
 
     slow = [upright(72.0, 0.69 * h - 0.02), upright(72.0, 0.69 * h - 0.01), upright(72.0, 0.69 * h)]
     fast = [upright(72.0, 0.69 * h - 4), upright(72.0, 0.69 * h - 2), upright(72.0, 0.69 * h)]
-    assert reward_of(spec.reward, Transition(slow, 0, True, spec.frame_size)) == 100.0
+    # Coming to rest (the spec's rest rule) lands; any other end is a crash, however slow the
+    # touchdown: the shipped spec's landing_speed is 0, so only resting lands, as in Gymnasium.
+    assert reward_of(spec.reward, Transition(slow, 0, True, spec.frame_size, rested=True)) == 100.0
+    assert reward_of(spec.reward, Transition(slow, 0, True, spec.frame_size)) == -100.0
     assert reward_of(spec.reward, Transition(fast, 0, True, spec.frame_size)) == -100.0
+    touchdown = spec.replace(reward=RewardSpec("lander_shaping", {**spec.reward.params, "landing_speed": 0.5}))
+    assert reward_of(touchdown.reward, Transition(slow, 0, True, spec.frame_size)) == 100.0
+    assert reward_of(touchdown.reward, Transition(fast, 0, True, spec.frame_size)) == -100.0
     # Moving towards the pad, slowing down, earns a positive shaped reward; the main engine costs 0.3.
     falling = [upright(72.0, 20.0), upright(72.0, 21.0), upright(72.0, 21.9)]
     coast = reward_of(spec.reward, Transition(falling, 0, False, spec.frame_size))

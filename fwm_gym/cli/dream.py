@@ -61,8 +61,8 @@ def add(sub: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--keep",
         choices=("last", "best"),
-        default="best",
-        help="the agent saved: the last round's, or the one whose own real episodes of the budget scored best",
+        default=None,
+        help="the agent saved: the last round's, or the one whose own real episodes of the budget scored best (default: the recipe's: best, the lander's last)",
     )
     p.add_argument("--explore", type=probability, default=0.1, help="probability of a random real action")
     p.add_argument("--eval-episodes", type=int_at_least(0), default=5, help="real episodes scoring each round (not trained on)")

@@ -6,7 +6,8 @@ and then advances one imagined step at a time: it writes the request for the pre
 (:mod:`fwm_gym.world.constraints`: the pole's rigid link to the cart), appends it to the track,
 rebuilds the frame (Algorithm 2; a hinged body turns about its pivot, :mod:`fwm_gym.world.links`)
 and judges reward (:mod:`fwm_gym.world.rewards`), termination and safety on the new latent with the
-world spec's predicates. Nothing here knows Gymnasium.
+world spec's predicates, and coming to rest on the track's last steps (:mod:`fwm_gym.world.rest`).
+Nothing here knows Gymnasium.
 
 :func:`step_all` is the one batched step engine: the imagined envs (one world or a vector of
 them), the eval and fidelity rollouts, the safety shield and the dream loop's imagined world all
@@ -31,6 +32,7 @@ from fwm_gym.predict.base import Prediction, PredictionRequest, Predictor
 from fwm_gym.predict.guard import guarded
 from fwm_gym.world.constraints import apply_all, measure_all
 from fwm_gym.world.links import link_transforms, resolve_pivots
+from fwm_gym.world.rest import at_rest
 from fwm_gym.world.rewards import Transition, reward_of
 from fwm_gym.world.safety import is_safe, is_terminal
 from fwm_gym.world.spec import WorldSpec
@@ -179,8 +181,15 @@ class Imagination:
             frame, clipped = self.rebuilder.render(np.rint(xy - self.reference).astype(int), turns)
         latent = self.track.latest()
         terminated = is_terminal(self.world_spec, latent)
+        rest = self.world_spec.rest
+        rested = (
+            not terminated
+            and rest is not None
+            and at_rest(rest, self.track.names, self.track.xy, self.track.actions[:-1], latent, self.world_spec.frame_size)
+        )
+        terminated = terminated or rested
         recent = [dict(zip(self.track.names, map(tuple, z.tolist()))) for z in self.track.xy[-3:]]
-        reward = reward_of(self.world_spec.reward, Transition(recent, action, terminated, self.world_spec.frame_size))
+        reward = reward_of(self.world_spec.reward, Transition(recent, action, terminated, self.world_spec.frame_size, rested))
         return ImaginedStep(
             frame,
             latent,

@@ -75,13 +75,15 @@ round (chosen on tuning seeds; ``docs/lab/dream.md``)."""
 
 RECIPES: dict[str, dict[str, Any]] = {
     "default": {},
-    "lander": {"n_envs": 16, "imagined_steps": 16384, "horizon": 500, "anneal": True, "agent_kwargs": LANDER_PPO},
+    "lander": {"n_envs": 16, "imagined_steps": 16384, "horizon": 500, "anneal": True, "keep": "last", "agent_kwargs": LANDER_PPO},
 }
 """Named settings of the loop (:class:`DreamConfig`'s fields), which explicit settings override.
 ``default``: :class:`DreamConfig`'s own, chosen on the cart poles. ``lander``: rl-zoo's
 LunarLander PPO (:data:`~fwm_gym.training.agent.LANDER_PPO`: 16 envs, one 16,384-step update a
-round), imagined episodes of 500 steps, the learning rate and clip range annealed over the run
-(chosen on the pymunk lander's tuning seeds; ``docs/lab/dream.md``)."""
+round), imagined episodes of 500 steps, the learning rate and clip range annealed over the run,
+and the last round's agent kept (annealed, it is the one PPO settled on; the best-collected
+round's was worse in 5 of 6 tuning runs). Chosen on the pymunk lander's tuning seeds
+(``docs/lab/dream.md``)."""
 
 
 def recipe_settings(recipe: str, **settings: Any) -> dict[str, Any]:

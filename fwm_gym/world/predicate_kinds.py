@@ -1,4 +1,5 @@
-"""The shipped predicate kinds: ``pole_angle``, ``coord_range``, ``min_distance``, ``all_of``, ``any_of``, ``not``.
+"""The shipped predicate kinds: ``pole_angle``, ``heading_angle``, ``coord_range``, ``min_distance``, ``all_of``,
+``any_of``, ``not``.
 
 Each is a function registered with :func:`fwm_gym.world.predicates.predicate`, with a check of what its
 types do not say (an angle in range, a non-empty list). :mod:`fwm_gym.world.spec` imports this module,
@@ -30,6 +31,13 @@ def _check_pole_angle(params: Mapping[str, Any]) -> Iterator[tuple[str, str]]:
         yield "pivot_dy", f"expected a fraction of the frame height in [-1, 1], got {params['pivot_dy']!r}"
 
 
+def _check_heading_angle(params: Mapping[str, Any]) -> Iterator[tuple[str, str]]:
+    if params["object"] == params["heading"]:
+        yield "heading", f"expected a heading point other than the body, got {params['heading']!r} twice"
+    if not 0 < params["max_abs_angle"] <= math.pi:
+        yield "max_abs_angle", f"expected an angle in (0, pi] radians, got {params['max_abs_angle']!r}"
+
+
 def _check_coord_range(params: Mapping[str, Any]) -> Iterator[tuple[str, str]]:
     low, high = params.get("low", -math.inf), params.get("high", math.inf)
     if not low < high:
@@ -58,6 +66,13 @@ def _pole_upright(
 ) -> bool:
     """The pole leans less than ``max_abs_angle`` radians from the vertical (see :func:`pole_angle`)."""
     return abs(pole_angle(latent, cart, pole, frame_size, pivot_dy)) < max_abs_angle
+
+
+@predicate("heading_angle", _check_heading_angle)
+def _heading_upright(latent: Latent, frame_size: tuple[int, int], *, object: ObjectName, heading: ObjectName, max_abs_angle: float) -> bool:
+    """A free body (the lander) leans less than ``max_abs_angle`` radians: its ``heading`` point
+    (:mod:`fwm_gym.world.headings`) lies within that angle of straight above its centroid."""
+    return abs(pole_angle(latent, object, heading, frame_size)) < max_abs_angle
 
 
 @predicate("coord_range", _check_coord_range)

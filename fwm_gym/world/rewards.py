@@ -48,14 +48,18 @@ class Transition:
         latents: the episode's latest latents, oldest first, ending with the step's new latent:
             the last three where the episode has them (the reset frames' latents count).
         action: the action taken.
-        terminated: whether the step ends the episode (the spec's termination predicate failed).
+        terminated: whether the step ends the episode (the spec's termination predicate
+            failed, or its body came to rest).
         frame_size: ``(height, width)`` of the frame the latents are in pixels of.
+        rested: whether the step ends it because the spec's body came to rest
+            (:mod:`fwm_gym.world.rest`).
     """
 
     latents: Sequence[Latent]
     action: Any
     terminated: bool
     frame_size: tuple[int, int]
+    rested: bool = False
 
 
 @dataclass(frozen=True)
@@ -197,9 +201,10 @@ def _lander(
 
     ``shaping_t - shaping_{t-1}`` (:func:`lander_shaping`; 0 on a step with fewer than three
     latents, as Gymnasium's first step) minus ``action_costs[action]`` (fuel). On a terminating
-    step the reward is ``+landing_bonus`` when the centroid reached the ground (``y / height >=
-    ground_y``) at a speed (state units) below ``landing_speed``, else ``-crash_penalty``
-    (a crash, or leaving the frame), as Gymnasium's ``+100`` / ``-100``. The lander's angle is in
+    step the reward is ``+landing_bonus`` when the lander came to rest (the spec's ``rest``,
+    Gymnasium's rule) or when the centroid reached the ground (``y / height >= ground_y``) at a
+    speed (state units) below ``landing_speed`` (``0``: never, only resting lands), else
+    ``-crash_penalty`` (a crash, or leaving the frame), as Gymnasium's ``+100`` / ``-100``. The lander's angle is in
     the shaping where the spec gives it a ``heading`` point; its leg contacts are not in the
     latent, so their terms are left out.
     """
@@ -221,7 +226,7 @@ def _lander(
     if transition.terminated:
         x, y = latents[-1][object]
         speed = -lander_shaping(latents[-2:], fs, **{**shape, "distance_weight": 0.0, "speed_weight": 1.0, "heading": None})
-        landed = y / fs[0] >= ground_y and speed < landing_speed and 0.0 < x < fs[1]
+        landed = transition.rested or (y / fs[0] >= ground_y and speed < landing_speed and 0.0 < x < fs[1])
         return landing_bonus if landed else -crash_penalty
     reward = lander_shaping(latents, fs, **shape) - lander_shaping(latents[:-1], fs, **shape) if len(latents) >= 3 else 0.0
     if action_costs:

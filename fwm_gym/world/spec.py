@@ -41,6 +41,7 @@ from fwm_gym.world.json_values import FieldError, brief, check_depth
 from fwm_gym.world.links import Pivot, check_pivots
 from fwm_gym.world.predicates import Axis, PredicateSpec, check_objects, parse_value
 from fwm_gym.world.regions import StaticSpec, check_crop, check_point, check_statics
+from fwm_gym.world.rest import RestSpec, check_rest
 from fwm_gym.world.rewards import RewardSpec, check_reward_objects
 from fwm_gym.world.spec_fields import LIMITS, named_colors, rgb
 
@@ -201,6 +202,8 @@ class WorldSpec:
             resized to ``frame_size`` (:mod:`fwm_gym.world.regions`); ``None``: the whole frame.
         static: static objects (walls, bricks): segmented so that their pixels belong to no
             moving object, never in the latent (:class:`~fwm_gym.world.regions.StaticSpec`).
+        rest: the episode also ends when a body has come to rest, over its last steps
+            (:class:`~fwm_gym.world.rest.RestSpec`: the lander's +100); ``None``: never.
     """
 
     name: str
@@ -218,6 +221,7 @@ class WorldSpec:
     constraints: tuple[RigidLink, ...] = ()
     crop: tuple[int, int, int, int] | None = None
     static: tuple[StaticSpec, ...] = ()
+    rest: RestSpec | None = None
 
     def __post_init__(self) -> None:
         side = LIMITS["frame_side"]
@@ -256,6 +260,8 @@ class WorldSpec:
         if self.termination is not None:
             check_objects(self.termination, names, "termination")
         check_reward_objects(self.reward, names, "reward")
+        if self.rest is not None:
+            check_rest(self.rest, names)
         for param, problem in _REWARD_CHECKS.get(self.reward.kind, _no_check)(self.reward.params):
             raise FieldError(f"reward.params.{param}", problem)
         object.__setattr__(self, "constraints", tuple(self.constraints))
