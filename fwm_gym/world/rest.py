@@ -42,7 +42,8 @@ class RestSpec:
         object: the body that comes to rest.
         steps: consecutive steps it must stay still (Gymnasium's lander: 10).
         motion: px a step its centroid may move and still count as still (> 0).
-        actions: the actions that let it rest (the lander's engines off: ``[0]``); empty: any.
+        actions: the (discrete) actions that let it rest (the lander's main engine off: ``[0, 1, 3]``);
+            empty: any.
         where: a predicate that must hold on the newest latent (``None``: anywhere).
     """
 
