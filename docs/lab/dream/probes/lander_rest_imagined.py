@@ -14,26 +14,11 @@ import sys
 from collections import Counter
 
 import numpy as np
-import torch
 
-from fwm_gym.training.agent import RealAgent
-from fwm_gym.training.dream import DreamConfig, _collect
-from fwm_gym.training.ensemble import Ensemble
-from fwm_gym.training.real import Experience, real_env
 from fwm_gym.training.surrogate import DreamVecEnv
-from fwm_gym.world.worlds import get_world
+from _lander_fit import fitted
 
-torch.set_num_threads(1)
-agent = RealAgent(sys.argv[1])
-w = get_world("lunar_lander")
-spec, m = w.world_spec, w.world_spec.history
-env = real_env(w.name, agent.observe)
-exp, rng = Experience(w.name), np.random.default_rng(0)
-_collect(env, exp, lambda o: int(rng.integers(4)), 5000, 1.0, rng, 70000)
-_collect(env, exp, agent.act, 15000, 0.0, rng, 71000)
-cfg = DreamConfig()
-ens = Ensemble(spec, m, 4, cfg.members, cfg.gradient_steps, cfg.refit_steps)
-ens.fit(exp.windows(m), 0)
+agent, spec, m, env, exp, rng, ens = fitted(sys.argv[1])
 h = spec.frame_size[0]
 standing = [
     s for s in exp.starts(m) if len(s[0]) == m and s[0][-1, 0, 1] / h >= 0.68 and (np.linalg.norm(np.diff(s[0][:, 0], axis=0), axis=1) < 0.05).all()

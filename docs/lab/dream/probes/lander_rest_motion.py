@@ -13,26 +13,11 @@ python docs/lab/dream/probes/lander_rest_motion.py AGENT_DIR
 import sys
 
 import numpy as np
-import torch
 
 from fwm_gym.predict.base import PredictionRequest
-from fwm_gym.training.agent import RealAgent
-from fwm_gym.training.dream import DreamConfig, _collect
-from fwm_gym.training.ensemble import Ensemble
-from fwm_gym.training.real import Experience, real_env
-from fwm_gym.world.worlds import get_world
+from _lander_fit import fitted
 
-torch.set_num_threads(1)
-agent = RealAgent(sys.argv[1])
-w = get_world("lunar_lander")
-spec, m = w.world_spec, w.world_spec.history
-env = real_env(w.name, agent.observe)
-exp, rng = Experience(w.name), np.random.default_rng(0)
-_collect(env, exp, lambda o: int(rng.integers(4)), 5000, 1.0, rng, 70000)
-_collect(env, exp, agent.act, 15000, 0.0, rng, 71000)
-cfg = DreamConfig()
-ens = Ensemble(spec, m, 4, cfg.members, cfg.gradient_steps, cfg.refit_steps)
-ens.fit(exp.windows(m), 0)
+agent, spec, m, env, exp, rng, ens = fitted(sys.argv[1])
 h = spec.frame_size[0]
 starts = exp.starts(m)
 ground, air = [], []
