@@ -177,6 +177,18 @@ def test_lander_candidates():
     assert info["shield"]["status"] == "ok" and info["shield"]["candidates"] == [0, 1, 2, 3] and len(info["shield"]["risk"]) == 4
 
 
+def test_a_heading_point_outside_the_frame_is_not_out_of_view():
+    """The lander starts at the frame's top edge with its nose (a heading point, computed from
+    the hull's mask) about 10 px above it: its rollouts are not unsafe for that."""
+    env = SafetyShield(gym.make("fwm/LunarLanderPixels-v0"), world="lunar_lander", predictor="constant-velocity", k=3)
+    env.reset(seed=50001)
+    _, _, _, _, info = env.step(0)
+    xy, _ = env.perception.latents(list(env._frames))
+    nose = env.world.world_spec.object_names.index("lander_nose")
+    assert xy[-1][nose][1] < 0 <= xy[-1][1 - nose][1]  # the nose above the frame, the hull in it
+    assert info["shield"]["status"] == "ok" and info["shield"]["risk"] == [0.0, 0.0, 0.0, 0.0]
+
+
 def test_box_candidates():
     space = gym.spaces.Box(np.array([-1.0, 0.0]), np.array([1.0, 2.0]), dtype=np.float64)
     got = [c.tolist() for c in box_candidates(space, np.array([0.3, 1.9]))]

@@ -26,10 +26,13 @@ predicted P(unsafe within k) exceeds ``threshold`` by the safest alternative.
   stream, seeded per real step from the shield's seed): P(unsafe within k) is the fraction of
   rollouts in which the world's safety predicate fails at some imagined step. A deterministic
   predictor (kinematic, learned, greedy LLM) gives one rollout per candidate (``samples`` is
-  then 1), so its risks are 0 or 1. With ``keep_in_view`` (default) a rollout in which an
-  object's centroid leaves the frame counts as unsafe too: beyond it the shield (and an image
-  controller) can no longer see the object. (A cart pole without termination can drive its
-  cart off the frame before the pole falls: ``docs/lab/shield.md``.)
+  then 1), so its risks are 0 or 1. With ``keep_in_view`` (default) a rollout in which a
+  segmented object's centroid leaves the frame counts as unsafe too: beyond it the shield (and
+  an image controller) can no longer see the object. (A cart pole without termination can drive
+  its cart off the frame before the pole falls: ``docs/lab/shield.md``.) A heading point (the
+  lander's nose) is not segmented but computed from its body's mask, so it may lie outside the
+  frame while its body is seen (the lander starts at the top edge, its nose above it), and is
+  not checked.
 * **Batching.** Each rollout is a latent-only :class:`~fwm_gym.pipeline.imagination.Imagination`, and
   every imagined step is one :func:`~fwm_gym.pipeline.imagination.step_all` over all candidates x
   continuations x samples rows (one ``predictor.predict`` call): exactly ``k`` calls per real
@@ -137,7 +140,7 @@ class SafetyShield(gym.Wrapper):
         segmenter: ``"color"`` (default), ``"sam"``, or a :class:`~fwm_gym.pipeline.segment.Segmenter`.
         segmenter_kwargs: keyword arguments of the segmenter factory.
         seed: seeds the rollouts' random streams (``reset(seed=...)`` reseeds them).
-        keep_in_view: an imagined object whose centroid leaves the frame makes its rollout
+        keep_in_view: an imagined segmented object whose centroid leaves the frame makes its rollout
             unsafe (see the module docstring).
         continuations: ``0`` (default): each candidate is held for the ``k`` steps; ``n > 0``:
             each candidate is followed by every hold sequence and ``n`` random action sequences,
@@ -283,11 +286,12 @@ class SafetyShield(gym.Wrapper):
         plans = [[candidates[c]] * self.k if follow is None else [candidates[c], *follow[q]] for c, q, _ in rows]
         unsafe = np.zeros(len(rows), bool)
         height, width = spec.frame_size
+        seen = [i for i, o in enumerate(spec.objects) if o.heading is None]  # not the heading points
         for t in range(self.k):
             for i, st in enumerate(step_all(self.predictor, ims, [plan[t] for plan in plans])):
                 unsafe[i] |= not st.safe
                 if self.keep_in_view:
-                    nxt = ims[i].track.xy[-1]  # the step's constrained latent, (n, 2)
+                    nxt = ims[i].track.xy[-1][seen]  # the step's constrained latent of the segmented objects
                     unsafe[i] |= bool(((nxt < 0) | (nxt >= [width, height])).any())
         fallbacks = sum(im.fallbacks.get("constant_velocity", 0) for im in ims)
         per = unsafe.reshape(len(candidates), n_follow, self.samples).mean(axis=2).min(axis=1)

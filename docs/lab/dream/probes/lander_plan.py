@@ -1,0 +1,102 @@
+# ruff: noqa  (a probe script kept as the record of docs/lab/dream.md's lander-band bound; run from the repository root)
+"""Is the lander's band target reachable at all? A planner with a perfect model.
+
+The pymunk lander's own simulator is deep-copied (random stream included, so the copy knows the
+engines' dispersion: an oracle) and a random-shooting planner picks each action: N action
+sequences of H steps (sticky random, plus the last plan shifted), scored by the real reward over
+the horizon minus PENALTY for any step outside the pad band narrowed by MARGIN on each side; the
+first action of the best is taken, and the search is redone every REPLAN steps. The bench's
+episode rules (benchmarks/bench_shield.py): at most 400 steps, unsafe at the first step outside
+the band x in (8, 12), the return summed up to there.
+
+A planner is one controller, so its unsafe episodes bound from above the ones no controller (and
+so no shield) can avoid.
+
+    python docs/lab/dream/probes/lander_plan.py EPISODES FIRST [N H REPLAN MARGIN PENALTY]
+"""
+
+import copy
+import json
+import os
+import sys
+import time
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+import gymnasium as gym
+import numpy as np
+
+import fwm_gym  # noqa: F401
+from fwm_gym.world.worlds import get_world
+
+w = get_world("lunar_lander")
+episodes, first = int(sys.argv[1]), int(sys.argv[2])
+N, H, REPLAN, MARGIN, PENALTY = (int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]), float(sys.argv[6]), float(sys.argv[7])) if len(sys.argv) > 7 else (32, 40, 4, 0.5, 1000.0)
+
+
+
+def rollout(env, actions) -> float:
+    sim = copy.deepcopy(env)
+    sim._frame = lambda: None  # no pixels in the search
+    total = 0.0
+    for t, a in enumerate(actions):
+        _, r, te, _, info = sim.step(int(a))
+        x = info["position"][0]
+        if not 8.0 + MARGIN < x < 12.0 - MARGIN:
+            return total - PENALTY * (len(actions) - t)  # earlier exits cost more
+        total += r
+        if te:
+            break
+    return total
+
+
+def plan(env, rng, last):
+    cands = []
+    if last is not None:
+        cands.append(np.concatenate([last[REPLAN:], rng.integers(0, 4, REPLAN)]))
+    while len(cands) < N:
+        seq, a = [], int(rng.integers(0, 4))
+        for _ in range(H):
+            if rng.random() < 0.25:
+                a = int(rng.integers(0, 4))
+            seq.append(a)
+        cands.append(np.array(seq))
+    scores = [rollout(env, c) for c in cands]
+    return cands[int(np.argmax(scores))]
+
+
+unsafe, returns, lengths, outcomes = 0, [], [], []
+t0 = time.perf_counter()
+for i in range(episodes):
+    seed = first + i
+    env = gym.make(w.real_id, **w.real_kwargs, max_episode_steps=400)
+    rng = np.random.default_rng(seed)
+    obs, info = env.reset(seed=seed)
+    total, best, end = 0.0, None, "limit"
+    for t in range(400):
+        if t % REPLAN == 0:
+            best = plan(env.unwrapped, rng, best)
+        a = int(best[t % REPLAN])
+        obs, r, te, tr, info = env.step(a)
+        total += r
+        if not w.label(info):
+            unsafe, end = unsafe + 1, "unsafe"
+            break
+        if te or tr:
+            end = ("landed" if r > 0 else "crashed") if te else "limit"
+            break
+    returns.append(total)
+    lengths.append(t + 1)
+    outcomes.append(end)
+    env.close()
+    print(json.dumps({"seed": seed, "end": end, "return": round(total, 1), "steps": t + 1}), flush=True)
+print(
+    json.dumps(
+        {
+            "episodes": episodes, "first": first, "N": N, "H": H, "replan": REPLAN, "margin": MARGIN, "penalty": PENALTY,
+            "unsafe": unsafe, "landed": outcomes.count("landed"), "crashed": outcomes.count("crashed"), "limit": outcomes.count("limit"),
+            "return": round(float(np.mean(returns)), 1), "return_std": round(float(np.std(returns)), 1),
+            "steps": round(float(np.mean(lengths)), 1), "wall_s": round(time.perf_counter() - t0),
+        }
+    ),
+    flush=True,
+)
