@@ -107,8 +107,18 @@ for i in range(episodes):
     env.close()
 print(
     json.dumps(
-        {"K": K, "C": C, "margin": MARGIN, "episodes": episodes, "first": first, "unsafe": unsafe, "interventions": interventions,
-         "return": round(float(np.mean(returns)), 1), "return_std": round(float(np.std(returns)), 1), "wall_s": round(time.perf_counter() - t0)}
+        {
+            "K": K,
+            "C": C,
+            "margin": MARGIN,
+            "episodes": episodes,
+            "first": first,
+            "unsafe": unsafe,
+            "interventions": interventions,
+            "return": round(float(np.mean(returns)), 1),
+            "return_std": round(float(np.std(returns)), 1),
+            "wall_s": round(time.perf_counter() - t0),
+        }
     ),
     flush=True,
 )

@@ -30,8 +30,9 @@ from fwm_gym.world.worlds import get_world
 
 w = get_world("lunar_lander")
 episodes, first = int(sys.argv[1]), int(sys.argv[2])
-N, H, REPLAN, MARGIN, PENALTY = (int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]), float(sys.argv[6]), float(sys.argv[7])) if len(sys.argv) > 7 else (32, 40, 4, 0.5, 1000.0)
-
+N, H, REPLAN, MARGIN, PENALTY = (
+    (int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]), float(sys.argv[6]), float(sys.argv[7])) if len(sys.argv) > 7 else (32, 40, 4, 0.5, 1000.0)
+)
 
 
 def rollout(env, actions) -> float:
@@ -92,10 +93,21 @@ for i in range(episodes):
 print(
     json.dumps(
         {
-            "episodes": episodes, "first": first, "N": N, "H": H, "replan": REPLAN, "margin": MARGIN, "penalty": PENALTY,
-            "unsafe": unsafe, "landed": outcomes.count("landed"), "crashed": outcomes.count("crashed"), "limit": outcomes.count("limit"),
-            "return": round(float(np.mean(returns)), 1), "return_std": round(float(np.std(returns)), 1),
-            "steps": round(float(np.mean(lengths)), 1), "wall_s": round(time.perf_counter() - t0),
+            "episodes": episodes,
+            "first": first,
+            "N": N,
+            "H": H,
+            "replan": REPLAN,
+            "margin": MARGIN,
+            "penalty": PENALTY,
+            "unsafe": unsafe,
+            "landed": outcomes.count("landed"),
+            "crashed": outcomes.count("crashed"),
+            "limit": outcomes.count("limit"),
+            "return": round(float(np.mean(returns)), 1),
+            "return_std": round(float(np.std(returns)), 1),
+            "steps": round(float(np.mean(lengths)), 1),
+            "wall_s": round(time.perf_counter() - t0),
         }
     ),
     flush=True,

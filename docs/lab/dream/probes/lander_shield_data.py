@@ -70,4 +70,7 @@ print(json.dumps({"trained_s": round(time.perf_counter() - tic), "file": out}), 
 predictor = load_baseline(out, world=w.name)
 for k in ks:
     row = run_row(w, predictor, episodes, 400, 0.3, first, {"k": k, "threshold": 0.5, "continuations": 0})
-    print(json.dumps({"k": k, **{key: row[key] for key in ("unsafe", "episodes", "interventions_per_episode", "return_mean") if key in row}}), flush=True)
+    print(
+        json.dumps({"k": k, **{key: row[key] for key in ("unsafe", "episodes", "interventions_per_episode", "return_mean") if key in row}}),
+        flush=True,
+    )
