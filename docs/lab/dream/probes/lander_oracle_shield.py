@@ -4,17 +4,19 @@
 The bench's noisy image controller (noise 0.3) drives the pymunk lander; before each real step
 the real simulator is deep-copied (random stream included: a perfect model) and each of the four
 actions is imagined for K steps: taken once, then followed by each held action and by C sticky
-random sequences (drawn per real step, the same for every candidate), as
-``SafetyShield(continuations=C)`` does. A candidate is unsafe when every one of its continuations
-leaves the band narrowed by MARGIN or crashes; the proposed action is replaced by the first safe candidate
-when it is unsafe and some candidate is safe. Bench rules: at most 400 steps, unsafe at the first
-step outside x in (8, 12), the return summed up to there. C = 0 is probe3.py's held candidates.
+random sequences (drawn per real step, the same for every candidate), like
+``SafetyShield(continuations=C)`` (whose random sequences are not sticky). With BACKUP = 0 a
+candidate is unsafe when every one of its continuations leaves the band narrowed by MARGIN or
+crashes, and the proposed action is replaced by the first safe candidate when it is unsafe and
+some candidate is safe. Bench rules: at most 400 steps, unsafe at the first step outside
+x in (8, 12), the return summed up to there.
 
 With BACKUP = 1 the proposed action stands while one of its ways on stays inside the band
-itself (and does not crash) for K steps; otherwise the shield takes the first action of the way
-of the best score over every candidate (the reward over the horizon, less PENALTY a step after
-leaving the band narrowed by MARGIN or crashing: lander_plan.py's planner). The way taken is kept
-as a backup plan: its tail, extended by each held action, is one more continuation the next step.
+narrowed by MARGIN (and does not crash) for K steps; otherwise the shield takes the first action
+of the way of the best score over every candidate (the reward over the horizon, less PENALTY a
+step after leaving the narrowed band or crashing: lander_plan.py's planner). The way taken is
+kept as a backup plan: its tail, extended by each held action, gives four more continuations
+the next step.
 
     python docs/lab/dream/probes/lander_oracle_shield.py K C MARGIN EPISODES FIRST [BACKUP]
 """

@@ -2,13 +2,14 @@
 """Does the shield's MLP see where a held action takes the lander? Its imagined x against the
 simulator's, on the states a shielded episode visits.
 
-The bench's noisy controller (noise 0.3) drives tuning episodes FIRST.. of the pymunk lander
-through a SafetyShield with the bench's MLP (benchmarks/bench_shield.py's file, trained on seed
-0's 40 x 100 real steps) and each action held for K steps. Every EVERY real steps, the shield's
-own imagined rollouts (the latent of each held action, K steps on) are compared with the real
-simulator deep-copied and stepped with the same held action: the lander's x after K steps, and
-whether the rollout leaves the band (the spec's predicate; real: the band x in (8, 12)). The
-same for constant velocity (which ignores the action).
+The bench's noisy controller (noise 0.3) drives EPISODES tuning episodes from FIRST of the
+pymunk lander, stepped through a SafetyShield that never intervenes (constant velocity, k = 1)
+so that it keeps the segmented frames and actions as a shield does. Every EVERY real steps, each
+model (the MLP file, e.g. the one benchmarks/bench_shield.py trained on seed 0's 40 x 100 real
+steps; and constant velocity, which ignores the action) imagines each action held for K steps
+from those frames, and the real simulator, deep-copied, is stepped with the same held action:
+the lander's x after K steps, and whether the rollout leaves the band (the spec's predicate;
+real: the band x in (8, 12)).
 
     python docs/lab/dream/probes/lander_shield_model.py MLP_FILE K EVERY EPISODES FIRST
 """
