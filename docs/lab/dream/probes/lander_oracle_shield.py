@@ -21,21 +21,18 @@ the next step.
     python docs/lab/dream/probes/lander_oracle_shield.py K C MARGIN EPISODES FIRST [BACKUP]
 """
 
-import copy
 import json
 import os
 import sys
 import time
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
-import gymnasium as gym
 import numpy as np
 
 import fwm_gym  # noqa: F401
+from _lander_episode import blind_copy, episode, sticky, w
 from fwm_gym.experiments.data import make_controller
-from fwm_gym.world.worlds import get_world
 
-w = get_world("lunar_lander")
 K, C, MARGIN, episodes, first = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
 BACKUP = len(sys.argv) > 6 and sys.argv[6] == "1"
 PENALTY = 1000.0
@@ -44,8 +41,7 @@ PENALTY = 1000.0
 def look(env, first_action, rest, margin) -> tuple[bool, float]:
     """Whether the way leaves the band narrowed by ``margin`` (or crashes), and its score: the
     reward over the horizon, less PENALTY a step for the steps left after leaving."""
-    sim = copy.deepcopy(env)
-    sim._frame = lambda: None  # no pixels in the look-ahead
+    sim = blind_copy(env)
     total, seq = 0.0, (first_action, *rest)
     for t, a in enumerate(seq):
         _, r, te, _, info = sim.step(int(a))
@@ -61,52 +57,38 @@ def exits(env, first_action, rest) -> bool:
     return look(env, first_action, rest, MARGIN)[0]
 
 
-def sticky(rng, n):
-    seq, a = [], int(rng.integers(0, 4))
-    for _ in range(n):
-        if rng.random() < 0.25:
-            a = int(rng.integers(0, 4))
-        seq.append(a)
-    return seq
-
-
 unsafe, returns, interventions, t0 = 0, [], 0, time.perf_counter()
 for i in range(episodes):
     seed = first + i
-    env = gym.make(w.real_id, **w.real_kwargs, max_episode_steps=400)
     ctrl = make_controller(w, seed=seed, noise=0.3)
     rng = np.random.default_rng(seed)
-    obs, info = env.reset(seed=seed)
-    total, plan, end = 0.0, None, "limit"
-    for t in range(400):
+    plan = None
+
+    def choose(env, obs, t):
+        global plan, interventions
         a = ctrl(obs)
         conts = [[h] * (K - 1) for h in range(4)] + [sticky(rng, K - 1) for _ in range(C)]
         if not BACKUP:
-            risky = [all(exits(env.unwrapped, c, rest) for rest in conts) for c in range(4)]
+            risky = [all(exits(env, c, rest) for rest in conts) for c in range(4)]
             if risky[a] and not all(risky):
                 a, interventions = risky.index(False), interventions + 1
-        else:
-            if plan is not None and len(plan) > 1:
-                conts = [list(plan[1:]) + [h] * (K - len(plan)) for h in range(4)] + conts
-            # The proposed action stands while one of its ways on stays in the narrowed band.
-            mine = next((rest for rest in conts if not look(env.unwrapped, a, rest, MARGIN)[0]), None)
-            if mine is not None:
-                plan = list(mine)  # the way on after this step, its next action first
-            else:  # none does: the way of the best score (band narrowed by MARGIN), as the planner
-                score, c, rest = max(((look(env.unwrapped, c, rest, MARGIN)[1], c, rest) for c in range(4) for rest in conts), key=lambda x: x[0])
-                plan, interventions = list(rest), interventions + (c != a)
-                a = c
-        obs, r, te, tr, info = env.step(a)
-        total += r
-        if not w.label(info):
-            unsafe, end = unsafe + 1, "unsafe"
-            break
-        if te or tr:
-            end = ("landed" if r > 0 else "crashed") if te else "limit"
-            break
+            return a
+        if plan is not None and len(plan) > 1:
+            conts = [list(plan[1:]) + [h] * (K - len(plan)) for h in range(4)] + conts
+        # The proposed action stands while one of its ways on stays in the narrowed band.
+        mine = next((rest for rest in conts if not look(env, a, rest, MARGIN)[0]), None)
+        if mine is not None:
+            plan = list(mine)  # the way on after this step, its next action first
+            return a
+        # None does: the way of the best score (band narrowed by MARGIN), as the planner.
+        _, c, rest = max(((look(env, c, rest, MARGIN)[1], c, rest) for c in range(4) for rest in conts), key=lambda x: x[0])
+        plan, interventions = list(rest), interventions + (c != a)
+        return c
+
+    end, total, steps = episode(seed, choose)
+    unsafe += end == "unsafe"
     returns.append(total)
-    print(json.dumps({"seed": seed, "end": end, "return": round(total, 1), "steps": t + 1}), flush=True)
-    env.close()
+    print(json.dumps({"seed": seed, "end": end, "return": round(total, 1), "steps": steps}), flush=True)
 print(
     json.dumps(
         {

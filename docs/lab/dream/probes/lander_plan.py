@@ -15,20 +15,17 @@ so no shield) can avoid.
     python docs/lab/dream/probes/lander_plan.py EPISODES FIRST [N H REPLAN MARGIN PENALTY]
 """
 
-import copy
 import json
 import os
 import sys
 import time
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
-import gymnasium as gym
 import numpy as np
 
 import fwm_gym  # noqa: F401
-from fwm_gym.world.worlds import get_world
+from _lander_episode import blind_copy, episode, sticky, w
 
-w = get_world("lunar_lander")
 episodes, first = int(sys.argv[1]), int(sys.argv[2])
 N, H, REPLAN, MARGIN, PENALTY = (
     (int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]), float(sys.argv[6]), float(sys.argv[7])) if len(sys.argv) > 7 else (32, 40, 4, 0.5, 1000.0)
@@ -36,8 +33,7 @@ N, H, REPLAN, MARGIN, PENALTY = (
 
 
 def rollout(env, actions) -> float:
-    sim = copy.deepcopy(env)
-    sim._frame = lambda: None  # no pixels in the search
+    sim = blind_copy(env)
     total = 0.0
     for t, a in enumerate(actions):
         _, r, te, _, info = sim.step(int(a))
@@ -55,12 +51,7 @@ def plan(env, rng, last):
     if last is not None:
         cands.append(np.concatenate([last[REPLAN:], rng.integers(0, 4, REPLAN)]))
     while len(cands) < N:
-        seq, a = [], int(rng.integers(0, 4))
-        for _ in range(H):
-            if rng.random() < 0.25:
-                a = int(rng.integers(0, 4))
-            seq.append(a)
-        cands.append(np.array(seq))
+        cands.append(np.array(sticky(rng, H)))
     scores = [rollout(env, c) for c in cands]
     return cands[int(np.argmax(scores))]
 
@@ -69,27 +60,21 @@ unsafe, returns, lengths, outcomes = 0, [], [], []
 t0 = time.perf_counter()
 for i in range(episodes):
     seed = first + i
-    env = gym.make(w.real_id, **w.real_kwargs, max_episode_steps=400)
     rng = np.random.default_rng(seed)
-    obs, info = env.reset(seed=seed)
-    total, best, end = 0.0, None, "limit"
-    for t in range(400):
+    best = None
+
+    def choose(env, obs, t):
+        global best
         if t % REPLAN == 0:
-            best = plan(env.unwrapped, rng, best)
-        a = int(best[t % REPLAN])
-        obs, r, te, tr, info = env.step(a)
-        total += r
-        if not w.label(info):
-            unsafe, end = unsafe + 1, "unsafe"
-            break
-        if te or tr:
-            end = ("landed" if r > 0 else "crashed") if te else "limit"
-            break
+            best = plan(env, rng, best)
+        return int(best[t % REPLAN])
+
+    end, total, steps = episode(seed, choose)
+    unsafe += end == "unsafe"
     returns.append(total)
-    lengths.append(t + 1)
+    lengths.append(steps)
     outcomes.append(end)
-    env.close()
-    print(json.dumps({"seed": seed, "end": end, "return": round(total, 1), "steps": t + 1}), flush=True)
+    print(json.dumps({"seed": seed, "end": end, "return": round(total, 1), "steps": steps}), flush=True)
 print(
     json.dumps(
         {
