@@ -225,7 +225,8 @@ def _lander(
     }
     if transition.terminated:
         x, y = latents[-1][object]
-        speed = -lander_shaping(latents[-2:], fs, **{**shape, "distance_weight": 0.0, "speed_weight": 1.0, "heading": None})
+        speed_only: dict[str, Any] = {**shape, "distance_weight": 0.0, "speed_weight": 1.0, "heading": None}
+        speed = -lander_shaping(latents[-2:], fs, **speed_only)
         landed = transition.rested or (y / fs[0] >= ground_y and speed < landing_speed and 0.0 < x < fs[1])
         return landing_bonus if landed else -crash_penalty
     reward = lander_shaping(latents, fs, **shape) - lander_shaping(latents[:-1], fs, **shape) if len(latents) >= 3 else 0.0

@@ -270,7 +270,7 @@ class ColorSegmenter:
         n, comp, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
         keep = np.zeros(n, bool)
         keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= cfg.min_pixels
-        return keep[comp]
+        return keep[np.asarray(comp)]
 
     def _extent(self, core: np.ndarray, member: np.ndarray) -> np.ndarray:
         k = 2 * self.config.edge_px + 1

@@ -100,7 +100,7 @@ def _load(kind: str, ref: str, device: str, dtype: str):
             built = None  # an unused fp32 model goes before the narrower copy is read (peak memory)
             model = AutoModelForCausalLM.from_pretrained(embedded.ensure_weights(folder, gguf, dtype), dtype=getattr(torch, dtype))
     if device != "cpu":
-        model = model.to(device)  # type: ignore[arg-type]  # transformers types .to oddly
+        model = model.to(device)
     model.eval()
     name = "the embedded Gemma 3 270M" if kind == "embedded" else ref
     logger.info("Loaded %s (%s) on %s in %s in %.1f s", name, type(model).__name__, device, dtype, time.perf_counter() - t)
