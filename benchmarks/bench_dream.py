@@ -130,7 +130,7 @@ def table(rows: list[dict[str, Any]], reach: float) -> str:
     return head + "\n".join(lines) + "\n"
 
 
-def main() -> None:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--worlds", default="cartpole,gym_cartpole")
     p.add_argument("--seeds", default="500,501,502", help="reported seeds (docs/lab/dream.md lists the seeds choices were made on)")
@@ -141,6 +141,9 @@ def main() -> None:
     p.add_argument("--imagined-steps", type=int, default=None, help="default: the recipe's")
     p.add_argument("--members", type=int, default=1)
     p.add_argument("--penalty", type=float, default=0.0)
+    p.add_argument(
+        "--rollout", type=int, default=None, help="the dream's world model also trains on its own rollouts of this many steps (default: the recipe's)"
+    )
     p.add_argument("--gamma", type=float, default=None, help="PPO's discount, in both arms (default: the recipe's, else 0.995)")
     p.add_argument("--lr", type=float, default=None, help="PPO's learning rate, in both arms (default: the recipe's, else 3e-4)")
     p.add_argument(
@@ -164,7 +167,11 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, default=Path("runs/bench_dream"))
     p.add_argument("--table-only", action="store_true", help="rewrite dream.md from the rows in --out/dream.json, running nothing")
-    a = p.parse_args()
+    return p
+
+
+def main() -> None:
+    a = _parser().parse_args()
     torch.set_num_threads(a.threads)
     a.out.mkdir(parents=True, exist_ok=True)
     store = a.out / "dream.json"
@@ -182,7 +189,7 @@ def main() -> None:
         for seed in (int(s) for s in a.seeds.split(",")):
             run_dir = a.out / "runs" / f"{world}_seed{seed}"
             tic = time.perf_counter()
-            given = {"imagined_steps": a.imagined_steps, "members": a.members, "penalty": a.penalty, "eval_episodes": a.curve_episodes,
+            given = {"imagined_steps": a.imagined_steps, "members": a.members, "penalty": a.penalty, "rollout": a.rollout, "eval_episodes": a.curve_episodes,
                      "observe": a.observe, "anneal": a.anneal, "horizon": a.horizon, "first_share": a.first_share, "freeze_norm": a.freeze_norm,
                      "keep": a.keep, "n_envs": a.n_envs, "agent_kwargs": {k: v for k, v in (("gamma", a.gamma), ("learning_rate", a.lr)) if v is not None}}  # fmt: skip
             given = {k: v for k, v in given.items() if v is not None}

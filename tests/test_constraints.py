@@ -15,7 +15,7 @@ import fwm_gym  # noqa: F401  (registers the ids)
 from fwm_gym.pipeline.imagination import Imagination
 from fwm_gym.pipeline.segment import Segmentation
 from fwm_gym.predict import Prediction, PredictionRequest
-from fwm_gym.predict.learned import CentroidMLP, LearnedPredictor, load_baseline, save_baseline, train_baseline
+from fwm_gym.predict.learned import CentroidMLP, LearnedPredictor, _features, _features_torch, load_baseline, save_baseline, train_baseline
 from fwm_gym.world.constraints import RigidLink
 from fwm_gym.world.spec import WorldSpec, load_spec
 from fwm_gym.world.worlds import get_world
@@ -155,3 +155,35 @@ def test_the_mlp_sees_the_lean_and_old_models_still_load(tmp_path):
         CentroidMLP(4, 2, 2, features=3)
     req = PredictionRequest.for_world(spec, test.latents[0][:5], list(test.actions[0][:5]))
     assert np.isfinite(loaded.predict([req])[0].xy).all()
+
+
+def _open_loop_x_error(predictor, data: _Data, k: int) -> float:
+    """Mean x error of the centroids after ``k`` imagined steps on the recorded actions, from
+    every fifth step of each sequence (the predictor's own predictions fed back)."""
+    spec, errors = load_spec("cartpole_pymunk"), []
+    for seq, acts in zip(data.latents, data.actions):
+        for start in range(4, len(seq) - k, 5):
+            hist = list(seq[:start])
+            for h in range(k):
+                req = PredictionRequest.for_world(spec, np.asarray(hist), list(acts[: start + h]))
+                hist.append(predictor.predict([req])[0].xy)
+            errors.append(float(np.abs(hist[-1] - seq[start + k - 1])[:, 0].mean()))
+    return float(np.mean(errors))
+
+
+def test_the_open_loop_phase_lowers_the_error_of_long_rollouts():
+    spec = load_spec("cartpole_pymunk")
+    train, test = _data(60, 40, 0), _data(10, 40, 500)
+    # Its input is the one-step input, computed in torch so that predictions feed back.
+    xy, acts = train.latents[0][:4], train.actions[0][:4]
+    onehot = torch.nn.functional.one_hot(torch.from_numpy(acts[None]), 2).float()
+    got = _features_torch(torch.from_numpy(xy[None]).float(), onehot, spec.frame_size)[0].numpy()
+    assert np.allclose(got, _features(xy, acts, spec.frame_size, 2), atol=1e-4)
+    one_step = train_baseline("mlp", train, spec, 4, epochs=60, seed=0, progress=False)
+    rolled = train_baseline("mlp", train, spec, 4, epochs=60, seed=0, progress=False, rollout=10, rollout_epochs=30)
+    # Held-out sequences, 10 imagined steps: 0.29 px after one-step training, 0.20 after the phase.
+    assert _open_loop_x_error(rolled, test, 10) < 0.8 * _open_loop_x_error(one_step, test, 10)
+    with pytest.raises(ValueError, match="pixel features"):
+        train_baseline("mlp", train, spec, 4, epochs=1, progress=False, features=1, rollout=5)
+    with pytest.raises(ValueError, match="shorten the rollout"):
+        train_baseline("mlp", train, spec, 4, epochs=1, progress=False, rollout=40)

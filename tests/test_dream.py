@@ -13,7 +13,7 @@ import torch
 import fwm_gym  # noqa: F401  (registers the real worlds)
 from fwm_gym.cli import main
 from fwm_gym.predict.base import PredictionRequest
-from fwm_gym.predict.learned import _features
+from fwm_gym.predict.learned import _features, rollout_loss
 from fwm_gym.training import dream as dream_module
 from fwm_gym.training.agent import RealAgent, algorithm, make_agent
 from fwm_gym.training.dream import RECIPES, DreamConfig, anneal_agent, dream, evaluate, recipe_settings
@@ -96,6 +96,33 @@ def test_experience_pads_windows_and_leaves_out_terminal_starts(random_experienc
     np.testing.assert_array_equal(data.latents[0, :4], np.repeat(first.xy[:1], 4, 0))
     np.testing.assert_array_equal(data.latents[0, 4], first.xy[1])
     assert first.terminated and len(random_experience.starts(4)) == sum(len(e.xy) - e.terminated for e in random_experience.episodes)
+
+
+def test_long_windows_hold_the_steps_a_rollout_should_reach(random_experience: Experience) -> None:
+    first = random_experience.episodes[0]
+    data = random_experience.windows(4, [first], ahead=6)
+    assert len(data) == len(first) - 5 and data.latents.shape[1] == 10
+    np.testing.assert_array_equal(data.latents[0, :4], np.repeat(first.xy[:1], 4, 0))
+    np.testing.assert_array_equal(data.latents[0, 4:], first.xy[1:7])  # real steps only after the padded history
+    np.testing.assert_array_equal(data.actions[0, 3:9], first.actions[:6])
+    with pytest.raises(ValueError, match="at least 1000 real transitions"):
+        random_experience.windows(4, [first], ahead=1000)
+
+
+def test_the_ensembles_rollout_phase_lowers_its_rollout_error(random_experience: Experience) -> None:
+    spec = get_world("cartpole").world_spec
+    data, long = random_experience.windows(4), random_experience.windows(4, ahead=8)
+    track = torch.from_numpy(long.latents.astype(np.float32))
+    onehot = torch.nn.functional.one_hot(torch.from_numpy(long.actions[:, :-1]), 2).float()
+    errors = []
+    for rollout in (0, 8):
+        ens = Ensemble(spec, 4, 2, members=2, gradient_steps=300, rollout=rollout, rollout_steps=100)
+        ens.fit(data, 0, long=long)
+        with torch.no_grad():
+            errors.append([float(rollout_loss(member.model, track, onehot, 4, spec.frame_size)) for member in ens.members])
+    assert all(after < 0.9 * before for before, after in zip(*errors)), errors
+    with pytest.raises(ValueError, match="m \\+ rollout = 12 steps"):
+        Ensemble(spec, 4, 2, rollout=8).fit(data, 0, long=random_experience.windows(4, ahead=3))
 
 
 def test_imagined_world_starts_from_real_states_and_truncates(random_experience: Experience) -> None:
@@ -219,6 +246,8 @@ def test_bad_arguments_are_clear_errors(tmp_path: Path, capsys: pytest.CaptureFi
         dream("cartpole", 100, 0, tmp_path, imagined=5)
     with pytest.raises(ValueError, match="explore"):
         dream("cartpole", 100, 0, tmp_path, explore=2.0)
+    with pytest.raises(ValueError, match="rollout >= 0"):
+        dream("cartpole", 100, 0, tmp_path, rollout=-1)
     with pytest.raises(ValueError, match="first_share"):
         dream("cartpole", 100, 0, tmp_path, first_share=1.5)
     with pytest.raises(ValueError, match="No saved agent"):

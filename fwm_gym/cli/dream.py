@@ -33,10 +33,21 @@ def add(sub: Any) -> argparse.ArgumentParser:
         help="named settings the flags below override (fwm_gym.training.dream.RECIPES): default (the cart poles'), "
         "lander (rl-zoo's LunarLander PPO, 16 envs, 16,384 imagined steps a round, horizon 500, annealed)",
     )
-    p.add_argument("--imagined-steps", type=int_at_least(1), default=None, help="imagined training steps per round (default: 8,192)")
+    p.add_argument(
+        "--imagined-steps",
+        type=int_at_least(1),
+        default=None,
+        help="imagined training steps per round (default: the recipe's: 24,576; the lander's 16,384)",
+    )
     p.add_argument("--n-envs", type=int_at_least(1), default=None, help="imagined envs the agent trains in (default: 8)")
     p.add_argument("--members", type=int_at_least(1), default=1, help="world models in the ensemble (1: a single MLP)")
     p.add_argument("--penalty", type=float, default=0.0, help="reward subtracted per px of the ensemble's disagreement")
+    p.add_argument(
+        "--rollout",
+        type=int_at_least(0),
+        default=None,
+        help="each refit also trains the world model on its own rollouts of this many steps (0: off; default: the recipe's, 10)",
+    )
     p.add_argument(
         "--gamma",
         type=probability,
@@ -93,6 +104,7 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         "n_envs": args.n_envs,
         "members": args.members,
         "penalty": args.penalty,
+        "rollout": args.rollout,
         "explore": args.explore,
         "eval_episodes": args.eval_episodes,
         "anneal": args.anneal,

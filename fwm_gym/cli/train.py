@@ -17,6 +17,13 @@ def add(sub: Any) -> argparse.ArgumentParser:
     t.add_argument("--m", type=int_at_least(1), required=True, help="history length the model is trained for")
     t.add_argument("--epochs", type=int_at_least(1), default=30, help="training epochs")
     t.add_argument("--seed", type=int, default=0, help="seed of the weights' initialisation and the batches")
+    t.add_argument(
+        "--rollout",
+        type=int_at_least(0),
+        default=0,
+        help="mlp, lstm: after the one-step epochs, train on the model's own rollouts of this many steps (0: off)",
+    )
+    t.add_argument("--rollout-epochs", type=int_at_least(1), default=30, help="mlp, lstm: epochs of the --rollout phase")
     t.add_argument("--out", type=Path, required=True, help="file for the trained weights")
     t.add_argument("--log-dir", default=None, help="TensorBoard folder")
     t.add_argument("--max-sequences", type=int_at_least(1), default=500, help="vae: sequences whose frames are loaded")
@@ -45,7 +52,18 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
             )
         save_world_model(model, args.out)
     else:
-        baseline = train_baseline(args.kind, data, spec, args.m, epochs=args.epochs, seed=args.seed, log_dir=args.log_dir, progress=progress(args))
+        baseline = train_baseline(
+            args.kind,
+            data,
+            spec,
+            args.m,
+            epochs=args.epochs,
+            seed=args.seed,
+            log_dir=args.log_dir,
+            progress=progress(args),
+            rollout=args.rollout,
+            rollout_epochs=args.rollout_epochs,
+        )
         save_baseline(baseline, args.out)
     print(f"saved {args.kind} (m={args.m}) to {args.out}")
     return 0

@@ -36,6 +36,7 @@ __all__ = [
     "dataset_latents",
     "dataset_sequence_latents",
     "ModelFileError",
+    "rollout_loss",
 ]
 
 
@@ -96,6 +97,17 @@ def _features(xy: np.ndarray, actions, frame_size, n_actions: int, features: int
     else:  # motion in pixels (order 1), and where each object is (centred on the frame)
         parts = [(xy - xy[-1:]).reshape(len(xy), -1), (norm - 0.5).reshape(len(xy), -1)]
     return np.concatenate([*parts, _action_features(actions, n_actions)], axis=1).astype(np.float32)
+
+
+def _features_torch(xy: torch.Tensor, onehot: torch.Tensor, frame_size) -> torch.Tensor:
+    """:func:`_features`'s layout 2 in torch, batched: ``(B, m, n, 2)`` pixel centroids and
+    ``(B, m, A)`` one-hot actions -> ``(B, m, F)``, so that a rollout's own predictions feed
+    back into the next step's input with their gradients."""
+    h, w = frame_size
+    b, m = xy.shape[:2]
+    motion = (xy - xy[:, -1:]).reshape(b, m, -1)
+    where = (xy / xy.new_tensor([float(w), float(h)]) - 0.5).reshape(b, m, -1)
+    return torch.cat([motion, where, onehot], dim=2)
 
 
 def _target_scale(frame_size, features: int) -> np.ndarray:
@@ -222,13 +234,28 @@ def train_baseline(
     log_dir: str | None = None,
     progress: bool = True,
     features: int = FEATURES,
+    rollout: int = 0,
+    rollout_epochs: int = 30,
 ) -> LearnedPredictor:
     """Train an ``"mlp"`` or ``"lstm"`` on all windows of ``m`` steps of ``dataset`` (``features``:
-    the input layout, see the module docstring; 1 only to compare with old models)."""
+    the input layout, see the module docstring; 1 only to compare with old models).
+
+    ``rollout`` > 0 adds an open-loop phase after the one-step epochs: ``rollout_epochs`` more
+    epochs in which the model is rolled out ``rollout`` steps from each window on the recorded
+    actions, its own predictions fed back, and the loss is the mean squared pixel error of every
+    predicted centroid along the way. A model trained on one step and rolled out for many (a
+    shield's look-ahead, an agent's imagined episode) compounds its errors; this trains on them.
+    The phase starts a new Adam at a tenth of ``lr``: at ``lr`` itself the rollout loss of a
+    converged one-step model first rose tenfold (pymunk cart pole, 10-step rollouts).
+    """
     if features not in (1, 2):
         raise ValueError(f"Expected features 1 or 2, got {features!r}")
     if kind not in _KINDS:
         raise ValueError(f"Expected kind 'mlp' or 'lstm', got {kind!r}")
+    if rollout < 0 or rollout_epochs < 1:
+        raise ValueError(f"Expected rollout >= 0 and rollout_epochs >= 1, got {rollout}, {rollout_epochs}")
+    if rollout and features != 2:
+        raise ValueError("The open-loop phase (rollout > 0) needs the pixel features (features=2)")
     torch.manual_seed(seed)
     xy = dataset_latents(dataset, spec)
     if not np.issubdtype(dataset.actions.dtype, np.integer):
@@ -263,9 +290,74 @@ def train_baseline(
             total += loss.item() * len(b)
         if writer:
             writer.add_scalar(f"{kind}/mse", total / len(x), epoch)
+    if rollout:
+        opt = torch.optim.Adam(model.parameters(), lr=lr / 10)
+        _open_loop_phase(model, opt, xy, dataset.actions, spec.frame_size, m, n_actions, rollout, rollout_epochs, writer, kind, progress)
     if writer:
         writer.close()
-    return LearnedPredictor(kind, model, m, spec.object_names, spec.frame_size, n_actions, world=dataset.config.get("world"), features=features)
+    return LearnedPredictor(
+        kind, model.eval(), m, spec.object_names, spec.frame_size, n_actions, world=dataset.config.get("world"), features=features
+    )
+
+
+def rollout_loss(model: nn.Module, track: torch.Tensor, onehot: torch.Tensor, m: int, frame_size) -> torch.Tensor:
+    """Mean squared pixel error of a centroid model rolled out on recorded windows: ``track``
+    ``(B, m + H, n, 2)`` centroids, ``onehot`` ``(B, m + H - 1, A)`` the actions (step ``t``'s
+    moves ``t`` to ``t + 1``); the model starts from the first ``m`` steps and its predictions
+    are fed back, with their gradients, for ``H`` steps."""
+    b, steps, n_obj = track.shape[:3]
+    hist, loss = track[:, :m], track.new_zeros(())
+    for h in range(steps - m):
+        nxt = hist[:, -1] + model(_features_torch(hist, onehot[:, h : h + m], frame_size)).view(b, n_obj, 2)
+        loss = loss + ((nxt - track[:, m + h]) ** 2).mean()
+        hist = torch.cat([hist[:, 1:], nxt[:, None]], dim=1)
+    return loss / (steps - m)
+
+
+def _open_loop_phase(
+    model: nn.Module,
+    opt: torch.optim.Optimizer,
+    xy: np.ndarray,
+    actions: np.ndarray,
+    frame_size,
+    m: int,
+    n_actions: int,
+    horizon: int,
+    epochs: int,
+    writer,
+    kind: str,
+    progress: bool,
+) -> None:
+    """:func:`train_baseline`'s open-loop phase: every window of ``m + horizon`` steps of the
+    sequences whose centroids are all seen, the model rolled out ``horizon`` steps from its
+    first ``m`` on the recorded actions (step ``t``'s action moves ``t`` to ``t + 1``)."""
+    from tqdm.auto import trange
+
+    hist_windows, action_windows = [], []
+    for seq_xy, seq_a in zip(xy, actions):
+        if not np.isfinite(seq_xy).all():
+            continue
+        for t in range(m, len(seq_xy) - horizon + 1):
+            hist_windows.append(seq_xy[t - m : t + horizon])
+            action_windows.append(seq_a[t - m : t + horizon - 1])
+    if not hist_windows:
+        raise ValueError(f"No sequence is longer than m + rollout = {m + horizon} steps: shorten the rollout")
+    track = torch.from_numpy(np.stack(hist_windows).astype(np.float32))  # (N, m + H, n, 2)
+    onehot = torch.nn.functional.one_hot(torch.from_numpy(np.stack(action_windows).astype(np.int64)), n_actions).float()
+    model.train()
+    for epoch in trange(epochs, desc=f"train {kind}, {horizon}-step rollouts", disable=not progress):
+        perm = torch.randperm(len(track))
+        total = 0.0
+        for i in range(0, len(track), 256):
+            b = perm[i : i + 256]
+            loss = rollout_loss(model, track[b], onehot[b], m, frame_size)
+            opt.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            total += loss.item() * len(b)
+        if writer:
+            writer.add_scalar(f"{kind}/rollout_mse_px", total / len(track), epoch)
 
 
 def save_baseline(predictor: LearnedPredictor, path: str | Path) -> None:

@@ -6,8 +6,10 @@ The loop alternates, until ``real_steps`` real transitions are spent:
    ``round_steps`` per round with the current agent (its sampled actions, and a uniformly
    random one with probability ``explore``); every step's centroids and action go into the
    experience (:class:`~fwm_gym.training.real.Experience`);
-2. **refit the world model**: an ensemble of centroid MLPs trained afresh on all the experience
-   (:class:`~fwm_gym.training.ensemble.Ensemble`); before the refit, its one-step error on the
+2. **refit the world model**: an ensemble of centroid MLPs trained on all the experience
+   (:class:`~fwm_gym.training.ensemble.Ensemble`): on one-step pairs, then (``rollout`` = H >
+   0, the default 10) on its own H-step rollouts of the experience's windows, since the
+   imagined episodes feed its predictions back; before the refit, its one-step error on the
    round's new real steps (states the policy visited, not trained on) is logged;
 3. **train the agent in imagination**: ``imagined_steps`` steps of the SB3 algorithm ``algo``
    in the batched imagined world (:class:`~fwm_gym.training.surrogate.DreamVecEnv`), whose
@@ -57,7 +59,7 @@ from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
 from fwm_gym.training.agent import AGENT_FILE, LANDER_PPO, META_FILE, RealAgent, discrete_algorithm, make_agent, save_agent
 from fwm_gym.training.ensemble import Ensemble
-from fwm_gym.training.real import OBSERVE, Episode, Experience, real_env, run_episode
+from fwm_gym.training.real import OBSERVE, Episode, Experience, TrackData, real_env, run_episode
 from fwm_gym.training.surrogate import DreamVecEnv
 from fwm_gym.world.worlds import get_world
 
@@ -83,7 +85,9 @@ LunarLander PPO (:data:`~fwm_gym.training.agent.LANDER_PPO`: 16 envs, one 16,384
 round), imagined episodes of 500 steps, the learning rate and clip range annealed over the run,
 and the last round's agent kept (annealed, it is the one PPO settled on; the best-collected
 round's was worse in 5 of 6 tuning runs). Chosen on the pymunk lander's tuning seeds
-(``docs/lab/dream.md``)."""
+(``docs/lab/dream.md``). Both train the world model on its own 10-step rollouts
+(:class:`DreamConfig`'s ``rollout``): neutral on the cart poles' tuning seeds, better on the
+lander's; the default's 24,576 imagined steps a round are what balanced the cart poles."""
 
 
 def recipe_settings(recipe: str, **settings: Any) -> dict[str, Any]:
@@ -107,7 +111,7 @@ class DreamConfig:
     observe: str = "true"
     first_steps: int = 500
     round_steps: int = 500
-    imagined_steps: int = 8192
+    imagined_steps: int = 24576
     n_envs: int = 8
     horizon: int = 200
     members: int = 1
@@ -117,6 +121,8 @@ class DreamConfig:
     eval_episodes: int = 5
     gradient_steps: int = 600
     refit_steps: int = 200
+    rollout: int = 10
+    rollout_steps: int = 200
     anneal: bool = False
     first_share: float = 0.0
     freeze_norm: bool = False
@@ -136,6 +142,8 @@ class DreamConfig:
         for name in ("first_steps", "round_steps", "imagined_steps", "n_envs", "horizon", "members", "gradient_steps"):
             if not int(getattr(self, name)) >= 1:
                 raise ValueError(f"Expected {name} >= 1, got {getattr(self, name)!r}")
+        if self.rollout < 0 or self.rollout_steps < 0:
+            raise ValueError(f"Expected rollout >= 0 and rollout_steps >= 0, got {self.rollout!r}, {self.rollout_steps!r}")
         if self.refit_steps < 0 or self.eval_episodes < 0 or not 0.0 <= self.explore <= 1.0 or self.penalty < 0 or not self.max_disagreement > 0:
             raise ValueError("Expected refit_steps >= 0, eval_episodes >= 0, explore in [0, 1], penalty >= 0 and max_disagreement > 0")
         if not 0.0 <= self.first_share <= 1.0:
@@ -283,6 +291,17 @@ def _config(algo: str, real_steps: int, settings: dict[str, Any]) -> DreamConfig
     return cfg
 
 
+def _long_windows(exp: Experience, m: int, rollout: int) -> TrackData | None:
+    """The experience's windows of ``m + rollout`` steps for the ensemble's rollout phase
+    (``None`` when it is off, or no episode is that long yet)."""
+    if not rollout:
+        return None
+    try:
+        return exp.windows(m, ahead=rollout)
+    except ValueError:  # no episode has that many steps yet
+        return None
+
+
 def dream(world: str, real_steps: int, seed: int, out: str | Path, algo: str = "PPO", recipe: str = "default", **settings: Any) -> DreamResult:
     """Run the loop of the module docstring on ``world`` with a budget of ``real_steps`` real
     transitions; ``settings`` are :class:`DreamConfig`'s fields, over those of ``recipe``
@@ -294,7 +313,7 @@ def dream(world: str, real_steps: int, seed: int, out: str | Path, algo: str = "
     spec, m = w.world_spec, w.world_spec.history
     exp, rng = Experience(w.name), np.random.default_rng([seed, 3])
     n_actions = int(env.action_space.n)  # type: ignore[attr-defined]
-    ensemble = Ensemble(spec, m, n_actions, cfg.members, cfg.gradient_steps, cfg.refit_steps)
+    ensemble = Ensemble(spec, m, n_actions, cfg.members, cfg.gradient_steps, cfg.refit_steps, cfg.rollout, cfg.rollout_steps)
     next_seed, eval_seed = 1_000_000 * (seed + 1), 1_000_000 * (seed + 1) + 500_000
     new, next_seed = _collect(env, exp, lambda o: int(rng.integers(n_actions)), min(cfg.first_steps, real_steps), 1.0, rng, next_seed)
     real_log = configure(str(out / "tb" / "real"), ["tensorboard"])
@@ -306,7 +325,7 @@ def dream(world: str, real_steps: int, seed: int, out: str | Path, algo: str = "
     tic = time.perf_counter()
     for rnd in range(10**6):
         error = ensemble.one_step_error(exp.windows(m, new)) if ensemble.members else float("nan")
-        ensemble.fit(exp.windows(m), seed * 1000 + rnd)
+        ensemble.fit(exp.windows(m), seed * 1000 + rnd, long=_long_windows(exp, m, cfg.rollout))
         starts, firsts = exp.starts(m), exp.starts(m, first=True)
         if venv is None:
             venv = DreamVecEnv(spec, ensemble, starts, env.action_space, cfg.n_envs, cfg.horizon, cfg.penalty, cfg.max_disagreement, seed, firsts, cfg.first_share)  # type: ignore[arg-type]  # fmt: skip

@@ -9,7 +9,10 @@ own; :attr:`Ensemble.members` are :class:`~fwm_gym.predict.learned.LearnedPredic
 (``gradient_steps`` minibatch steps) each refit continues the members where they were for
 ``refit_steps`` steps on all the experience so far: on a shared CPU that costs a fraction of
 training afresh each round. Every step of the imagined world asks all members in one pass over
-features computed once (:func:`window_features`).
+features computed once (:func:`window_features`). With ``rollout`` = H > 0, each fit then trains
+every member for ``rollout_steps`` more steps on its own H-step rollouts of longer windows of
+the experience (:func:`~fwm_gym.predict.learned.rollout_loss`; a separate Adam at 1e-4), since
+the imagined episodes it serves feed its predictions back for hundreds of steps.
 
 The members' spread on a step, their *disagreement*, is large where the experience has no
 data like it: the imagined world can penalise it or end the episode there
@@ -25,7 +28,7 @@ import numpy as np
 import torch
 
 from fwm_gym.predict.base import PredictionRequest
-from fwm_gym.predict.learned import CentroidMLP, LearnedPredictor
+from fwm_gym.predict.learned import CentroidMLP, LearnedPredictor, rollout_loss
 from fwm_gym.training.real import TrackData
 from fwm_gym.world.spec import WorldSpec
 
@@ -58,27 +61,45 @@ class Ensemble:
     """``members`` centroid MLPs over the last ``m`` steps of ``spec``'s world with ``n_actions``
     discrete actions."""
 
-    def __init__(self, spec: WorldSpec, m: int, n_actions: int, members: int = 3, gradient_steps: int = 600, refit_steps: int = 200):
+    def __init__(
+        self,
+        spec: WorldSpec,
+        m: int,
+        n_actions: int,
+        members: int = 3,
+        gradient_steps: int = 600,
+        refit_steps: int = 200,
+        rollout: int = 0,
+        rollout_steps: int = 200,
+    ):
         if members < 1 or m < 1 or n_actions < 1:
             raise ValueError(f"Expected members, m and n_actions >= 1, got {members!r}, {m!r}, {n_actions!r}")
         if gradient_steps < 1 or refit_steps < 0:
             raise ValueError(f"Expected gradient_steps >= 1 and refit_steps >= 0, got {gradient_steps!r}, {refit_steps!r}")
+        if rollout < 0 or rollout_steps < 0:
+            raise ValueError(f"Expected rollout >= 0 and rollout_steps >= 0, got {rollout!r}, {rollout_steps!r}")
         self.spec, self.m, self.n_actions, self.size = spec, int(m), int(n_actions), int(members)
         self.gradient_steps, self.refit_steps = int(gradient_steps), int(refit_steps)
+        self.rollout, self.rollout_steps = int(rollout), int(rollout_steps)
         self.members: list[LearnedPredictor] = []
         self._optimizers: list[torch.optim.Optimizer] = []
+        self._rollout_optimizers: list[torch.optim.Optimizer] = []
 
     def _pairs(self, data: TrackData) -> tuple[torch.Tensor, torch.Tensor]:
         x = window_features(data.latents[:, :-1], data.actions[:, :-1], self.spec.frame_size, self.n_actions)
         y = (data.latents[:, -1] - data.latents[:, -2]).reshape(len(data), -1).astype(np.float32)
         return torch.from_numpy(x), torch.from_numpy(y)
 
-    def fit(self, data: TrackData, seed: int, batch: int = 128) -> None:
-        """Train the members on ``data`` (afresh the first time, then on from where they were)."""
+    def fit(self, data: TrackData, seed: int, batch: int = 128, long: TrackData | None = None) -> None:
+        """Train the members on ``data`` (afresh the first time, then on from where they were);
+        with ``rollout`` > 0, then on their rollouts of ``long``'s windows of ``m + rollout``
+        steps (none there: the phase is skipped this time)."""
         if len(data) == 0:
             raise ValueError("Expected at least one training window")
         if data.latents.shape[1] != self.m + 1:
             raise ValueError(f"Expected windows of m + 1 = {self.m + 1} steps, got {data.latents.shape[1]}")
+        if self.rollout and long is not None and len(long) and long.latents.shape[1] != self.m + self.rollout:
+            raise ValueError(f"Expected long windows of m + rollout = {self.m + self.rollout} steps, got {long.latents.shape[1]}")
         x, y = self._pairs(data)
         rng = np.random.default_rng([seed, 7])
         first = not self.members
@@ -101,7 +122,27 @@ class Ensemble:
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
+            if self.rollout and long is not None and len(long):
+                self._fit_rollouts(i, long, rng, gen, batch)
             net.eval()
+
+    def _fit_rollouts(self, i: int, long: TrackData, rng: np.random.Generator, gen: torch.Generator, batch: int) -> None:
+        """Member ``i``'s rollout phase of :meth:`fit` (a bootstrap resample of ``long`` for all
+        members but the first, as for the one-step pairs)."""
+        net = self.members[i].model
+        if len(self._rollout_optimizers) <= i:
+            self._rollout_optimizers.append(torch.optim.Adam(net.parameters(), lr=1e-4))
+        opt = self._rollout_optimizers[i]
+        idx = np.arange(len(long)) if i == 0 else rng.integers(len(long), size=len(long))
+        track = torch.from_numpy(long.latents[idx].astype(np.float32))
+        onehot = torch.nn.functional.one_hot(torch.from_numpy(long.actions[idx, :-1].astype(np.int64)), self.n_actions).float()
+        for _ in range(self.rollout_steps):
+            b = torch.randint(len(track), (min(batch, len(track)),), generator=gen)
+            loss = rollout_loss(net, track[b], onehot[b], self.m, self.spec.frame_size)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+            opt.step()
 
     @torch.inference_mode()
     def predict(self, requests: Sequence[PredictionRequest]) -> np.ndarray:

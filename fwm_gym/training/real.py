@@ -142,20 +142,23 @@ class Experience:
         """Real transitions (steps) in all episodes."""
         return sum(len(e) for e in self.episodes)
 
-    def windows(self, m: int, episodes: list[Episode] | None = None) -> TrackData:
-        """Every window of ``m + 1`` steps of the episodes (default: all of them), each giving one
-        training pair (``m`` steps in, the next centroids out). An episode is first padded at its
-        start with ``m - 1`` copies of its first step, as the learned predictor pads a short
+    def windows(self, m: int, episodes: list[Episode] | None = None, ahead: int = 1) -> TrackData:
+        """Every window of ``m + ahead`` steps of the episodes (default: all of them); with
+        ``ahead`` = 1 each gives one training pair (``m`` steps in, the next centroids out), with
+        more the steps a rollout from the first ``m`` should reach. An episode is first padded at
+        its start with ``m - 1`` copies of its first step, as the learned predictor pads a short
         history, so that imagined episodes' first steps are trained for too."""
+        if ahead < 1:
+            raise ValueError(f"Expected ahead >= 1, got {ahead!r}")
         lat, act = [], []
         for e in self.episodes if episodes is None else episodes:
             xy = np.concatenate([np.repeat(e.xy[:1], m - 1, 0), e.xy])
             a = np.concatenate([np.repeat(e.actions[:1], m - 1), e.actions, [0]])
-            for t in range(m, len(xy)):
-                lat.append(xy[t - m : t + 1])
-                act.append(a[t - m : t + 1])
+            for t in range(m, len(xy) - ahead + 1):
+                lat.append(xy[t - m : t + ahead])
+                act.append(a[t - m : t + ahead])
         if not lat:
-            raise ValueError("Expected at least one real transition in the experience")
+            raise ValueError(f"Expected an episode of at least {ahead} real transitions in the experience")
         return TrackData(np.asarray(lat, float), np.asarray(act, np.int64), {"world": self.world})
 
     def starts(self, m: int, first: bool = False) -> list[tuple[np.ndarray, np.ndarray]]:
