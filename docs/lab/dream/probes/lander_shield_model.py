@@ -93,6 +93,10 @@ for name in models:
         "verdicts_agree": round(float((left == real_left).mean()), 3),
         "states_with_an_exit": int(real_left.any(1).sum()),
         "exit_states_all_verdicts_agree": round(float((left == real_left).all(1)[real_left.any(1)].mean()), 3) if real_left.any() else None,
+        # by held action (0 none, 1 left, 2 main, 3 right): the x error, and the x reached relative to no-op's
+        "x_error_px_median_by_action": [round(float(v), 2) for v in np.median(np.abs(x - real_x), 0)],
+        "x_from_noop_px_mean_by_action": [round(float(v), 2) for v in np.mean(x - x[:, [0]], 0)],
     }
 out["real_spread_px_median"] = round(float(np.median(real_x.max(1) - real_x.min(1))), 2)
+out["real_x_from_noop_px_mean_by_action"] = [round(float(v), 2) for v in np.mean(real_x - real_x[:, [0]], 0)]
 print(json.dumps(out), flush=True)
