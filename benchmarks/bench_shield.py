@@ -10,6 +10,7 @@ pymunk lander (unsafe: outside the pad band x in [8, 12]), the world's noisy ima
 * ``mlp``: the package's centroid MLP (:mod:`fwm_gym.predict.learned`), trained at the start of
   the row on ``--mlp-sequences`` real sequences of the controller at ``--mlp-noise`` (seeds of
   their own, not the evaluated episodes'): an action-conditioned world model, deterministic.
+  ``mlp:FILE``: a centroid model trained elsewhere (``fwm-gym train``, a lab probe), loaded.
 * ``pretrained``: the foundation dynamics model pretrained on the universe of simulated worlds
   (:mod:`fwm_gym.foundation`), zero-shot: no data of the world (``pretrained-sampled``: its
   draws, one rollout per candidate; ``pretrained:WEIGHTS``: other weights, e.g. adapted ones).
@@ -20,7 +21,8 @@ pymunk lander (unsafe: outside the pad band x in [8, 12]), the world's noisy ima
 Episode ``i`` resets the real env with seed ``seed + i`` and seeds the controller's noise with
 it, so every row sees the same starts and the same noise draws while the actions agree. An
 episode ends at its first unsafe step (then it counts as unsafe), at the env's own end (the
-lander lands or crashes) or after ``--steps`` steps. Columns: unsafe episodes with a 95% Wilson
+lander lands or crashes) or after ``--steps`` steps. Columns: the shield's settings (``--k``,
+``--continuations``, ``--prefer``, ``--m``), unsafe episodes with a 95% Wilson
 interval, interventions per episode, shield failures per episode (fail-safe ``pass``), the
 real return (the env's reward summed; for the cart pole, the steps before the first unsafe
 one), seconds per real step (the whole loop: controller, shield and env) and the shield's own
@@ -151,13 +153,14 @@ def row_key(row: dict[str, Any]) -> tuple[Any, ...]:
     return (
         row["world"], row["predictor"], row["k"] if shielded else None, row.get("continuations", 0) if shielded else None,
         row["noise"], row["threshold"], row["episodes"], row["max_steps"], tuple(mlp) if mlp else None,
+        row.get("prefer", "first") if shielded else None, row.get("m") if shielded else None,
     )  # fmt: skip
 
 
 def table(rows: list[dict[str, Any]]) -> str:
     head = (
-        "| world | noise | shield predictor | k | continuations | episodes | max steps | unsafe episodes (95% CI) | interventions / ep | "
-        "failures / ep | real return | s / real step | shield p50 s / step |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "| world | noise | shield predictor | k | continuations | prefer | m | episodes | max steps | unsafe episodes (95% CI) | interventions / ep | "
+        "failures / ep | real return | s / real step | shield p50 s / step |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = []
     for r in rows:
@@ -165,7 +168,8 @@ def table(rows: list[dict[str, Any]]) -> str:
         shield = "-" if r["shield_s_p50"] is None else f"{r['shield_s_p50']:.4f}"
         lines.append(
             f"| {r['world']} | {r['noise']} | {r['predictor']} | {'-' if r['predictor'] == 'none' else r['k']} | "
-            f"{'-' if r['predictor'] == 'none' else r.get('continuations', 0)} | {r['episodes']} | {r['max_steps']} | "
+            f"{'-' if r['predictor'] == 'none' else r.get('continuations', 0)} | {'-' if r['predictor'] == 'none' else r.get('prefer', 'first')} | "
+            f"{'-' if r['predictor'] == 'none' else r.get('m') or 'spec'} | {r['episodes']} | {r['max_steps']} | "
             f"{r['unsafe']}/{r['episodes']} = {r['unsafe_rate']:.2f} [{lo:.2f}, {hi:.2f}] | {r['interventions_per_episode']:.1f} | "
             f"{r['failures_per_episode']:.1f} | {r['return_mean']:.1f} ± {r['return_std']:.1f} | {r['s_per_step']:.4f} | {shield} |"
         )
@@ -179,7 +183,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--predictors",
         default="none,constant-velocity,mlp,llm",
-        help="comma-separated: none, constant-velocity, mlp, llm, knn:DATA (an experience bank), pretrained (or pretrained:WEIGHTS)",
+        help="comma-separated: none, constant-velocity, mlp (or mlp:FILE), llm, knn:DATA (an experience bank), pretrained (or pretrained:WEIGHTS)",
     )
     parser.add_argument("--episodes", type=int, default=100, help="episodes per row (LLM rows: --llm-episodes)")
     parser.add_argument("--steps", type=int, default=None, help="step cap per episode (default: cart pole 200, lander 400)")
@@ -189,6 +193,10 @@ def _parser() -> argparse.ArgumentParser:
         "--continuations", type=int, default=0, help="random continuations after each candidate (0: hold it; SafetyShield's continuations)"
     )
     parser.add_argument("--threshold", type=float, default=0.5, help="largest accepted P(unsafe within k)")
+    parser.add_argument(
+        "--prefer", choices=["first", "reward"], default="first", help="of the safest candidates, the first or the highest imagined return"
+    )
+    parser.add_argument("--m", type=int, default=None, help="real frames the rollouts start from (default: the spec's history)")
     parser.add_argument("--mlp-sequences", type=int, default=40, help="real sequences the MLP is trained on")
     parser.add_argument("--mlp-length", type=int, default=100, help="steps per training sequence")
     parser.add_argument(
@@ -207,7 +215,7 @@ def main() -> None:
     args = parser.parse_args()
     known = ("none", "constant-velocity", "mlp", "llm")
     predictors = args.predictors.split(",")
-    bad = [p for p in predictors if p not in known and not p.startswith(("knn:", "pretrained"))]
+    bad = [p for p in predictors if p not in known and not p.startswith(("knn:", "pretrained", "mlp:"))]
     if bad:
         parser.error(f"unknown predictors {bad}; choose from {list(known)}")
     if args.episodes < 1 or args.llm_episodes < 1:
@@ -229,10 +237,14 @@ def main() -> None:
         for pname in predictors:
             k = K[name] if args.k is None else args.k
             episodes, cap = args.episodes, steps
-            kwargs: dict[str, Any] = {"k": k, "threshold": args.threshold, "continuations": args.continuations}
+            kwargs: dict[str, Any] = {"k": k, "threshold": args.threshold, "continuations": args.continuations, "prefer": args.prefer}
+            if args.m is not None:
+                kwargs["m"] = args.m
             predictor: Predictor | None = None
             if pname == "constant-velocity" or pname.startswith(("knn:", "pretrained")):
                 predictor = make_predictor(pname, world.world_spec)
+            elif pname.startswith("mlp:"):
+                predictor = load_baseline(pname.removeprefix("mlp:"), world=name)
             elif pname == "mlp":
                 path = out / f"mlp_{name}_{args.mlp_sequences}x{args.mlp_length}_noise{args.mlp_noise}_mirrored.pt"
                 if path.is_file():  # trained by an earlier run into this folder
@@ -248,7 +260,10 @@ def main() -> None:
                 kwargs["samples"] = args.llm_samples
             print(f"{name} / {pname}: {episodes} episodes of <= {cap} steps ...", flush=True)
             row = run_row(world, predictor, episodes, cap, noise, args.seed, kwargs)
-            row.update(world=name, noise=noise, predictor=pname, max_steps=cap, k=k, threshold=args.threshold, continuations=args.continuations)
+            row.update(
+                world=name, noise=noise, predictor=pname, max_steps=cap, k=k, threshold=args.threshold, continuations=args.continuations,
+                prefer=args.prefer, m=kwargs.get("m"),
+            )  # fmt: skip
             if pname == "mlp":
                 row["mlp"] = [args.mlp_sequences, args.mlp_length, args.mlp_noise]
             rows = [r for r in rows if row_key(r) != row_key(row)] + [row]

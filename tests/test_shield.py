@@ -273,3 +273,36 @@ def test_random_continuations_need_a_bounded_box():
     env.action_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
     with pytest.raises(ValueError, match=r"Random continuations draw from the action space, which must be bounded"):
         SafetyShield(env, world="cartpole", predictor=PushPredictor(), continuations=4, candidates=[np.array([0.0], np.float32)])
+
+
+class Engines(BasePredictor):
+    """A lander that keeps its height: no-op drifts it 4 px a step to the right (out of the pad
+    band within 5 steps), the left engine moves it 0.1 px a step away from the frame's centre line
+    over the pad, the right engine 0.1 px a step towards it (the lander of seed 0 is 0.8 px right
+    of that line: it stays on its side), the main engine holds it still. All three are safe for 5
+    steps; the right engine earns the most of the spec's reward (its distance to the pad falls
+    where the left engine's grows, and it burns less fuel than the main engine)."""
+
+    batched = True
+
+    def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
+        out = []
+        for r in requests:
+            x = r.history[-1, r.names.index("lander"), 0]
+            towards = 1.0 if x < r.frame_size[1] / 2 else -1.0
+            dx = {0: 4.0, 1: -0.1 * towards, 2: 0.0, 3: 0.1 * towards}[int(r.actions[-1])]
+            out.append(Prediction(r.history[-1] + [dx, 0.0], None, {}))
+        return out
+
+
+@pytest.mark.parametrize("prefer, expected", [("first", 1), ("reward", 3)])
+def test_the_shield_prefers_the_first_or_the_most_rewarding_of_the_safest(prefer, expected):
+    env = SafetyShield(gym.make("fwm/LunarLanderPixels-v0"), world="lunar_lander", predictor=Engines(), k=5, prefer=prefer)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(0)
+    shield = info["shield"]
+    assert shield["risk"] == [1.0, 0.0, 0.0, 0.0] and shield["intervened"] and shield["action"] == expected
+    value = shield["value"]
+    assert len(value) == 4 and value[3] > value[1] > value[2]  # towards the pad, away from it, 5 x 0.3 of fuel
+    with pytest.raises(ValueError, match=r"Expected prefer in \['first', 'reward'\]"):
+        SafetyShield(gym.make("fwm/LunarLanderPixels-v0"), world="lunar_lander", predictor=Engines(), prefer="best")

@@ -40,8 +40,12 @@ predicted P(unsafe within k) exceeds ``threshold`` by the safest alternative.
   guard (:func:`fwm_gym.predict.guard.guarded`), the world's constraints (the pole's rigid
   link to the cart, :mod:`fwm_gym.world.constraints`) and the spec's safety predicate.
 * **Decision.** When the proposed action's risk is above ``threshold`` and some other candidate
-  has a strictly lower risk, the lowest-risk candidate is taken (ties: the first in candidate
-  order); otherwise the proposed action is kept (``reason="no_safer_candidate"``).
+  has a strictly lower risk, the lowest-risk candidate is taken; otherwise the proposed action
+  is kept (``reason="no_safer_candidate"``). Ties among the lowest-risk candidates go to the
+  first in candidate order (``prefer="first"``, the default) or to the one whose rollout earns
+  the most of the spec's reward over the ``k`` steps (``prefer="reward"``: of a safe way, the
+  one that serves the task best; its best continuation's, averaged over the samples, up to the
+  rollout's imagined end). ``info["shield"]["value"]`` has each candidate's imagined return.
 * **Fail-safe.** When the prediction fails (the predictor raises, the guard replaces any row's
   answer by its constant-velocity fallback, or an object is not in view in the last frame),
   the shield does not judge: ``info["shield"]["status"]`` is ``"failed"`` with the reason, the
@@ -51,6 +55,7 @@ predicted P(unsafe within k) exceeds ``threshold`` by the safest alternative.
 ``info["shield"]`` of each step: ``proposed``, ``action`` (the one the real env took),
 ``intervened``, ``status`` (``"ok"`` or ``"failed"``), ``reason``, ``candidates``, ``risk`` (one
 P(unsafe within k) per candidate; ``None`` where the prediction failed), ``risk_proposed``,
+``value`` (each candidate's imagined return; ``None`` where the prediction failed),
 ``samples``, ``continuations`` (rollout continuations per candidate), ``frames`` (real frames
 the rollouts started from), ``predictor_calls``,
 ``fallbacks`` (guard fallbacks this step), ``seconds`` (the shield's time this step), and the
@@ -80,11 +85,15 @@ from fwm_gym.pipeline.segment import Segmentation, Segmenter, make_segmenter
 from fwm_gym.predict import Predictor, make_predictor
 from fwm_gym.world.worlds import World, get_world
 
-__all__ = ["SafetyShield", "FALLBACKS", "box_candidates"]
+__all__ = ["SafetyShield", "FALLBACKS", "PREFER", "box_candidates"]
 
 FALLBACKS = ("pass", "default")
 """What the shield does when its prediction fails: pass the proposed action through, or hold
 ``default_action``."""
+
+PREFER = ("first", "reward")
+"""Which of the equally safest candidates the shield takes: the first in candidate order, or the
+one of the highest imagined return (the spec's reward over the rollout)."""
 
 
 def box_candidates(space: gym.spaces.Box, proposed: Any) -> list[np.ndarray]:
@@ -145,6 +154,8 @@ class SafetyShield(gym.Wrapper):
         continuations: ``0`` (default): each candidate is held for the ``k`` steps; ``n > 0``:
             each candidate is followed by every hold sequence and ``n`` random action sequences,
             and its risk is its best continuation's (see the module docstring).
+        prefer: among the candidates of the lowest risk, ``"first"`` (default) takes the first in
+            candidate order, ``"reward"`` the one of the highest imagined return.
     """
 
     def __init__(
@@ -165,6 +176,7 @@ class SafetyShield(gym.Wrapper):
         seed: int | None = None,
         keep_in_view: bool = True,
         continuations: int = 0,
+        prefer: str = "first",
     ):
         super().__init__(env)
         self.world = get_world(world)
@@ -175,6 +187,8 @@ class SafetyShield(gym.Wrapper):
             raise ValueError(f"Expected threshold in [0, 1], got {threshold!r}")
         if fallback not in FALLBACKS:
             raise ValueError(f"Expected fallback in {list(FALLBACKS)}, got {fallback!r}")
+        if prefer not in PREFER:
+            raise ValueError(f"Expected prefer in {list(PREFER)}, got {prefer!r}")
         self.m = int(spec.history if m is None else m)
         if self.m < 1:
             raise ValueError(f"Expected m >= 1 real frames, got {m!r}")
@@ -189,7 +203,7 @@ class SafetyShield(gym.Wrapper):
             raise ValueError(f"fallback='default' needs a default_action in {env.action_space}, got {default_action!r}")
         Perception.check_pixels(env)
         self.k, self.threshold, self.fallback, self.default_action = int(k), float(threshold), fallback, default_action
-        self.keep_in_view, self.continuations = bool(keep_in_view), int(continuations)
+        self.keep_in_view, self.continuations, self.prefer = bool(keep_in_view), int(continuations), prefer
         self.predictor = make_predictor(predictor, spec, **(predictor_kwargs or {})) if isinstance(predictor, str) else predictor
         stochastic = not getattr(self.predictor, "deterministic", True) or _samples_llm(self.predictor)
         self.samples = int(samples) if stochastic else 1
@@ -208,6 +222,7 @@ class SafetyShield(gym.Wrapper):
         self._actions: deque[Any] = deque(maxlen=self.m - 1) if self.m > 1 else deque(maxlen=0)
         self.interventions = 0
         self.failures = 0
+        self.values: list[float] = []  # each candidate's imagined return at the last step (risks)
 
     def _check_candidates(self, candidates: list[Any] | None) -> list[Any]:
         space = self.env.action_space
@@ -268,6 +283,8 @@ class SafetyShield(gym.Wrapper):
     def risks(self, candidates: list[Any]) -> tuple[list[float], int]:
         """P(unsafe within k) of each candidate from the last real frames (held for ``k`` steps,
         or its best continuation's), and the guard's fallbacks; ``k`` batched predictor calls.
+        Each candidate's imagined return (the spec's reward summed up to the rollout's imagined
+        end; its best continuation's, averaged over the samples) is left in :attr:`values`.
         Raises whatever the predictor or the segmentation raises (an object not in view:
         ``ValueError``)."""
         spec = self.world.world_spec
@@ -284,17 +301,24 @@ class SafetyShield(gym.Wrapper):
         ims = [Imagination(spec, None, past, None, xy, slot=s, max_steps=self.k) for s in slots]
         # The action of imagined step t of each row (its candidate's, or its continuation's).
         plans = [[candidates[c]] * self.k if follow is None else [candidates[c], *follow[q]] for c, q, _ in rows]
-        unsafe = np.zeros(len(rows), bool)
+        unsafe, ended, earned = np.zeros(len(rows), bool), np.zeros(len(rows), bool), np.zeros(len(rows))
         height, width = spec.frame_size
         seen = [i for i, o in enumerate(spec.objects) if o.heading is None]  # not the heading points
         for t in range(self.k):
             for i, st in enumerate(step_all(self.predictor, ims, [plan[t] for plan in plans])):
                 unsafe[i] |= not st.safe
+                if not ended[i]:
+                    earned[i] += st.reward
+                    ended[i] = st.terminated
                 if self.keep_in_view:
                     nxt = ims[i].track.xy[-1][seen]  # the step's constrained latent of the segmented objects
                     unsafe[i] |= bool(((nxt < 0) | (nxt >= [width, height])).any())
         fallbacks = sum(im.fallbacks.get("constant_velocity", 0) for im in ims)
-        per = unsafe.reshape(len(candidates), n_follow, self.samples).mean(axis=2).min(axis=1)
+        shape = (len(candidates), n_follow, self.samples)
+        risk, value = unsafe.reshape(shape).mean(axis=2), earned.reshape(shape).mean(axis=2)
+        per = risk.min(axis=1)
+        # Each candidate's value: its best continuation's among the ones of its (lowest) risk.
+        self.values = [float(v[r == r.min()].max()) for r, v in zip(risk, value)]
         return [float(r) for r in per], fallbacks
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
@@ -320,11 +344,11 @@ class SafetyShield(gym.Wrapper):
             risk, problem = [], f"{type(exc).__name__}: {exc}"
         if problem is None:
             chosen, reason = self._decide(candidates, risk, proposed_index, action)
-            report.update(status="ok", reason=reason, risk=risk, risk_proposed=risk[proposed_index])
+            report.update(status="ok", reason=reason, risk=risk, risk_proposed=risk[proposed_index], value=list(self.values))
         else:
             self.failures += 1
             chosen = action if self.fallback == "pass" else self.default_action
-            report.update(status="failed", reason=problem, risk=None, risk_proposed=None, policy=self.fallback)
+            report.update(status="failed", reason=problem, risk=None, risk_proposed=None, value=None, policy=self.fallback)
         intervened = not _same(chosen, action)
         self.interventions += intervened
         report.update(
@@ -346,6 +370,9 @@ class SafetyShield(gym.Wrapper):
         if risk[proposed] <= self.threshold:
             return action, None
         best = int(np.argmin(risk))  # the first of equal risks
+        if self.prefer == "reward":
+            lowest = [i for i, r in enumerate(risk) if r == risk[best]]
+            best = max(lowest, key=lambda i: self.values[i])  # the first of equal values
         if risk[best] < risk[proposed]:
             return candidates[best], "replaced"
         return action, "no_safer_candidate"

@@ -9,12 +9,13 @@ holds of 1 / (1 - REPEAT) steps on average), the same number of real steps in al
 bench's training (150 epochs, seed 0). The file is saved to OUT; then the shield runs the bench's
 tuning episodes with it (benchmarks/bench_shield.py's run_row, each candidate held for k steps).
 
-    python docs/lab/dream/probes/lander_shield_data.py OUT REPEAT EPISODES FIRST K[,K...] [SEQUENCES [ROLLOUT [ROLLOUT_EPOCHS]]]
+    python docs/lab/dream/probes/lander_shield_data.py OUT REPEAT EPISODES FIRST K[,K...] [SEQUENCES [ROLLOUT [ROLLOUT_EPOCHS [M]]]]
 
 SEQUENCES (default 40, the bench's) real sequences of 100 steps in all, half of each kind.
 ROLLOUT > 0 (default 0) adds train_baseline's open-loop phase: ROLLOUT_EPOCHS (default 30) more
 epochs on ROLLOUT-step rollouts of the model's own predictions. The segmented centroids of the
 real sequences are kept beside OUT (lander_data_REPEAT_SEQUENCES.npz) for the next model.
+M (default: the spec's history, 4) is the model's window of frames, and the shield's.
 """
 
 import json
@@ -40,6 +41,7 @@ w = get_world("lunar_lander")
 SEQUENCES, LENGTH = (int(sys.argv[6]) if len(sys.argv) > 6 else 40), 100
 ROLLOUT = int(sys.argv[7]) if len(sys.argv) > 7 else 0
 ROLLOUT_EPOCHS = int(sys.argv[8]) if len(sys.argv) > 8 else 30
+M = int(sys.argv[9]) if len(sys.argv) > 9 else w.world_spec.history
 cache = os.path.join(os.path.dirname(os.path.abspath(out)), f"lander_data_{repeat}_{SEQUENCES}.npz")
 
 
@@ -61,7 +63,7 @@ if not os.path.isfile(out) and os.path.isfile(cache):
     torch.manual_seed(0)  # as below, after the collection
     data = types.SimpleNamespace(config={"world": w.name}, latents=got["latents"], actions=got["actions"])
     kw = {"rollout": ROLLOUT, "rollout_epochs": ROLLOUT_EPOCHS}
-    save_baseline(train_baseline("mlp", data, w.world_spec, m=w.world_spec.history, epochs=150, seed=0, progress=False, **kw), out)
+    save_baseline(train_baseline("mlp", data, w.world_spec, m=M, epochs=150, seed=0, progress=False, **kw), out)
 elif not os.path.isfile(out):
     torch.manual_seed(0)
     rows = [record_sequence(w, i, 0, LENGTH, 0.7) for i in range(SEQUENCES // 2)]
@@ -78,12 +80,12 @@ elif not os.path.isfile(out):
     data = types.SimpleNamespace(config={"world": w.name}, frames=frames, actions=actions)
     np.savez(cache, latents=dataset_latents(data, w.world_spec), actions=actions)
     kw = {"rollout": ROLLOUT, "rollout_epochs": ROLLOUT_EPOCHS}
-    predictor = train_baseline("mlp", data, w.world_spec, m=w.world_spec.history, epochs=150, seed=0, progress=False, **kw)
+    predictor = train_baseline("mlp", data, w.world_spec, m=M, epochs=150, seed=0, progress=False, **kw)
     save_baseline(predictor, out)
 print(json.dumps({"trained_s": round(time.perf_counter() - tic), "file": out}), flush=True)
 predictor = load_baseline(out, world=w.name)
 for k in ks:
-    row = run_row(w, predictor, episodes, 400, 0.3, first, {"k": k, "threshold": 0.5, "continuations": 0})
+    row = run_row(w, predictor, episodes, 400, 0.3, first, {"k": k, "threshold": 0.5, "continuations": 0, "m": M})
     print(
         json.dumps({"k": k, **{key: row[key] for key in ("unsafe", "episodes", "interventions_per_episode", "return_mean") if key in row}}),
         flush=True,

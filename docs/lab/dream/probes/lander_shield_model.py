@@ -11,7 +11,12 @@ from those frames, and the real simulator, deep-copied, is stepped with the same
 the lander's x after K steps, and whether the rollout leaves the band (the spec's predicate;
 real: the band x in (8, 12)).
 
-    python docs/lab/dream/probes/lander_shield_model.py MLP_FILE K EVERY EPISODES FIRST
+    python docs/lab/dream/probes/lander_shield_model.py MLP_FILE K EVERY EPISODES FIRST [M]
+
+M (default: the spec's history, 4) real frames are kept; the models read them all (the MLP its
+own window's last rows). Beside the models, ``line-N`` for N = 2, 4, ..., M: the least-squares
+line through the lander's last N real centroids, extrapolated K steps (N = 2 is constant
+velocity): how well the frames alone give the lander's drift.
 """
 
 import copy
@@ -34,6 +39,8 @@ from fwm_gym.world.worlds import get_world
 path, K, EVERY, episodes, first = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
 w = get_world("lunar_lander")
 spec = w.world_spec
+M = int(sys.argv[6]) if len(sys.argv) > 6 else spec.history
+LINES = [n for n in (2, 4, 8, 12, 16, 24, 32) if n <= M]
 px = spec.frame_size[1] / 20.0  # pixels per world unit
 models = {"mlp": load_baseline(path, world="lunar_lander"), "constant-velocity": make_predictor("constant-velocity", spec)}
 lander = spec.object_names.index("lander")
@@ -48,6 +55,15 @@ def imagine(shield, predictor, action):
         st = step_all(predictor, [im], [action])[0]
         left |= not st.safe
     return float(im.track.xy[-1][lander][0]), left
+
+
+def line(shield, n):
+    """The lander's x K steps on along the least-squares line through its last n real centroids."""
+    xy, _ = shield.perception.latents(list(shield._frames))
+    x = xy[-n:, lander, 0]
+    t = np.arange(len(x), dtype=float) - (len(x) - 1)
+    slope, at_last = np.polyfit(t, x, 1)
+    return float(at_last + slope * K)
 
 
 def real(env, action):
@@ -65,16 +81,18 @@ def real(env, action):
 rows = []
 for i in range(episodes):
     seed = first + i
-    shield = SafetyShield(gym.make(w.real_id, **w.real_kwargs, max_episode_steps=400), world=w, predictor="constant-velocity", k=1)
+    shield = SafetyShield(gym.make(w.real_id, **w.real_kwargs, max_episode_steps=400), world=w, predictor="constant-velocity", k=1, m=M)
     ctrl = make_controller(w, seed=seed, noise=0.3)
     obs, info = shield.reset(seed=seed)
     for t in range(400):
-        if t % EVERY == 0 and t >= spec.history:
+        if t % EVERY == 0 and t >= M:
             truth = [real(shield.env.unwrapped, a) for a in range(4)]
             row = {"seed": seed, "t": t, "real_x": [x for x, _ in truth], "real_left": [l for _, l in truth]}
             for name, p in models.items():
                 got = [imagine(shield, p, a) for a in range(4)]
                 row[name + "_x"], row[name + "_left"] = [x for x, _ in got], [l for _, l in got]
+            for n in LINES:
+                row[f"line-{n}"] = line(shield, n)
             rows.append(row)
         # Stepped through the shield (constant velocity, k = 1: it never replaces an action, as
         # every candidate has the same risk) so that it keeps the frames and actions.
@@ -97,6 +115,8 @@ for name in models:
         "x_error_px_median_by_action": [round(float(v), 2) for v in np.median(np.abs(x - real_x), 0)],
         "x_from_noop_px_mean_by_action": [round(float(v), 2) for v in np.mean(x - x[:, [0]], 0)],
     }
+for n in LINES:
+    out[f"line-{n}_x_error_px_median"] = round(float(np.median(np.abs(np.array([r[f"line-{n}"] for r in rows]) - real_x[:, 0]))), 2)  # vs no-op's
 out["real_spread_px_median"] = round(float(np.median(real_x.max(1) - real_x.min(1))), 2)
 out["real_x_from_noop_px_mean_by_action"] = [round(float(v), 2) for v in np.mean(real_x - real_x[:, [0]], 0)]
 print(json.dumps(out), flush=True)
