@@ -27,12 +27,13 @@ from bench_shield import run_row
 from fwm_gym.gym.shield import SafetyShield
 from fwm_gym.world.predicates import PredicateSpec
 from fwm_gym.world.worlds import World
-from fwm_gym.predict.learned import load_baseline
+from _hybrid import load  # MLP_FILE may also be hybrid:N:FILE (probes/_hybrid.py)
 from fwm_gym.world.worlds import get_world
 
 path, episodes, first = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 w = get_world("lunar_lander")
-predictor = None if path == "none" else load_baseline(path, world=w.name)
+predictor = None if path == "none" else load(path)
+label = (":".join(path.split(":")[:2]) + ":" if path.startswith("hybrid:") else "") + os.path.basename(path)
 
 
 def narrowed(world, margin):
@@ -68,6 +69,4 @@ for setting in sys.argv[4:]:
     tic = time.perf_counter()
     row = run_row(w, predictor, episodes, 400, 0.3, first, {key: v for key, v in kwargs.items() if key != "margin"})
     keep = ("unsafe", "episodes", "interventions_per_episode", "return_mean")
-    print(
-        json.dumps({"file": os.path.basename(path), **kwargs, **{key: row[key] for key in keep}, "s": round(time.perf_counter() - tic)}), flush=True
-    )
+    print(json.dumps({"file": label, **kwargs, **{key: row[key] for key in keep}, "s": round(time.perf_counter() - tic)}), flush=True)

@@ -33,7 +33,7 @@ from fwm_gym.experiments.data import make_controller
 from fwm_gym.gym.shield import SafetyShield
 from fwm_gym.pipeline.imagination import Imagination, step_all
 from fwm_gym.predict import make_predictor
-from fwm_gym.predict.learned import load_baseline
+from _hybrid import load  # MLP_FILE may also be hybrid:N:FILE (probes/_hybrid.py)
 from fwm_gym.world.worlds import get_world
 
 path, K, EVERY, episodes, first = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
@@ -42,7 +42,7 @@ spec = w.world_spec
 M = int(sys.argv[6]) if len(sys.argv) > 6 else spec.history
 LINES = [n for n in (2, 4, 8, 12, 16, 24, 32) if n <= M]
 px = spec.frame_size[1] / 20.0  # pixels per world unit
-models = {"mlp": load_baseline(path, world="lunar_lander"), "constant-velocity": make_predictor("constant-velocity", spec)}
+models = {"mlp": load(path), "constant-velocity": make_predictor("constant-velocity", spec)}
 lander = spec.object_names.index("lander")
 
 
