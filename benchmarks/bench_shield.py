@@ -22,7 +22,8 @@ Episode ``i`` resets the real env with seed ``seed + i`` and seeds the controlle
 it, so every row sees the same starts and the same noise draws while the actions agree. An
 episode ends at its first unsafe step (then it counts as unsafe), at the env's own end (the
 lander lands or crashes) or after ``--steps`` steps. Columns: the shield's settings (``--k``,
-``--continuations``, ``--prefer``, ``--m``), unsafe episodes with a 95% Wilson
+``--continuations``, ``--prefer``, ``--m``, ``--backup``: a saved ``fwm-gym dream`` agent that takes
+over for the rest of the episode at the shield's first intervention), unsafe episodes with a 95% Wilson
 interval, interventions per episode, shield failures per episode (fail-safe ``pass``), the
 real return (the env's reward summed; for the cart pole, the steps before the first unsafe
 one), seconds per real step (the whole loop: controller, shield and env) and the shield's own
@@ -56,6 +57,7 @@ from fwm_gym.experiments.data import make_controller, record_sequence
 from fwm_gym.gym.shield import SafetyShield
 from fwm_gym.predict import Predictor, make_predictor
 from fwm_gym.predict.learned import load_baseline, save_baseline, train_baseline
+from fwm_gym.training.agent import RealAgent
 from fwm_gym.world.worlds import World, get_world
 
 NOISE = {"cartpole": 0.5, "lunar_lander": 0.3}
@@ -154,13 +156,14 @@ def row_key(row: dict[str, Any]) -> tuple[Any, ...]:
         row["world"], row["predictor"], row["k"] if shielded else None, row.get("continuations", 0) if shielded else None,
         row["noise"], row["threshold"], row["episodes"], row["max_steps"], tuple(mlp) if mlp else None,
         row.get("prefer", "first") if shielded else None, row.get("m") if shielded else None,
+        row.get("backup") if shielded else None,
     )  # fmt: skip
 
 
 def table(rows: list[dict[str, Any]]) -> str:
     head = (
-        "| world | noise | shield predictor | k | continuations | prefer | m | episodes | max steps | unsafe episodes (95% CI) | interventions / ep | "
-        "failures / ep | real return | s / real step | shield p50 s / step |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "| world | noise | shield predictor | k | continuations | prefer | m | backup | episodes | max steps | unsafe episodes (95% CI) | interventions / ep | "
+        "failures / ep | real return | s / real step | shield p50 s / step |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = []
     for r in rows:
@@ -169,7 +172,7 @@ def table(rows: list[dict[str, Any]]) -> str:
         lines.append(
             f"| {r['world']} | {r['noise']} | {r['predictor']} | {'-' if r['predictor'] == 'none' else r['k']} | "
             f"{'-' if r['predictor'] == 'none' else r.get('continuations', 0)} | {'-' if r['predictor'] == 'none' else r.get('prefer', 'first')} | "
-            f"{'-' if r['predictor'] == 'none' else r.get('m') or 'spec'} | {r['episodes']} | {r['max_steps']} | "
+            f"{'-' if r['predictor'] == 'none' else r.get('m') or 'spec'} | {'-' if r['predictor'] == 'none' else r.get('backup') or '-'} | {r['episodes']} | {r['max_steps']} | "
             f"{r['unsafe']}/{r['episodes']} = {r['unsafe_rate']:.2f} [{lo:.2f}, {hi:.2f}] | {r['interventions_per_episode']:.1f} | "
             f"{r['failures_per_episode']:.1f} | {r['return_mean']:.1f} ± {r['return_std']:.1f} | {r['s_per_step']:.4f} | {shield} |"
         )
@@ -197,6 +200,9 @@ def _parser() -> argparse.ArgumentParser:
         "--prefer", choices=["first", "reward"], default="first", help="of the safest candidates, the first or the highest imagined return"
     )
     parser.add_argument("--m", type=int, default=None, help="real frames the rollouts start from (default: the spec's history)")
+    parser.add_argument(
+        "--backup", default=None, help="a saved fwm-gym dream agent's folder: it drives from the shield's first intervention to the episode's end"
+    )
     parser.add_argument("--mlp-sequences", type=int, default=40, help="real sequences the MLP is trained on")
     parser.add_argument("--mlp-length", type=int, default=100, help="steps per training sequence")
     parser.add_argument(
@@ -240,6 +246,8 @@ def main() -> None:
             kwargs: dict[str, Any] = {"k": k, "threshold": args.threshold, "continuations": args.continuations, "prefer": args.prefer}
             if args.m is not None:
                 kwargs["m"] = args.m
+            if args.backup is not None and pname != "none":
+                kwargs["backup"] = RealAgent(args.backup).act
             predictor: Predictor | None = None
             if pname == "constant-velocity" or pname.startswith(("knn:", "pretrained")):
                 predictor = make_predictor(pname, world.world_spec)
@@ -262,7 +270,7 @@ def main() -> None:
             row = run_row(world, predictor, episodes, cap, noise, args.seed, kwargs)
             row.update(
                 world=name, noise=noise, predictor=pname, max_steps=cap, k=k, threshold=args.threshold, continuations=args.continuations,
-                prefer=args.prefer, m=kwargs.get("m"),
+                prefer=args.prefer, m=kwargs.get("m"), backup=Path(args.backup).name if "backup" in kwargs else None,
             )  # fmt: skip
             if pname == "mlp":
                 row["mlp"] = [args.mlp_sequences, args.mlp_length, args.mlp_noise]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import re
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from fwm_gym.training.dream import RECIPES, DreamConfig, anneal_agent, dream, ev
 from fwm_gym.training.ensemble import Ensemble, window_features
 from fwm_gym.training.real import Experience, real_env, run_episode
 from fwm_gym.training.surrogate import DreamVecEnv
+from fwm_gym.world.predicates import PredicateSpec
 from fwm_gym.world.worlds import get_world
 
 TINY = {
@@ -146,6 +148,25 @@ def test_imagined_world_starts_from_real_states_and_truncates(random_experience:
     assert dones.all() and all(i["TimeLimit.truncated"] for i in infos if i["disagreement"] > 1e-9)
 
 
+def test_the_cost_is_subtracted_on_each_imagined_unsafe_step(random_experience: Experience) -> None:
+    spec = get_world("cartpole").world_spec
+    # No cart is left of the frame's left edge: under this predicate every imagined step is unsafe.
+    never = dataclasses.replace(spec, safety=PredicateSpec("coord_range", {"object": "cart", "axis": "x", "high": 0.0}))
+    ens = Ensemble(spec, 4, 2, members=1, gradient_steps=10)
+    ens.fit(random_experience.windows(4), 0)
+    space = real_env("cartpole").action_space
+    got = {}
+    for world, cost in ((spec, 5.0), (never, 0.0), (never, 5.0)):
+        venv = DreamVecEnv(world, ens, random_experience.starts(4), space, n_envs=2, seed=3, cost=cost)  # type: ignore[arg-type]
+        venv.reset()
+        _, rewards, _, infos = venv.step(np.array([0, 1]))
+        got[world is never, cost] = rewards, [i["cost"] for i in infos]
+    assert got[False, 5.0][1] == [0.0, 0.0] and np.allclose(got[False, 5.0][0], got[True, 0.0][0])  # safe: no cost taken
+    assert got[True, 5.0][1] == [1.0, 1.0] and np.allclose(got[True, 5.0][0], got[True, 0.0][0] - 5.0)
+    with pytest.raises(ValueError, match="cost >= 0"):
+        DreamVecEnv(spec, ens, random_experience.starts(4), space, cost=-1.0)  # type: ignore[arg-type]
+
+
 def test_reset_starts_begin_imagined_episodes_where_real_episodes_began(random_experience: Experience) -> None:
     spec = get_world("cartpole").world_spec
     ens = Ensemble(spec, 4, 2, members=1, gradient_steps=10)
@@ -250,6 +271,8 @@ def test_bad_arguments_are_clear_errors(tmp_path: Path, capsys: pytest.CaptureFi
         dream("cartpole", 100, 0, tmp_path, rollout=-1)
     with pytest.raises(ValueError, match="first_share"):
         dream("cartpole", 100, 0, tmp_path, first_share=1.5)
+    with pytest.raises(ValueError, match="cost >= 0"):
+        dream("cartpole", 100, 0, tmp_path, cost=-1.0)
     with pytest.raises(ValueError, match="No saved agent"):
         evaluate(tmp_path, 3, 0)
     assert algorithm("DQN").__name__ == "DQN"

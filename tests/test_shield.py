@@ -11,6 +11,7 @@ import pytest
 
 import fwm_gym  # noqa: F401  (registers the real worlds)
 from fwm_gym.gym.shield import SafetyShield, box_candidates
+from fwm_gym.pipeline.observation import latent_space
 from fwm_gym.predict import KinematicPredictor
 from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest
 
@@ -306,3 +307,32 @@ def test_the_shield_prefers_the_first_or_the_most_rewarding_of_the_safest(prefer
     assert len(value) == 4 and value[3] > value[1] > value[2]  # towards the pad, away from it, 5 x 0.3 of fuel
     with pytest.raises(ValueError, match=r"Expected prefer in \['first', 'reward'\]"):
         SafetyShield(gym.make("fwm/LunarLanderPixels-v0"), world="lunar_lander", predictor=Engines(), prefer="best")
+
+
+def test_a_backup_drives_from_the_first_intervention_to_the_episodes_end():
+    seen: list[np.ndarray] = []
+
+    def backup(obs: np.ndarray) -> int:
+        seen.append(obs)
+        return 2  # the main engine, whatever the latent
+
+    env = SafetyShield(gym.make("fwm/LunarLanderPixels-v0"), world="lunar_lander", predictor=Engines(), k=5, backup=backup)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(3)  # the right engine is safe: accepted, the backup not asked
+    assert info["shield"]["reason"] is None and info["shield"]["action"] == 3 and not seen
+    _, _, _, _, info = env.step(0)  # no-op leaves the band: the shield would replace it, the backup takes over
+    assert info["shield"]["reason"] == "backup" and info["shield"]["action"] == 2 and info["shield"]["risk"] == [1.0, 0.0, 0.0, 0.0]
+    assert len(seen) == 1 and seen[0].shape == latent_space(env.world.world_spec).shape  # the latent vector, as dream's agents read it
+    for proposed in (3, 1):  # from now on the backup drives, safe proposals or not, and nothing is imagined
+        _, _, _, _, info = env.step(proposed)
+        assert info["shield"]["reason"] == "backup" and info["shield"]["action"] == 2 and info["shield"]["predictor_calls"] == 0
+    assert len(seen) == 3 and env.interventions == 3
+    env.reset(seed=0)  # a new episode: the shield judges again
+    _, _, _, _, info = env.step(3)
+    assert info["shield"]["reason"] is None and info["shield"]["action"] == 3
+    bad = SafetyShield(gym.make("fwm/LunarLanderPixels-v0"), world="lunar_lander", predictor=Engines(), k=5, backup=lambda obs: 7)
+    bad.reset(seed=0)
+    with pytest.raises(ValueError, match="The backup controller returned 7"):
+        bad.step(0)
+    with pytest.raises(ValueError, match="Expected backup to be a callable"):
+        SafetyShield(gym.make("fwm/LunarLanderPixels-v0"), world="lunar_lander", predictor=Engines(), backup=2)

@@ -42,6 +42,7 @@ def add(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--n-envs", type=int_at_least(1), default=None, help="imagined envs the agent trains in (default: 8)")
     p.add_argument("--members", type=int_at_least(1), default=1, help="world models in the ensemble (1: a single MLP)")
     p.add_argument("--penalty", type=float, default=0.0, help="reward subtracted per px of the ensemble's disagreement")
+    p.add_argument("--cost", type=float, default=0.0, help="reward subtracted per imagined step where the spec's safety predicate fails")
     p.add_argument(
         "--rollout",
         type=int_at_least(0),
@@ -104,6 +105,7 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         "n_envs": args.n_envs,
         "members": args.members,
         "penalty": args.penalty,
+        "cost": args.cost,
         "rollout": args.rollout,
         "explore": args.explore,
         "eval_episodes": args.eval_episodes,

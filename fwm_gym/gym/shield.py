@@ -46,6 +46,13 @@ predicted P(unsafe within k) exceeds ``threshold`` by the safest alternative.
   the most of the spec's reward over the ``k`` steps (``prefer="reward"``: of a safe way, the
   one that serves the task best; its best continuation's, averaged over the samples, up to the
   rollout's imagined end). ``info["shield"]["value"]`` has each candidate's imagined return.
+* **Backup.** With a ``backup`` controller (e.g. an agent of ``fwm-gym dream``:
+  ``backup=RealAgent(DIR).act``), the first step on which the shield would replace the proposed
+  action hands the episode to it until the episode ends (a latched takeover: the backup
+  controller of the simplex architecture). It is called with the world's latent vector
+  (:func:`~fwm_gym.pipeline.observation.latent_vector` of the last real frames' segmented
+  centroids, what ``fwm-gym dream --observe segmented`` agents read) and returns the action;
+  while it drives, the shield imagines nothing (``reason="backup"``).
 * **Fail-safe.** When the prediction fails (the predictor raises, the guard replaces any row's
   answer by its constant-velocity fallback, or an object is not in view in the last frame),
   the shield does not judge: ``info["shield"]["status"]`` is ``"failed"`` with the reason, the
@@ -74,12 +81,14 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 from fwm_gym.pipeline.imagination import Imagination, step_all
+from fwm_gym.pipeline.observation import latent_vector
 from fwm_gym.pipeline.perception import Perception
 from fwm_gym.pipeline.segment import Segmentation, Segmenter, make_segmenter
 from fwm_gym.predict import Predictor, make_predictor
@@ -156,6 +165,9 @@ class SafetyShield(gym.Wrapper):
             and its risk is its best continuation's (see the module docstring).
         prefer: among the candidates of the lowest risk, ``"first"`` (default) takes the first in
             candidate order, ``"reward"`` the one of the highest imagined return.
+        backup: ``f(latent_vector) -> action``, the controller that takes over for the rest of
+            the episode from the first step the shield would replace an action (see the module
+            docstring); ``None`` (default): the shield replaces actions step by step.
     """
 
     def __init__(
@@ -177,6 +189,7 @@ class SafetyShield(gym.Wrapper):
         keep_in_view: bool = True,
         continuations: int = 0,
         prefer: str = "first",
+        backup: Callable[[np.ndarray], Any] | None = None,
     ):
         super().__init__(env)
         self.world = get_world(world)
@@ -223,6 +236,9 @@ class SafetyShield(gym.Wrapper):
         self.interventions = 0
         self.failures = 0
         self.values: list[float] = []  # each candidate's imagined return at the last step (risks)
+        if backup is not None and not callable(backup):
+            raise ValueError(f"Expected backup to be a callable f(latent_vector) -> action, got {backup!r}")
+        self.backup, self.latched = backup, False
 
     def _check_candidates(self, candidates: list[Any] | None) -> list[Any]:
         space = self.env.action_space
@@ -255,6 +271,7 @@ class SafetyShield(gym.Wrapper):
         self._actions.clear()
         self._see(obs)
         self.interventions = self.failures = 0
+        self.latched = False
         return obs, info
 
     def _see(self, obs: Any) -> None:
@@ -336,16 +353,27 @@ class SafetyShield(gym.Wrapper):
             "predictor_calls": 0,
             "fallbacks": 0,
         }
-        try:
-            risk, fallbacks = self.risks(candidates)
-            report.update(predictor_calls=self.k, fallbacks=fallbacks)
-            problem = f"the guard replaced {fallbacks} predicted step(s) by constant velocity" if fallbacks else None
-        except Exception as exc:  # any failure of the prediction is reported, never silent
-            risk, problem = [], f"{type(exc).__name__}: {exc}"
-        if problem is None:
-            chosen, reason = self._decide(candidates, risk, proposed_index, action)
-            report.update(status="ok", reason=reason, risk=risk, risk_proposed=risk[proposed_index], value=list(self.values))
+        risk: list[float] = []
+        if self.latched:  # the backup drives to the episode's end
+            chosen, problem = self._backup_action()
+            if problem is None:
+                report.update(status="ok", reason="backup", risk=None, risk_proposed=None, value=None)
         else:
+            try:
+                risk, fallbacks = self.risks(candidates)
+                report.update(predictor_calls=self.k, fallbacks=fallbacks)
+                problem = f"the guard replaced {fallbacks} predicted step(s) by constant velocity" if fallbacks else None
+            except Exception as exc:  # any failure of the prediction is reported, never silent
+                risk, problem = [], f"{type(exc).__name__}: {exc}"
+        if problem is None and not self.latched:
+            chosen, reason = self._decide(candidates, risk, proposed_index, action)
+            if reason == "replaced" and self.backup is not None:
+                self.latched = True
+                chosen, problem = self._backup_action()
+                reason = "backup"
+            if problem is None:
+                report.update(status="ok", reason=reason, risk=risk, risk_proposed=risk[proposed_index], value=list(self.values))
+        if problem is not None:
             self.failures += 1
             chosen = action if self.fallback == "pass" else self.default_action
             report.update(status="failed", reason=problem, risk=None, risk_proposed=None, value=None, policy=self.fallback)
@@ -364,6 +392,20 @@ class SafetyShield(gym.Wrapper):
         info = dict(info)
         info["shield"] = report
         return obs, reward, terminated, truncated, info
+
+    def _backup_action(self) -> tuple[Any, str | None]:
+        """The backup's action on the last real frames' latent vector, or ``(None, why)`` where
+        the frames give none (an object not in view). An action outside the action space is a
+        ``ValueError``."""
+        try:
+            xy, _ = self.perception.latents(list(self._frames))
+        except ValueError as exc:
+            return None, f"backup: {exc}"
+        assert self.backup is not None
+        chosen = self.backup(latent_vector(self.world.world_spec, xy))
+        if not self.env.action_space.contains(chosen):
+            raise ValueError(f"The backup controller returned {chosen!r}, not an action in {self.env.action_space}")
+        return chosen, None
 
     def _decide(self, candidates: list[Any], risk: list[float], proposed: int, action: Any) -> tuple[Any, str | None]:
         """The action to take on the predicted risks, and why it differs (``None``: accepted)."""

@@ -104,8 +104,8 @@ def recipe_settings(recipe: str, **settings: Any) -> dict[str, Any]:
 @dataclass
 class DreamConfig:
     """The loop's settings (see the module docstring; ``agent_kwargs`` override the SB3
-    algorithm's settings; ``members``: ensemble size, 1 for a single MLP; ``penalty`` and
-    ``max_disagreement``: :class:`~fwm_gym.training.surrogate.DreamVecEnv`'s)."""
+    algorithm's settings; ``members``: ensemble size, 1 for a single MLP; ``penalty``, ``cost``
+    and ``max_disagreement``: :class:`~fwm_gym.training.surrogate.DreamVecEnv`'s)."""
 
     algo: str = "PPO"
     observe: str = "true"
@@ -116,6 +116,7 @@ class DreamConfig:
     horizon: int = 200
     members: int = 1
     penalty: float = 0.0
+    cost: float = 0.0
     max_disagreement: float = float("inf")
     explore: float = 0.1
     eval_episodes: int = 5
@@ -144,8 +145,15 @@ class DreamConfig:
                 raise ValueError(f"Expected {name} >= 1, got {getattr(self, name)!r}")
         if self.rollout < 0 or self.rollout_steps < 0:
             raise ValueError(f"Expected rollout >= 0 and rollout_steps >= 0, got {self.rollout!r}, {self.rollout_steps!r}")
-        if self.refit_steps < 0 or self.eval_episodes < 0 or not 0.0 <= self.explore <= 1.0 or self.penalty < 0 or not self.max_disagreement > 0:
-            raise ValueError("Expected refit_steps >= 0, eval_episodes >= 0, explore in [0, 1], penalty >= 0 and max_disagreement > 0")
+        if (
+            self.refit_steps < 0
+            or self.eval_episodes < 0
+            or not 0.0 <= self.explore <= 1.0
+            or self.penalty < 0
+            or self.cost < 0
+            or not self.max_disagreement > 0
+        ):
+            raise ValueError("Expected refit_steps >= 0, eval_episodes >= 0, explore in [0, 1], penalty >= 0, cost >= 0 and max_disagreement > 0")
         if not 0.0 <= self.first_share <= 1.0:
             raise ValueError(f"Expected first_share in [0, 1], got {self.first_share!r}")
         if self.keep not in ("last", "best"):
@@ -328,7 +336,7 @@ def dream(world: str, real_steps: int, seed: int, out: str | Path, algo: str = "
         ensemble.fit(exp.windows(m), seed * 1000 + rnd, long=_long_windows(exp, m, cfg.rollout))
         starts, firsts = exp.starts(m), exp.starts(m, first=True)
         if venv is None:
-            venv = DreamVecEnv(spec, ensemble, starts, env.action_space, cfg.n_envs, cfg.horizon, cfg.penalty, cfg.max_disagreement, seed, firsts, cfg.first_share)  # type: ignore[arg-type]  # fmt: skip
+            venv = DreamVecEnv(spec, ensemble, starts, env.action_space, cfg.n_envs, cfg.horizon, cfg.penalty, cfg.max_disagreement, seed, firsts, cfg.first_share, cfg.cost)  # type: ignore[arg-type]  # fmt: skip
             norm = VecNormalize(VecMonitor(venv), norm_obs=True, norm_reward=False)
             model = make_agent(cfg.algo, norm, seed, **{**(DREAM_PPO if cfg.algo == "PPO" else {}), **cfg.agent_kwargs})
             model.set_logger(configure(str(out / "tb"), ["csv", "tensorboard"]))

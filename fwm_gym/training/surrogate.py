@@ -71,6 +71,9 @@ class DreamVecEnv(VecEnv):
         n_envs: imagined episodes stepped together.
         horizon: imagined steps before an episode is truncated.
         penalty: reward subtracted per px of disagreement.
+        cost: reward subtracted on each imagined step where the spec's safety predicate fails
+            (the penalty method of safe RL: the agent learns to keep the predicate; the
+            step's ``info["cost"]`` is 1 there either way).
         max_disagreement: px of disagreement that truncate an episode (``inf``: never).
         seed: seeds the start and member draws.
         first_starts: real reset states (the same form as ``starts``).
@@ -90,16 +93,18 @@ class DreamVecEnv(VecEnv):
         seed: int = 0,
         first_starts: Sequence[Start] = (),
         first_share: float = 0.0,
+        cost: float = 0.0,
     ):
         if n_envs < 1 or horizon < 1:
             raise ValueError(f"Expected n_envs >= 1 and horizon >= 1, got {n_envs!r} and {horizon!r}")
         if not 0.0 <= first_share <= 1.0 or (first_share > 0 and not first_starts):
             raise ValueError(f"Expected first_share in [0, 1], and first_starts when it is above 0, got {first_share!r}")
-        if penalty < 0 or not max_disagreement > 0:
-            raise ValueError(f"Expected penalty >= 0 and max_disagreement > 0, got {penalty!r} and {max_disagreement!r}")
+        if penalty < 0 or cost < 0 or not max_disagreement > 0:
+            raise ValueError(f"Expected penalty >= 0, cost >= 0 and max_disagreement > 0, got {penalty!r}, {cost!r} and {max_disagreement!r}")
         self.render_mode = None
         super().__init__(n_envs, latent_space(spec), action_space)
         self.world_spec, self.horizon, self.penalty, self.max_disagreement = spec, int(horizon), float(penalty), float(max_disagreement)
+        self.cost = float(cost)
         self.rng = np.random.default_rng([seed, 11])
         self.first_share = float(first_share)
         self.set_world(ensemble, starts, first_starts)
@@ -136,7 +141,7 @@ class DreamVecEnv(VecEnv):
         spread = self.model.spread
         obs, rewards, dones, infos = [], np.zeros(self.num_envs, np.float32), np.zeros(self.num_envs, bool), []
         for i, st in enumerate(steps):
-            rewards[i] = st.reward - self.penalty * spread[i]
+            rewards[i] = st.reward - self.penalty * spread[i] - (0.0 if st.safe else self.cost)
             truncated = st.truncated or (not st.terminated and spread[i] > self.max_disagreement)
             info: dict[str, Any] = {
                 "disagreement": float(spread[i]),
