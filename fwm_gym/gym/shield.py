@@ -87,6 +87,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from fwm_gym.gym.candidates import box_candidates, check_candidates, random_sequences
 from fwm_gym.pipeline.imagination import Imagination, step_all
 from fwm_gym.pipeline.observation import latent_vector
 from fwm_gym.pipeline.perception import Perception
@@ -103,28 +104,6 @@ FALLBACKS = ("pass", "default")
 PREFER = ("first", "reward")
 """Which of the equally safest candidates the shield takes: the first in candidate order, or the
 one of the highest imagined return (the spec's reward over the rollout)."""
-
-
-def box_candidates(space: gym.spaces.Box, proposed: Any) -> list[np.ndarray]:
-    """The continuous candidate set: ``proposed``, the box's centre, and per dimension its low
-    and high bound with the other dimensions at the centre (``2 d + 2`` actions).
-
-    Example:
-        >>> space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-        >>> [c.tolist() for c in box_candidates(space, np.array([0.5, 0.5], np.float32))]
-        [[0.5, 0.5], [0.0, 0.0], [-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, 1.0]]
-    """
-    low, high = np.asarray(space.low, float).ravel(), np.asarray(space.high, float).ravel()
-    if not (np.isfinite(low).all() and np.isfinite(high).all()):
-        raise ValueError(f"Expected a bounded Box action space for the default candidates, got {space}; pass candidates=[...]")
-    centre = (low + high) / 2
-    out = [np.asarray(proposed, space.dtype), centre.reshape(space.shape).astype(space.dtype)]
-    for i in range(len(low)):
-        for bound in (low[i], high[i]):
-            c = centre.copy()
-            c[i] = bound
-            out.append(c.reshape(space.shape).astype(space.dtype))
-    return out
 
 
 def _plain(action: Any) -> Any:
@@ -222,7 +201,7 @@ class SafetyShield(gym.Wrapper):
         self.samples = int(samples) if stochastic else 1
         seg = make_segmenter(segmenter, spec, **(segmenter_kwargs or {})) if isinstance(segmenter, str) else segmenter
         self.perception = Perception(spec, seg)
-        self._fixed = self._check_candidates(candidates)
+        self._fixed = check_candidates(env.action_space, candidates)
         space = env.action_space
         n_candidates = len(self._fixed) + 1 if isinstance(space, gym.spaces.Box) else len(self._fixed)  # the proposed one first
         if isinstance(space, gym.spaces.Box) and not self._fixed:
@@ -239,21 +218,6 @@ class SafetyShield(gym.Wrapper):
         if backup is not None and not callable(backup):
             raise ValueError(f"Expected backup to be a callable f(latent_vector) -> action, got {backup!r}")
         self.backup, self.latched = backup, False
-
-    def _check_candidates(self, candidates: list[Any] | None) -> list[Any]:
-        space = self.env.action_space
-        if candidates is not None:
-            if not candidates:
-                raise ValueError("Expected a non-empty list of candidate actions")
-            for c in candidates:
-                if not space.contains(np.asarray(c, space.dtype) if isinstance(space, gym.spaces.Box) else c):
-                    raise ValueError(f"Expected candidate actions in {space}, got {c!r}")
-            return list(candidates)
-        if isinstance(space, gym.spaces.Discrete):
-            return [int(space.start) + i for i in range(int(space.n))]
-        if isinstance(space, gym.spaces.Box):
-            return []  # built around each proposed action
-        raise ValueError(f"Expected a Discrete or Box action space, got {space}; pass candidates=[...]")
 
     def _candidates(self, proposed: Any) -> list[Any]:
         space = self.env.action_space
@@ -284,18 +248,8 @@ class SafetyShield(gym.Wrapper):
         actions."""
         if self.continuations == 0:
             return None
-        space, n = self.env.action_space, self.k - 1
-        random: list[list[Any]] = []
-        for _ in range(self.continuations):
-            if isinstance(space, gym.spaces.Box):
-                low, high = np.broadcast_to(space.low, space.shape), np.broadcast_to(space.high, space.shape)
-                if np.issubdtype(space.dtype, np.integer):
-                    random.append([self._rng.integers(low, high, endpoint=True).astype(space.dtype) for _ in range(n)])
-                else:
-                    random.append([self._rng.uniform(low, high).astype(space.dtype) for _ in range(n)])
-            else:
-                random.append([self._fixed[int(self._rng.integers(len(self._fixed)))] for _ in range(n)])
-        return [[c] * n for c in candidates] + random
+        random = random_sequences(self.env.action_space, self._fixed, self._rng, self.continuations, self.k - 1)
+        return [[c] * (self.k - 1) for c in candidates] + random
 
     def risks(self, candidates: list[Any]) -> tuple[list[float], int]:
         """P(unsafe within k) of each candidate from the last real frames (held for ``k`` steps,
