@@ -141,6 +141,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--imagined-steps", type=int, default=None, help="default: the recipe's")
     p.add_argument("--members", type=int, default=1)
     p.add_argument("--penalty", type=float, default=0.0)
+    p.add_argument("--cost", type=float, default=0.0, help="the dream's cost per imagined unsafe step (fwm-gym dream --cost)")
+    p.add_argument("--unsafe-ends", action="store_true", help="an imagined unsafe step ends the dream's imagined episode")
     p.add_argument(
         "--rollout", type=int, default=None, help="the dream's world model also trains on its own rollouts of this many steps (default: the recipe's)"
     )
@@ -189,7 +191,7 @@ def main() -> None:
         for seed in (int(s) for s in a.seeds.split(",")):
             run_dir = a.out / "runs" / f"{world}_seed{seed}"
             tic = time.perf_counter()
-            given = {"imagined_steps": a.imagined_steps, "members": a.members, "penalty": a.penalty, "rollout": a.rollout, "eval_episodes": a.curve_episodes,
+            given = {"imagined_steps": a.imagined_steps, "members": a.members, "penalty": a.penalty, "cost": a.cost, "unsafe_ends": a.unsafe_ends, "rollout": a.rollout, "eval_episodes": a.curve_episodes,
                      "observe": a.observe, "anneal": a.anneal, "horizon": a.horizon, "first_share": a.first_share, "freeze_norm": a.freeze_norm,
                      "keep": a.keep, "n_envs": a.n_envs, "agent_kwargs": {k: v for k, v in (("gamma", a.gamma), ("learning_rate", a.lr)) if v is not None}}  # fmt: skip
             given = {k: v for k, v in given.items() if v is not None}

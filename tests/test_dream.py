@@ -167,6 +167,28 @@ def test_the_cost_is_subtracted_on_each_imagined_unsafe_step(random_experience: 
         DreamVecEnv(spec, ens, random_experience.starts(4), space, cost=-1.0)  # type: ignore[arg-type]
 
 
+def test_an_unsafe_step_ends_the_imagined_episode_when_asked(random_experience: Experience) -> None:
+    spec = get_world("cartpole").world_spec
+    never = dataclasses.replace(spec, safety=PredicateSpec("coord_range", {"object": "cart", "axis": "x", "high": 0.0}))
+    ens = Ensemble(spec, 4, 2, members=1, gradient_steps=10)
+    ens.fit(random_experience.windows(4), 0)
+    space = real_env("cartpole").action_space
+    got = {}
+    for world, ends in ((spec, True), (never, False), (never, True)):
+        venv = DreamVecEnv(world, ens, random_experience.starts(4), space, n_envs=2, seed=3, cost=5.0, unsafe_ends=ends)  # type: ignore[arg-type]
+        venv.reset()
+        before = [im.track.xy.copy() for im in venv.ims]
+        _, rewards, dones, infos = venv.step(np.array([0, 1]))
+        got[world is never, ends] = rewards, dones, infos, before, venv
+    assert not got[False, True][1].any()  # safe steps end nothing
+    assert not got[True, False][1].any()  # unsafe, but not asked: the episode goes on
+    rewards, dones, infos, before, venv = got[True, True]
+    assert dones.all() and np.allclose(rewards, got[True, False][0])  # the cost is taken once, on the step that ends
+    for i, info in enumerate(infos):
+        assert info["cost"] == 1.0 and not info["TimeLimit.truncated"]  # terminated, not truncated: no bootstrap past the exit
+        assert info["terminal_observation"].shape == venv.observation_space.shape and len(venv.ims[i].track.xy) <= len(before[i])  # a new start
+
+
 def test_reset_starts_begin_imagined_episodes_where_real_episodes_began(random_experience: Experience) -> None:
     spec = get_world("cartpole").world_spec
     ens = Ensemble(spec, 4, 2, members=1, gradient_steps=10)

@@ -43,6 +43,7 @@ def add(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--members", type=int_at_least(1), default=1, help="world models in the ensemble (1: a single MLP)")
     p.add_argument("--penalty", type=float, default=0.0, help="reward subtracted per px of the ensemble's disagreement")
     p.add_argument("--cost", type=float, default=0.0, help="reward subtracted per imagined step where the spec's safety predicate fails")
+    p.add_argument("--unsafe-ends", action="store_true", help="an imagined unsafe step ends the imagined episode (its cost taken once)")
     p.add_argument(
         "--rollout",
         type=int_at_least(0),
@@ -106,6 +107,7 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         "members": args.members,
         "penalty": args.penalty,
         "cost": args.cost,
+        "unsafe_ends": args.unsafe_ends,
         "rollout": args.rollout,
         "explore": args.explore,
         "eval_episodes": args.eval_episodes,

@@ -104,8 +104,8 @@ def recipe_settings(recipe: str, **settings: Any) -> dict[str, Any]:
 @dataclass
 class DreamConfig:
     """The loop's settings (see the module docstring; ``agent_kwargs`` override the SB3
-    algorithm's settings; ``members``: ensemble size, 1 for a single MLP; ``penalty``, ``cost``
-    and ``max_disagreement``: :class:`~fwm_gym.training.surrogate.DreamVecEnv`'s)."""
+    algorithm's settings; ``members``: ensemble size, 1 for a single MLP; ``penalty``, ``cost``,
+    ``unsafe_ends`` and ``max_disagreement``: :class:`~fwm_gym.training.surrogate.DreamVecEnv`'s)."""
 
     algo: str = "PPO"
     observe: str = "true"
@@ -117,6 +117,7 @@ class DreamConfig:
     members: int = 1
     penalty: float = 0.0
     cost: float = 0.0
+    unsafe_ends: bool = False
     max_disagreement: float = float("inf")
     explore: float = 0.1
     eval_episodes: int = 5
@@ -336,7 +337,7 @@ def dream(world: str, real_steps: int, seed: int, out: str | Path, algo: str = "
         ensemble.fit(exp.windows(m), seed * 1000 + rnd, long=_long_windows(exp, m, cfg.rollout))
         starts, firsts = exp.starts(m), exp.starts(m, first=True)
         if venv is None:
-            venv = DreamVecEnv(spec, ensemble, starts, env.action_space, cfg.n_envs, cfg.horizon, cfg.penalty, cfg.max_disagreement, seed, firsts, cfg.first_share, cfg.cost)  # type: ignore[arg-type]  # fmt: skip
+            venv = DreamVecEnv(spec, ensemble, starts, env.action_space, cfg.n_envs, cfg.horizon, cfg.penalty, cfg.max_disagreement, seed, firsts, cfg.first_share, cfg.cost, cfg.unsafe_ends)  # type: ignore[arg-type]  # fmt: skip
             norm = VecNormalize(VecMonitor(venv), norm_obs=True, norm_reward=False)
             model = make_agent(cfg.algo, norm, seed, **{**(DREAM_PPO if cfg.algo == "PPO" else {}), **cfg.agent_kwargs})
             model.set_logger(configure(str(out / "tb"), ["csv", "tensorboard"]))

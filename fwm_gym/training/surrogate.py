@@ -74,6 +74,9 @@ class DreamVecEnv(VecEnv):
         cost: reward subtracted on each imagined step where the spec's safety predicate fails
             (the penalty method of safe RL: the agent learns to keep the predicate; the
             step's ``info["cost"]`` is 1 there either way).
+        unsafe_ends: an imagined unsafe step also ends the imagined episode (terminated), so the
+            cost is taken once and nothing after the exit can be earned: the early-terminated
+            MDP of safe RL, which gives no reason to end an unsafe stretch by crashing.
         max_disagreement: px of disagreement that truncate an episode (``inf``: never).
         seed: seeds the start and member draws.
         first_starts: real reset states (the same form as ``starts``).
@@ -94,6 +97,7 @@ class DreamVecEnv(VecEnv):
         first_starts: Sequence[Start] = (),
         first_share: float = 0.0,
         cost: float = 0.0,
+        unsafe_ends: bool = False,
     ):
         if n_envs < 1 or horizon < 1:
             raise ValueError(f"Expected n_envs >= 1 and horizon >= 1, got {n_envs!r} and {horizon!r}")
@@ -104,7 +108,7 @@ class DreamVecEnv(VecEnv):
         self.render_mode = None
         super().__init__(n_envs, latent_space(spec), action_space)
         self.world_spec, self.horizon, self.penalty, self.max_disagreement = spec, int(horizon), float(penalty), float(max_disagreement)
-        self.cost = float(cost)
+        self.cost, self.unsafe_ends = float(cost), bool(unsafe_ends)
         self.rng = np.random.default_rng([seed, 11])
         self.first_share = float(first_share)
         self.set_world(ensemble, starts, first_starts)
@@ -142,7 +146,9 @@ class DreamVecEnv(VecEnv):
         obs, rewards, dones, infos = [], np.zeros(self.num_envs, np.float32), np.zeros(self.num_envs, bool), []
         for i, st in enumerate(steps):
             rewards[i] = st.reward - self.penalty * spread[i] - (0.0 if st.safe else self.cost)
-            truncated = st.truncated or (not st.terminated and spread[i] > self.max_disagreement)
+            exit_ends = self.unsafe_ends and not st.safe and not st.terminated  # the exit ends it: no bootstrap past it
+            terminated = st.terminated or exit_ends
+            truncated = not exit_ends and (st.truncated or (not st.terminated and spread[i] > self.max_disagreement))
             info: dict[str, Any] = {
                 "disagreement": float(spread[i]),
                 "cost": 0.0 if st.safe else 1.0,
@@ -150,7 +156,7 @@ class DreamVecEnv(VecEnv):
                 "TimeLimit.truncated": truncated,
             }
             o = latent_vector(self.world_spec, self.ims[i].track.xy)
-            dones[i] = st.terminated or truncated
+            dones[i] = terminated or truncated
             if dones[i]:
                 info["terminal_observation"] = o
                 o = self._start(i)

@@ -8,6 +8,7 @@ e.g. python tune.py runs/Q1c10 cartpole 10 5000 '{"members": 1, "imagined_steps"
 
 import json
 import logging
+import os
 import sys
 import time
 
@@ -24,7 +25,7 @@ tic = time.time()
 res = dream(world, real, seed, out, **kw)
 mean, std, _ = evaluate(out, 20, 10_000_000 + 1000 * seed)
 print("CURVE", [(r["real_transitions"], round(r["real_return_mean"], 1)) for r in res.rows])
-if kw.get("keep", "best") == "best":
+if os.path.exists(f"{out}/rounds/{res.rows[-1]['round']}/agent.zip"):  # keep="best" (a recipe may set "last": no round folders)
     last_mean, last_std, _ = evaluate(f"{out}/rounds/{res.rows[-1]['round']}", 20, 10_000_000 + 1000 * seed)
     print(f"LAST {out} {world} seed {seed}: {last_mean:.1f} ± {last_std:.1f}; collected {[r['collected_return'] for r in res.rows]}")
 print(f"FINAL {out} {world} seed {seed}: {mean:.1f} ± {std:.1f} over 20 fresh; {time.time() - tic:.0f} s")
