@@ -117,7 +117,7 @@ def table(rows: list[dict[str, Any]], reach: float) -> str:
     )
     lines = []
     for r in rows:
-        d, p = r["dream_reach"], r["ppo_reach"]
+        d, p = first_reach(r["dream_curve"], reach), first_reach(r["ppo_curve"], reach)  # at this table's reach, not the run's
         same = reach if d is not None else max(ret for _, ret in r["dream_curve"])
         d_same, p_same = first_reach(r["dream_curve"], same), first_reach(r["ppo_curve"], same) if r["ppo_curve"] else None
         lines.append(
