@@ -6,6 +6,7 @@ import csv
 import dataclasses
 import re
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -22,6 +23,7 @@ from fwm_gym.training.ensemble import Ensemble, window_features
 from fwm_gym.training.real import Experience, real_env, run_episode
 from fwm_gym.training.surrogate import DreamVecEnv
 from fwm_gym.world.predicates import PredicateSpec
+from fwm_gym.world.spec import WorldSpec
 from fwm_gym.world.worlds import get_world
 
 TINY = {
@@ -148,13 +150,18 @@ def test_imagined_world_starts_from_real_states_and_truncates(random_experience:
     assert dones.all() and all(i["TimeLimit.truncated"] for i in infos if i["disagreement"] > 1e-9)
 
 
-def test_the_cost_is_subtracted_on_each_imagined_unsafe_step(random_experience: Experience) -> None:
+def _safe_and_never_safe(random_experience: Experience) -> tuple[WorldSpec, WorldSpec, Ensemble, Any]:
+    """The cart pole's spec; the same under a predicate no imagined step keeps (no cart is left
+    of the frame's left edge); a small MLP fitted on the random experience; the action space."""
     spec = get_world("cartpole").world_spec
-    # No cart is left of the frame's left edge: under this predicate every imagined step is unsafe.
     never = dataclasses.replace(spec, safety=PredicateSpec("coord_range", {"object": "cart", "axis": "x", "high": 0.0}))
     ens = Ensemble(spec, 4, 2, members=1, gradient_steps=10)
     ens.fit(random_experience.windows(4), 0)
-    space = real_env("cartpole").action_space
+    return spec, never, ens, real_env("cartpole").action_space
+
+
+def test_the_cost_is_subtracted_on_each_imagined_unsafe_step(random_experience: Experience) -> None:
+    spec, never, ens, space = _safe_and_never_safe(random_experience)
     got = {}
     for world, cost in ((spec, 5.0), (never, 0.0), (never, 5.0)):
         venv = DreamVecEnv(world, ens, random_experience.starts(4), space, n_envs=2, seed=3, cost=cost)  # type: ignore[arg-type]
@@ -168,11 +175,7 @@ def test_the_cost_is_subtracted_on_each_imagined_unsafe_step(random_experience: 
 
 
 def test_an_unsafe_step_ends_the_imagined_episode_when_asked(random_experience: Experience) -> None:
-    spec = get_world("cartpole").world_spec
-    never = dataclasses.replace(spec, safety=PredicateSpec("coord_range", {"object": "cart", "axis": "x", "high": 0.0}))
-    ens = Ensemble(spec, 4, 2, members=1, gradient_steps=10)
-    ens.fit(random_experience.windows(4), 0)
-    space = real_env("cartpole").action_space
+    spec, never, ens, space = _safe_and_never_safe(random_experience)
     got = {}
     for world, ends in ((spec, True), (never, False), (never, True)):
         venv = DreamVecEnv(world, ens, random_experience.starts(4), space, n_envs=2, seed=3, cost=5.0, unsafe_ends=ends)  # type: ignore[arg-type]
