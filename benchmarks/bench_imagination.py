@@ -265,6 +265,7 @@ def main() -> None:
     p.add_argument("--observations", default="latent", help="comma list of latent, frame")
     p.add_argument("--steps", type=int, default=20_000, help="imagined (and real) training steps per run")
     p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--first-seed", type=int, default=0, help="the seeds are FIRST .. FIRST + SEEDS - 1 (training and evaluation)")
     p.add_argument("--episodes", type=int, default=20, help="real evaluation episodes per seed")
     p.add_argument("--n-envs", type=int, default=8)
     p.add_argument("--mlp", default=None, help="a trained centroid MLP (fwm-gym train --kind mlp --m 4); default: trained here")
@@ -283,7 +284,7 @@ def main() -> None:
         a.predictors, a.observations, a.seeds, a.steps = "constant-velocity,mlp", "latent", 1, 10_000
     torch.set_num_threads(a.threads)
     REAL_LATENT["source"] = a.real_latent
-    seeds = list(range(a.seeds))
+    seeds = list(range(a.first_seed, a.first_seed + a.seeds))
     rows: list[Row] = []
 
     def report(row: Row) -> None:

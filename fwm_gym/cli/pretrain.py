@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +36,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="weights of the universe's uniform, held, sticky and feedback policies, comma-separated",
     )
     p.add_argument("--jitter", type=float, default=d.jitter, help="the universe's largest observation noise, px")
-    p.add_argument("--templates", default="", help="only these scene templates, comma-separated (a diagnostic; default: all)")
+    p.add_argument("--templates", default="", help="only these scene templates, comma-separated (default: all)")
+    p.add_argument(
+        "--experts",
+        action="store_true",
+        help="one model per template (of --templates, default all), each on that template's scenes alone, into OUT/TEMPLATE/; "
+        "OUT/experts/TEMPLATE.pt are their weights, and OUT/experts/prior.pt a classifier of the template from a history "
+        "over every expert there: the folder pretrained-experts:OUT/experts reads",
+    )
+    p.add_argument("--prior-scenes", type=int, default=20_000, help="universe scenes the experts' template prior trains on")
     p.add_argument("--rollout-steps", type=int, default=d.rollout_steps, help="optimiser steps of the open-loop phase (0: none)")
     p.add_argument("--rollout-lr", type=float, default=d.rollout_lr, help="the open-loop phase's peak learning rate")
     p.add_argument("--init", type=Path, default=None, help="start from these weights (of the same shape) instead of a fresh initialisation")
@@ -53,8 +63,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     """``fwm-gym pretrain`` on parsed arguments."""
-    from fwm_gym.foundation.pretrain import pretrain
-
     for name in ("scenes", "batch", "d_model", "layers", "jobs"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')}: expected an integer >= 1, got {getattr(args, name)}")
@@ -92,11 +100,35 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         seed=args.seed,
         model=model,
     )
+    if not args.experts:
+        _train(args, config, Path(args.out))
+        return 0
+    from fwm_gym.foundation.prior_training import train_prior
+    from fwm_gym.foundation.scenes import TEMPLATES
+    from fwm_gym.predict.experts import PRIOR
+
+    folder = Path(args.out) / "experts"
+    folder.mkdir(parents=True, exist_ok=True)
+    for template in templates or TEMPLATES:  # the same recipe and seed for each, on its template alone
+        path = _train(args, replace(config, templates=(template,)), Path(args.out) / template)
+        shutil.copyfile(path, folder / f"{template}.pt")
+    # the prior over every expert in the folder (those of earlier runs into it too), on universe seeds seed + 2 and seed + 3
+    names = sorted(f.stem for f in folder.glob("*.pt") if f.name != PRIOR)
+    mix = Mix(args.canonical, policies, args.jitter)
+    record = train_prior(folder / PRIOR, names, args.prior_scenes, rows=4, seed=args.seed + 2, mix=mix, jobs=args.jobs, zoom=(0.5, 1.0))
+    print(f"the template prior over {', '.join(names)}: held-out accuracy {record['accuracy']:.3f}; pretrained-experts:{folder}")
+    return 0
+
+
+def _train(args: argparse.Namespace, config: PretrainConfig, out: Path) -> Path:
+    """One ``pretrain`` run into ``out``, its validation figures printed."""
+    from fwm_gym.foundation.pretrain import pretrain
+
     t0 = time.perf_counter()
-    path = pretrain(args.out, config, device=args.device, threads=args.threads, jobs=args.jobs, progress=progress(args), init=args.init)
-    final = json.loads((Path(args.out) / "pretrain.json").read_text())["final"]
+    path = pretrain(out, config, device=args.device, threads=args.threads, jobs=args.jobs, progress=progress(args), init=args.init)
+    final = json.loads((out / "pretrain.json").read_text())["final"]
     ratio, rollout = final.get("val_mse_ratio", float("nan")), final.get("val_rollout_ratio", float("nan"))
     print(
         f"wrote {path} in {time.perf_counter() - t0:.0f} s; validation / constant velocity's: one-step MSE {ratio:.3f}, open-loop error {rollout:.3f}"
     )
-    return 0
+    return Path(path)

@@ -28,13 +28,16 @@ import multiprocessing
 import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 
 from fwm_gym.foundation.scene_kit import Branches, Mix, branching, current_mix, mixed
 from fwm_gym.foundation.scenes import MAX_ACTION_DIMS, MAX_ACTIONS, PROBABILITIES, SCENES, TEMPLATES, Raw
+from fwm_gym.predict.base import PredictionRequest
 
 __all__ = [
+    "scene_requests",
     "MAX_ACTIONS",
     "MAX_ACTION_DIMS",
     "MAX_OBJECTS",
@@ -363,3 +366,18 @@ def generate(
                     parts.append(part)
                     bar.update(len(part))
     return UniverseBatch.concat(parts)
+
+
+def scene_requests(universe: UniverseBatch, rows: int) -> list[PredictionRequest]:
+    """One request per scene of ``universe``: its first ``rows`` noisy rows as real history, with
+    their actions (what telling the templates apart is measured on)."""
+    out = []
+    for i in range(len(universe)):
+        n, dims = int(universe.n_objects[i]), int(universe.n_actions[i])
+        if universe.is_discrete[i]:
+            acts: list[Any] = [int(a) for a in universe.discrete[i, :rows]]
+        else:
+            acts = [universe.continuous[i, t, :dims] for t in range(rows)]
+        size = (int(universe.frame_size[i, 0]), int(universe.frame_size[i, 1]))
+        out.append(PredictionRequest(tuple(f"o{j}" for j in range(n)), universe.xy[i, :rows, :n].astype(float), acts, size, observed=rows))
+    return out

@@ -37,7 +37,7 @@ __all__ = [
     "make_predictor",
 ]
 
-PREDICTORS = ("llm", *(f"llm-{mode}" for mode in MODES), "llamacpp", "http", *KINDS, "knn", "pretrained", "pretrained-sampled")
+PREDICTORS = ("llm", *(f"llm-{mode}" for mode in MODES), "llamacpp", "http", *KINDS, "knn", "pretrained", "pretrained-sampled", "pretrained-experts")
 
 
 def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
@@ -75,12 +75,18 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
       default: the shipped weights, or a ``fwm-gym pretrain`` / ``finetune`` file);
       ``"pretrained-sampled"`` draws each answer from its predicted distribution. Keywords:
       ``weights`` (unless in the name), ``sample``, ``threads``, ``cache``.
+    * ``"pretrained-experts"`` or ``"pretrained-experts:FOLDER"`` — one pretrained model per
+      kind of scene, the expert chosen per episode from the reset rows by a classifier of the
+      template (:class:`~fwm_gym.predict.experts.ExpertsPredictor`; default: the shipped
+      experts). Keywords as ``"pretrained"``'s, and ``likelihood`` (the weight of the experts'
+      own likelihood of the rows beside it). ``"pretrained:TEMPLATE"`` (e.g.
+      ``"pretrained:cartpole"``) is one shipped expert, for a user who knows the kind of world.
     * ``"knn"`` or ``"knn:PATH"`` — the mean next motion of the nearest real transitions of an
       experience bank (:class:`~fwm_gym.predict.knn.KNNPredictor`). Keywords: ``experience``
       (the folder, unless in the name), ``k``, ``target``.
     """
     family = name.split(":")[0]
-    if family in ("knn", "pretrained", "pretrained-sampled"):
+    if family in ("knn", "pretrained", "pretrained-sampled", "pretrained-experts"):
         return (_knn if family == "knn" else _pretrained)(name, spec, dict(kwargs))
     if name.startswith("llm-"):  # llm-velocity: the embedded LLM in that prompt mode
         return make_predictor("llm", spec, **{"mode": name[len("llm-") :], **kwargs})
@@ -109,20 +115,25 @@ def _knn(name: str, spec: WorldSpec, kwargs: dict[str, Any]) -> Predictor:
 
 
 def _pretrained(name: str, spec: WorldSpec, kwargs: dict[str, Any]) -> Predictor:
-    """``pretrained``, ``pretrained-sampled``, either with ``:PATH``."""
+    """``pretrained``, ``pretrained-sampled``, either with ``:PATH`` or ``:TEMPLATE``; ``pretrained-experts[:FOLDER]``."""
+    from fwm_gym.predict.experts import ExpertsPredictor, shipped_experts
     from fwm_gym.predict.pretrained import PretrainedPredictor
 
     kind, _, path = name.partition(":")
     if path and "weights" in kwargs:
         raise ValueError(f"Give the pretrained predictor's weights once: in the name {name!r} or as weights=, not both")
-    unknown = set(kwargs) - {"weights", "sample", "threads", "cache"}
+    unknown = set(kwargs) - {"weights", "sample", "threads", "cache", *(["likelihood"] if kind == "pretrained-experts" else [])}
     if unknown:
-        raise ValueError(f"The pretrained predictor takes weights, sample, threads and cache, got {sorted(unknown)}")
+        raise ValueError(
+            f"The {kind} predictor takes weights, sample, threads, cache{' and likelihood' if kind == 'pretrained-experts' else ''}, got {sorted(unknown)}"
+        )
     if kind == "pretrained-sampled":
         kwargs["sample"] = True
+    if path and kind != "pretrained-experts" and not Path(path).suffix and (shipped_experts() / f"{path}.pt").is_file():
+        path = str(shipped_experts() / f"{path}.pt")  # pretrained:cartpole, one shipped expert by its template's name
     if path:
         kwargs["weights"] = path
-    return PretrainedPredictor(spec, **kwargs)
+    return (ExpertsPredictor if kind == "pretrained-experts" else PretrainedPredictor)(spec, **kwargs)
 
 
 def _llm(spec: WorldSpec, kwargs: dict[str, Any]) -> Predictor:

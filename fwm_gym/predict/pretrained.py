@@ -127,6 +127,27 @@ class PretrainedPredictor(BasePredictor):
             out.append(Prediction(ref[:n] + step, None, stats))
         return out
 
+    def history_nll(self, requests: Sequence[PredictionRequest]) -> np.ndarray:
+        """Each request's negative log-likelihood under the model of the real (segmented) rows
+        of its window, teacher-forced: the sum over the observed steps after the first and the
+        objects seen in them of the Gaussian NLL of the displacement the model predicted from
+        the rows before (a request with no such step: 0). What
+        :class:`~fwm_gym.predict.experts.ExpertsPredictor` tells its experts apart by."""
+        if not requests:
+            return np.zeros(0)
+        if self.threads:
+            torch.set_num_threads(self.threads)
+        enc = self._encode(requests)
+        with torch.inference_mode():
+            mean, std = self.model(enc.features, enc.actions, enc.slots, enc.times)
+        mean_np, std_np = mean[:, :-1].double().numpy(), std[:, :-1].double().numpy()
+        target = enc.ref[:, 1:] - enc.ref[:, :-1]
+        feats = enc.features.numpy()
+        valid = (feats[:, 1:, :, 0] > 0) & (feats[:, 1:, :, 1] > 0) & enc.times[:, :-1, None].numpy() & np.isfinite(target).all(-1)
+        z = np.where(valid[..., None], (np.nan_to_num(target) - mean_np) / std_np, 0.0)
+        nll = 0.5 * z**2 + np.where(valid[..., None], np.log(std_np) + 0.5 * np.log(2 * np.pi), 0.0)
+        return nll.sum(axis=(1, 2, 3))
+
     def _extends(self, r: PredictionRequest) -> bool:
         """Whether ``r``'s history is its slot's cached one with one row more (same window)."""
         c = self._cache.get(r.slot)

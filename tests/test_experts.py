@@ -1,0 +1,129 @@
+"""The pretrained experts (``pretrained-experts``): one model per scene template, the expert of
+an episode chosen from its history's likelihood; the shipped experts and ``fwm-gym pretrain
+--experts``."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import fwm_gym  # noqa: F401  (registers the ids)
+from fwm_gym.cli import main
+from fwm_gym.foundation.checkpoint import load_model
+from fwm_gym.foundation.scenes import TEMPLATES
+from fwm_gym.foundation.template_prior import load_prior
+from fwm_gym.foundation.universe import generate, scene_requests
+from fwm_gym.predict import PredictionRequest, make_predictor
+from fwm_gym.predict.experts import PRIOR, ExpertsPredictor, shipped_experts
+from fwm_gym.predict.pretrained import PretrainedPredictor
+from fwm_gym.world.spec import load_spec
+
+
+def _cart_request(t: int = 4, slot: int = 0, push: float = 1.0) -> PredictionRequest:
+    rng = np.random.default_rng(t)
+    x = 70.0 + np.cumsum(push * rng.choice([-0.3, 0.3], t))
+    hist = np.stack([np.stack([x, np.full(t, 80.0)], -1), np.stack([x + 0.2 * np.arange(t), np.full(t, 60.0)], -1)], 1)
+    return PredictionRequest(("cart", "pole"), hist, [int(a) for a in rng.integers(0, 2, t)], (96, 144), slot=slot, observed=min(t, 4))
+
+
+def test_one_expert_per_template_is_shipped_with_a_prior_and_none_saw_a_benchmark_seed():
+    files = sorted(f for f in shipped_experts().glob("*.pt") if f.name != PRIOR)
+    assert sorted(f.stem for f in files) == sorted(TEMPLATES)
+    for f in files:
+        _, meta = load_model(f)
+        assert meta["recipe"]["templates"] == [f.stem]
+        assert meta["recipe"]["seed"] not in (7, 8, 10, 11)  # the held-out universes of the tests and bench_experts
+    prior = load_prior(shipped_experts() / PRIOR)
+    assert sorted(prior.templates) == sorted(TEMPLATES)
+    assert torch.load(shipped_experts() / PRIOR, weights_only=True)["meta"]["seed"] not in (7, 8, 10, 11)
+
+
+@pytest.mark.parametrize("likelihood", [0.0, None])
+def test_the_history_tells_the_templates_apart_on_held_out_scenes(tmp_path, likelihood):
+    # Scenes of universe seed 8 (neither an expert nor the prior trained on it; chance is 1 in
+    # 6), four noisy rows each: the chosen expert should be the scene's own template's, more
+    # often with the prior (0.63 of 300 scenes in bench_experts) than by the likelihood alone (0.34).
+    if likelihood is None:  # the experts without their prior: the likelihood chooses
+        for f in shipped_experts().glob("*.pt"):
+            if f.name != PRIOR:
+                (tmp_path / f.name).symlink_to(f)
+    p = ExpertsPredictor(weights=tmp_path if likelihood is None else None, threads=1)
+    u = generate(120, steps=5, seed=8)
+    reqs = scene_requests(u, 4)
+    picks, score = p.choose(reqs)
+    assert score.shape == (len(reqs), len(TEMPLATES))
+    right = sum(TEMPLATES[int(t)] == p.names[int(e)] for t, e in zip(u.template, picks))
+    assert right >= (0.25 if likelihood is None else 0.5) * len(reqs)
+
+
+def test_the_answer_is_the_chosen_experts_own():
+    spec = load_spec("cartpole_pymunk")
+    p = make_predictor("pretrained-experts", spec)
+    req = _cart_request(6)
+    got = p.predict([req])[0]
+    alone = PretrainedPredictor(spec, weights=shipped_experts() / f"{got.stats['expert']}.pt")
+    np.testing.assert_allclose(got.xy, alone.predict([req])[0].xy, atol=1e-6)
+    assert set(got.stats["choice"]) == set(p.names)
+    assert got.stats["expert"] == max(got.stats["choice"], key=got.stats["choice"].get)
+
+
+def test_the_choice_is_kept_while_the_history_grows_and_made_again_on_reset():
+    p = ExpertsPredictor(load_spec("cartpole_pymunk"))
+    slot = p.open_slot()
+    p.reset(slot, 0)
+    first = p.predict([_cart_request(5, slot)])[0]
+    later = p.predict([_cart_request(6, slot)])[0]  # not the same rows, but one more: a growing history
+    assert "choice" in first.stats and "choice" not in later.stats
+    assert later.stats["expert"] == first.stats["expert"]
+    p.reset(slot, 0)
+    assert "choice" in p.predict([_cart_request(7, slot)])[0].stats
+
+
+def test_batched_rows_equal_one_by_one():
+    spec = load_spec("cartpole_pymunk")
+    reqs = [_cart_request(t, slot=s, push=push) for s, (t, push) in enumerate([(4, 0.0), (9, 1.0), (30, 3.0)])]
+    together = ExpertsPredictor(spec).predict(reqs)
+    for r, a in zip(reqs, together):
+        b = ExpertsPredictor(spec).predict([r])[0]
+        assert a.stats["expert"] == b.stats["expert"]
+        np.testing.assert_allclose(a.xy, b.xy, atol=1e-4)
+
+
+def test_what_the_experts_cannot_read_is_refused(tmp_path):
+    spec = load_spec("robot")
+    too_many = spec.from_dict({**spec.to_dict(), "objects": [*spec.to_dict()["objects"], {**spec.to_dict()["objects"][0], "name": "extra"}]})
+    with pytest.raises(ValueError, match="at most 4 objects"):
+        make_predictor("pretrained-experts", too_many)
+    with pytest.raises(ValueError, match="No expert weights"):
+        make_predictor(f"pretrained-experts:{tmp_path}", spec)
+    with pytest.raises(ValueError, match="weights once"):
+        make_predictor(f"pretrained-experts:{tmp_path}", spec, weights=str(tmp_path))
+
+
+def test_the_experts_surrogate_is_a_gymnasium_env():
+    env = gym.make("FWM-CartPole-v0", predictor="pretrained-experts")
+    frame, info = env.reset(seed=0)
+    for _ in range(3):
+        frame, reward, terminated, truncated, info = env.step(1)
+        assert info["prediction"]["fallback"] is None
+    assert frame.shape == env.observation_space.shape
+    env.close()
+
+
+def test_pretrain_experts_trains_one_model_per_template(tmp_path):
+    argv = ["-q", "pretrain", "--out", str(tmp_path), "--scenes", "20", "--steps", "2", "--batch", "4", "--d-model", "32", "--layers", "1"]
+    assert main([*argv, "--experts", "--templates", "cartpole,thruster", "--prior-scenes", "100"]) == 0
+    assert sorted(f.name for f in (tmp_path / "experts").iterdir()) == ["cartpole.pt", "prior.pt", "thruster.pt"]
+    p = make_predictor(f"pretrained-experts:{tmp_path / 'experts'}", load_spec("cartpole_pymunk"))
+    assert p.names == ["cartpole", "thruster"] and p.prior is not None and sorted(p.prior.templates) == p.names
+    assert load_model(tmp_path / "experts" / "thruster.pt")[1]["recipe"]["templates"] == ["thruster"]
+
+
+def test_one_shipped_expert_by_its_templates_name():
+    spec = load_spec("cartpole_pymunk")
+    named = make_predictor("pretrained:cartpole", spec)
+    by_path = make_predictor(f"pretrained:{shipped_experts() / 'cartpole.pt'}", spec)
+    req = _cart_request(6)
+    np.testing.assert_array_equal(named.predict([req])[0].xy, by_path.predict([req])[0].xy)
+    with pytest.raises(ValueError, match="No pretrained dynamics weights"):
+        make_predictor("pretrained:no_such_template", spec)
