@@ -15,8 +15,6 @@ import collections
 import dataclasses
 import json
 
-import numpy as np
-
 from fwm_gym.experiments.fidelity_starts import record_starts
 from fwm_gym.experiments.open_loop import open_loop
 from fwm_gym.foundation.scenes import TEMPLATES
@@ -87,7 +85,6 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)
-    np.set_printoptions()
 
 
 if __name__ == "__main__":
