@@ -53,12 +53,11 @@ def layout_features(histories: Sequence[np.ndarray], action_dims: Sequence[int],
         scale = np.array([w, h], float)
         out[b, n - 1] = 1.0
         out[b, 4 + min(int(dims), 3)] = 1.0
-        out[b, 4 + _ACTIONS :][:3] = (w / max(h, 1), h / 256.0, w / 256.0)
-        first = np.array(
-            [hist[np.isfinite(hist[:, j]).all(-1), j][0] if np.isfinite(hist[:, j]).all(-1).any() else [np.nan, np.nan] for j in range(n)]
-        )
-        order = np.argsort(np.nan_to_num(first[:, 1], nan=1e9), kind="stable")  # top of the frame first
-        at = 4 + _ACTIONS + 3
+        at = 4 + _ACTIONS + 3  # where the rows start
+        out[b, at - 3 : at] = (w / max(h, 1), h / 256.0, w / 256.0)
+        found = np.isfinite(hist).all(-1)  # (rows, n)
+        first_y = [hist[found[:, j], j, 1][0] if found[:, j].any() else np.inf for j in range(n)]
+        order = np.argsort(first_y, kind="stable")  # top of the frame first, never-seen objects last
         for t in range(len(hist)):
             xy = hist[t][order] / scale - 0.5
             seen = np.isfinite(xy).all(-1)
