@@ -18,7 +18,7 @@ import json
 from fwm_gym.experiments.fidelity_starts import record_starts
 from fwm_gym.experiments.open_loop import open_loop
 from fwm_gym.foundation.scenes import TEMPLATES
-from fwm_gym.foundation.universe import generate, scene_requests
+from fwm_gym.foundation.universe import Mix, generate, scene_requests
 from fwm_gym.predict.base import Prediction, PredictionRequest
 from fwm_gym.predict.experts import ExpertsPredictor
 
@@ -35,8 +35,9 @@ class _Recording(ExpertsPredictor):
 
 
 def universe_table(p: ExpertsPredictor, n: int, seed: int, history: int) -> dict[str, dict[str, int]]:
-    """Template -> chosen expert -> count, over ``n`` scenes of universe ``seed`` (noisy rows)."""
-    u = generate(n, steps=history + 1, seed=seed)
+    """Template -> chosen expert -> count, over ``n`` scenes of universe ``seed`` (noisy rows) drawn
+    from the experts' templates at their shares."""
+    u = generate(n, steps=history + 1, seed=seed, mix=Mix(templates=tuple(p.names)))
     table: dict[str, collections.Counter[str]] = collections.defaultdict(collections.Counter)
     reqs = scene_requests(u, history)
     picks, _ = p.choose(reqs)

@@ -127,3 +127,55 @@ def test_one_shipped_expert_by_its_templates_name():
     np.testing.assert_array_equal(named.predict([req])[0].xy, by_path.predict([req])[0].xy)
     with pytest.raises(ValueError, match="No pretrained dynamics weights"):
         make_predictor("pretrained:no_such_template", spec)
+
+
+def test_an_unlikely_choice_falls_back_to_the_universal_model():
+    spec = load_spec("cartpole_pymunk")
+    reqs = [_cart_request(t, slot=s, push=push) for s, (t, push) in enumerate([(4, 0.0), (9, 1.0), (30, 3.0)])]
+    plain = ExpertsPredictor(spec)
+    _, score = plain.choose(reqs)
+    p = np.exp(score - score.max(1, keepdims=True))
+    top = p.max(1) / p.sum(1)
+    cut = float(np.sort(top)[1])  # between the rows' probabilities: some fall back, some do not
+    strict = ExpertsPredictor(spec, confidence=cut)
+    universal = PretrainedPredictor(spec)
+    for r, got, base in zip(reqs, strict.predict(reqs), plain.predict(reqs)):
+        kept = r.slot in np.flatnonzero(top >= cut)
+        assert got.stats["expert"] == (base.stats["expert"] if kept else "universal")
+        np.testing.assert_allclose(got.xy, (base if kept else universal.predict([r])[0]).xy, atol=1e-4)
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="confidence"):
+            ExpertsPredictor(spec, confidence=bad)
+
+
+def test_the_benchmarks_take_a_folder_of_experts(tmp_path):
+    from fwm_gym.experiments.fidelity import check_predictor
+    from fwm_gym.experiments.predictors import resolve_predictor
+
+    assert check_predictor("pretrained-experts:some/folder") is None
+    assert check_predictor("no-such-kind:some/folder") is not None
+    for name in ("cartpole.pt", "thruster.pt"):
+        (tmp_path / name).symlink_to(shipped_experts() / name)
+    assert resolve_predictor(f"pretrained-experts:{tmp_path}", "cartpole", 4).names == ["cartpole", "thruster"]  # the folder's, not the shipped set
+
+
+def test_a_body_with_a_heading_point_is_read_as_the_heading_thruster():
+    # the pymunk lander's spec has a heading point; stop 45's prior, without that template,
+    # read it as a pendulum chain in every start
+    import dataclasses
+
+    from fwm_gym.experiments.fidelity_starts import record_starts
+    from fwm_gym.experiments.open_loop import open_loop
+
+    class Recording(ExpertsPredictor):
+        chosen: list[str] = []
+
+        def predict(self, requests):
+            out = super().predict(requests)
+            self.chosen.extend(q.stats["expert"] for q in out if "choice" in q.stats)
+            return out
+
+    starts = record_starts("lunar_lander", "controller", 6, 4, 2, 123)
+    p = Recording(threads=1)
+    open_loop(dataclasses.replace(starts, k=1), p)  # the reset rows as the benchmarks segment them
+    assert len(p.chosen) == 6 and p.chosen.count("thruster_heading") >= 5, p.chosen

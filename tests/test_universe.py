@@ -88,11 +88,36 @@ def test_actions(batch):
     assert np.abs(c[cont][..., 0]).max() > 0.5
 
 
-def test_every_template_occurs(batch):
+def test_every_template_of_the_default_mix_occurs(batch):
+    from fwm_gym.foundation.scenes import PROBABILITIES
+
     counts = np.bincount(batch.template, minlength=len(TEMPLATES))
-    assert len(TEMPLATES) >= 6 and (counts >= 20).all(), dict(zip(TEMPLATES, counts))
+    drawn = PROBABILITIES > 0
+    assert drawn.sum() >= 6 and (counts[drawn] >= 20).all() and (counts[~drawn] == 0).all(), dict(zip(TEMPLATES, counts))
     for name in ("free_bodies", "cartpole", "pendulum_chain", "thruster", "point_robot", "bouncing_balls"):
-        assert name in TEMPLATES
+        assert name in TEMPLATES and PROBABILITIES[TEMPLATES.index(name)] > 0
+    # a template added after the universal model's recipe is drawn only when named
+    assert PROBABILITIES[TEMPLATES.index("thruster_heading")] == 0
+
+
+def test_a_heading_point_is_fixed_on_the_lander_and_turns_with_it():
+    from fwm_gym.foundation.scenes import SCENES
+    from fwm_gym.foundation.universe import Mix
+
+    turned = 0
+    for i in range(12):
+        plain = SCENES["thruster"](np.random.default_rng(i), 60)
+        marked = SCENES["thruster_heading"](np.random.default_rng(i), 60)
+        assert marked.world.shape[1] >= 2 and not marked.static[:2].any() and marked.static[2:].all()
+        body, point = marked.world[:, 0], marked.world[:, 1]
+        arm = point - body
+        np.testing.assert_allclose(np.linalg.norm(arm, axis=-1), np.linalg.norm(arm[0]), rtol=1e-6)  # rigid
+        angle = np.unwrap(np.arctan2(arm[:, 1], arm[:, 0]))
+        turned += np.ptp(angle) > 0.05
+        np.testing.assert_array_equal(plain.world[0, 0], body[0])  # the same lander, placed by the same draws
+    assert turned >= 6  # the point turns with the box, which the side engines and the gravity turn
+    u = generate(40, steps=8, seed=5, mix=Mix(templates=("thruster_heading",)))
+    assert {TEMPLATES[t] for t in u.template} == {"thruster_heading"} and (u.n_objects >= 2).all()
 
 
 def test_motion_magnitudes(batch):

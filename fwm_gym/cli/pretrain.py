@@ -44,7 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "OUT/experts/TEMPLATE.pt are their weights, and OUT/experts/prior.pt a classifier of the template from a history "
         "over every expert there: the folder pretrained-experts:OUT/experts reads",
     )
-    p.add_argument("--prior-scenes", type=int, default=20_000, help="universe scenes the experts' template prior trains on")
+    p.add_argument("--prior-scenes", type=int, default=100_000, help="universe scenes the experts' template prior trains on")
     p.add_argument("--rollout-steps", type=int, default=d.rollout_steps, help="optimiser steps of the open-loop phase (0: none)")
     p.add_argument("--rollout-lr", type=float, default=d.rollout_lr, help="the open-loop phase's peak learning rate")
     p.add_argument("--init", type=Path, default=None, help="start from these weights (of the same shape) instead of a fresh initialisation")

@@ -78,7 +78,7 @@ def check_predictor(name: str) -> str | None:
     from fwm_gym.predict import PREDICTORS
 
     kind, sep, path = name.partition(":")
-    if kind in ("pretrained", "pretrained-sampled"):  # the shipped weights, or pretrained:PATH
+    if kind in ("pretrained", "pretrained-sampled", "pretrained-experts"):  # the shipped weights, or KIND:PATH (a folder of experts)
         return None
     if kind in ("mlp", "lstm", "knn"):  # knn:DATA, an experience bank (fwm-gym collect folder)
         return None if path else f"{kind} needs {'an experience bank' if kind == 'knn' else 'trained weights'}: '{kind}:PATH'"

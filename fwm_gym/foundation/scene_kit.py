@@ -8,7 +8,7 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,6 +25,7 @@ __all__ = [
     "INF",
     "MAX_ACTIONS",
     "MAX_ACTION_DIMS",
+    "Marker",
     "Controls",
     "Raw",
     "add_walls",
@@ -285,16 +286,35 @@ def place(
     return out
 
 
+class Marker:
+    """A point fixed on a body (``offset`` in the body's frame, world units): an object of a scene with no
+    body of its own, recorded where :func:`run_scene` records bodies (a heading point, :mod:`fwm_gym.world.headings`).
+
+    Example:
+        >>> body = pymunk.Body(1.0, 1.0)
+        >>> body.position, body.angle = (2.0, 3.0), math.pi / 2
+        >>> [round(v, 6) for v in Marker(body, (0.0, 1.0)).position]  # a quarter turn: up becomes left
+        [1.0, 3.0]
+    """
+
+    def __init__(self, body: pymunk.Body, offset: tuple[float, float]):
+        self.body, self.offset = body, offset
+
+    @property
+    def position(self) -> pymunk.Vec2d:
+        return self.body.local_to_world(self.offset)
+
+
 def run_scene(
     space: pymunk.Space,
-    bodies: list[pymunk.Body],
+    bodies: Sequence[pymunk.Body | Marker],
     steps: int,
     frame: tuple[float, int],
     ctl: Controls,
     want: Callable[[], tuple[float, ...]] | None,
     apply: Callable[[list[float]], None],
 ) -> np.ndarray:
-    """Records the bodies' positions at each frame and plays the actions: ``apply(u)`` before each substep."""
+    """Records the bodies' (and markers') positions at each frame and plays the actions: ``apply(u)`` before each substep."""
     dt, substeps = frame
     h = dt / substeps
     record = _BRANCHES.get()
@@ -317,7 +337,7 @@ _STATE = ("position", "velocity", "angle", "angular_velocity", "force", "torque"
 
 def _branch(
     space: pymunk.Space,
-    bodies: list[pymunk.Body],
+    bodies: Sequence[pymunk.Body | Marker],
     substeps: int,
     h: float,
     ctl: Controls,

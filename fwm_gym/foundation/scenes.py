@@ -19,9 +19,22 @@ from collections.abc import Callable
 import numpy as np
 import pymunk
 
-from fwm_gym.foundation.scene_kit import DIRS, INF, MAX_ACTION_DIMS, MAX_ACTIONS, Controls, Raw, add_walls, frame_dt, new_space, place, run_scene
+from fwm_gym.foundation.scene_kit import (
+    DIRS,
+    INF,
+    MAX_ACTION_DIMS,
+    MAX_ACTIONS,
+    Controls,
+    Marker,
+    Raw,
+    add_walls,
+    frame_dt,
+    new_space,
+    place,
+    run_scene,
+)
 
-__all__ = ["MAX_ACTIONS", "MAX_ACTION_DIMS", "PROBABILITIES", "SCENES", "TEMPLATES", "Controls", "Raw"]
+__all__ = ["MAX_ACTIONS", "MAX_ACTION_DIMS", "PROBABILITIES", "SCENES", "SHARES", "TEMPLATES", "Controls", "Raw"]
 
 # Raw, Controls and the limits: the building blocks, in scene_kit; imported from here before the split.
 
@@ -132,6 +145,20 @@ def thruster(rng: np.random.Generator, steps: int) -> Raw:
 
     Gymnasium's LunarLander one time in 2.5: a 20 x 13.3 world, gravity -10, 50 frames/s.
     """
+    return _lander(rng, steps, heading=False)
+
+
+def thruster_heading(rng: np.random.Generator, steps: int) -> Raw:
+    """:func:`thruster` seen with a heading point: a second object fixed on the box, off its centroid,
+    turning with it (as a world spec's ``heading`` gives a free body, :mod:`fwm_gym.world.headings`).
+
+    The point is above the box in its upright pose 0.1 of the world's height away (the spec's
+    default offset) half the time, elsewhere at 0.5-2.5 box sizes in a random direction.
+    """
+    return _lander(rng, steps, heading=True)
+
+
+def _lander(rng: np.random.Generator, steps: int, heading: bool) -> Raw:
     gym = rng.random() < 0.4
     width = 20.0 if gym else 20.0 * float(rng.uniform(0.5, 1.5))
     height = width * (2 / 3 if gym else float(rng.uniform(0.5, 1.0)))
@@ -172,12 +199,16 @@ def thruster(rng: np.random.Generator, steps: int) -> Raw:
     def apply(u: list[float]) -> None:
         body.apply_force_at_local_point((side * u[1], main * max(u[0], 0.0)), (0.0, lever if u[1] else 0.0))
 
-    objects = [body]
+    objects: list[pymunk.Body | Marker] = [body]
+    if heading:  # drawn only here, so that thruster scenes are as they were before this template
+        turn = 0.0 if rng.random() < 0.5 else float(rng.uniform(-math.pi, math.pi))
+        away = 0.1 * height if turn == 0.0 else float(rng.uniform(0.5, 2.5)) * max(w, h)
+        objects.append(Marker(body, (-away * math.sin(turn), away * math.cos(turn))))
     world = run_scene(space, objects, steps, frame, ctl, want, apply)
     statics = [(pad, ground + 0.05 * height)] + ([(pad + width * 0.3, ground - 0.1 * height)] if rng.random() < 0.3 else [])
     statics = statics[: int(rng.integers(0, len(statics) + 1))]
     world = np.concatenate([world, np.broadcast_to(np.array(statics, float).reshape(1, -1, 2), (steps, len(statics), 2))], 1)
-    return Raw(world, ctl.actions, ctl.is_discrete, ctl.n, (0.0, 0.0, width, height), np.array([False] + [True] * len(statics)))
+    return Raw(world, ctl.actions, ctl.is_discrete, ctl.n, (0.0, 0.0, width, height), np.array([False] * len(objects) + [True] * len(statics)))
 
 
 def point_robot(rng: np.random.Generator, steps: int) -> Raw:
@@ -326,6 +357,11 @@ SCENES: dict[str, Callable[[np.random.Generator, int], Raw]] = {
     "thruster": thruster,
     "point_robot": point_robot,
     "bouncing_balls": bouncing_balls,
+    "thruster_heading": thruster_heading,
 }
 TEMPLATES: tuple[str, ...] = tuple(SCENES)
-PROBABILITIES = np.array([0.17, 0.2, 0.14, 0.17, 0.2, 0.12])
+# Each template's share where a universe names the templates it draws (``Mix.templates``), and in the
+# default mix, the universal model's. A template added after that model's recipe has no share in the
+# default mix, so the default universe's scenes (and the shipped universal weights) stay as they were.
+SHARES = np.array([0.17, 0.2, 0.14, 0.17, 0.2, 0.12, 0.17])
+PROBABILITIES = np.array([0.17, 0.2, 0.14, 0.17, 0.2, 0.12, 0.0])

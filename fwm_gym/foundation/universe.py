@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from fwm_gym.foundation.scene_kit import Branches, Mix, branching, current_mix, mixed
-from fwm_gym.foundation.scenes import MAX_ACTION_DIMS, MAX_ACTIONS, PROBABILITIES, SCENES, TEMPLATES, Raw
+from fwm_gym.foundation.scenes import MAX_ACTION_DIMS, MAX_ACTIONS, PROBABILITIES, SCENES, SHARES, TEMPLATES, Raw
 from fwm_gym.predict.base import PredictionRequest
 
 __all__ = [
@@ -202,14 +202,15 @@ def _to_pixels(world: np.ndarray, camera: np.ndarray) -> np.ndarray:
 
 
 def template_shares(templates: tuple[str, ...] = ()) -> np.ndarray:
-    """The probability of each of :data:`TEMPLATES` in a universe drawn from only ``templates``
-    (empty: all, at :data:`PROBABILITIES`), the others' shares renormalised."""
+    """The probability of each of :data:`TEMPLATES` in a universe drawn from only ``templates``, at
+    their :data:`~fwm_gym.foundation.scenes.SHARES` renormalised (empty: the default mix,
+    :data:`PROBABILITIES`, where a template newer than the universal model has none)."""
     unknown = sorted(set(templates) - set(TEMPLATES))
     if unknown:
         raise ValueError(f"Unknown scene templates {unknown}; expected some of {list(TEMPLATES)}")
     if not templates:
         return PROBABILITIES
-    p = np.where([t in templates for t in TEMPLATES], PROBABILITIES, 0.0)
+    p = np.where([t in templates for t in TEMPLATES], SHARES, 0.0)
     return p / p.sum()
 
 

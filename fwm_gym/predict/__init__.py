@@ -78,8 +78,9 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
     * ``"pretrained-experts"`` or ``"pretrained-experts:FOLDER"`` — one pretrained model per
       kind of scene, the expert chosen per episode from the reset rows by a classifier of the
       template (:class:`~fwm_gym.predict.experts.ExpertsPredictor`; default: the shipped
-      experts). Keywords as ``"pretrained"``'s, and ``likelihood`` (the weight of the experts'
-      own likelihood of the rows beside it). ``"pretrained:TEMPLATE"`` (e.g.
+      experts). Keywords as ``"pretrained"``'s, ``likelihood`` (the weight of the experts'
+      own likelihood of the rows beside it), ``confidence`` and ``universal`` (below that
+      probability of its choice, an episode goes to the universal model). ``"pretrained:TEMPLATE"`` (e.g.
       ``"pretrained:cartpole"``) is one shipped expert, for a user who knows the kind of world.
     * ``"knn"`` or ``"knn:PATH"`` — the mean next motion of the nearest real transitions of an
       experience bank (:class:`~fwm_gym.predict.knn.KNNPredictor`). Keywords: ``experience``
@@ -122,10 +123,11 @@ def _pretrained(name: str, spec: WorldSpec, kwargs: dict[str, Any]) -> Predictor
     kind, _, path = name.partition(":")
     if path and "weights" in kwargs:
         raise ValueError(f"Give the pretrained predictor's weights once: in the name {name!r} or as weights=, not both")
-    unknown = set(kwargs) - {"weights", "sample", "threads", "cache", *(["likelihood"] if kind == "pretrained-experts" else [])}
+    extra = ["likelihood", "confidence", "universal"] if kind == "pretrained-experts" else []
+    unknown = set(kwargs) - {"weights", "sample", "threads", "cache", *extra}
     if unknown:
         raise ValueError(
-            f"The {kind} predictor takes weights, sample, threads, cache{' and likelihood' if kind == 'pretrained-experts' else ''}, got {sorted(unknown)}"
+            f"The {kind} predictor takes weights, sample, threads, cache{', ' + ', '.join(extra) if extra else ''}, got {sorted(unknown)}"
         )
     if kind == "pretrained-sampled":
         kwargs["sample"] = True

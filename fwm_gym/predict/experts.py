@@ -17,7 +17,8 @@ classifier of the template from how the objects are laid out and move, trained o
 scenes; the folder's ``prior.pt``) and the second each expert's teacher-forced Gaussian
 negative log-likelihood of the observed steps
 (:meth:`~fwm_gym.predict.pretrained.PretrainedPredictor.history_nll`); without a prior the
-choice is the likelihood's alone. The slot keeps its expert while its history grows by one row
+choice is the likelihood's alone. With ``confidence``, an episode whose chosen expert has a
+probability (the scores' softmax) below it goes to the universal model instead. The slot keeps its expert while its history grows by one row
 a step; a reset, or a history that does not extend the last one, chooses again.
 
 Every request of a call is one forward pass per expert that answers some of them; the answers
@@ -73,6 +74,10 @@ class ExpertsPredictor(BasePredictor):
         cache: keep each expert's per-slot keys and values (see :class:`PretrainedPredictor`).
         likelihood: the weight of the experts' NLL beside the prior's log-probability (without
             a prior: the NLL alone chooses).
+        confidence: where the chosen expert's probability (the softmax of the scores) is below
+            this, the universal model (``universal``) answers the episode instead; 0: never.
+        universal: the universal model's weights (default: the shipped ``pretrained``), loaded
+            only with ``confidence > 0``.
     """
 
     batched = True
@@ -85,6 +90,8 @@ class ExpertsPredictor(BasePredictor):
         threads: int | None = None,
         cache: bool = True,
         likelihood: float = 0.0,
+        confidence: float = 0.0,
+        universal: str | Path | None = None,
     ):
         super().__init__()
         folder: Path | None = None
@@ -107,7 +114,14 @@ class ExpertsPredictor(BasePredictor):
         if likelihood < 0:
             raise ValueError(f"Expected likelihood >= 0, got {likelihood}")
         self.likelihood = float(likelihood) if self.prior is not None else 1.0
+        if not 0.0 <= confidence < 1.0:
+            raise ValueError(f"Expected 0 <= confidence < 1, got {confidence}")
+        self.confidence = float(confidence)
         self.experts = [PretrainedPredictor(spec, f, sample=sample, threads=threads, cache=cache) for f in files]
+        # the universal model, answering where no expert is likely enough: index len(names)
+        self.universal = PretrainedPredictor(spec, universal, sample=sample, threads=threads, cache=cache) if confidence > 0 else None
+        self._answer = [*self.experts, *([self.universal] if self.universal is not None else [])]
+        self._answer_names = [*self.names, *(["universal"] if self.universal is not None else [])]
         self.sample = bool(sample)
         self._choice: dict[int, tuple[int, int, int]] = {}  # slot -> (expert, history length, observed rows)
 
@@ -117,13 +131,14 @@ class ExpertsPredictor(BasePredictor):
 
     def reset(self, slot: int, seed: int | None) -> None:
         """A new episode on ``slot``: every expert resets it, and its expert is chosen again."""
-        for expert in self.experts:
+        for expert in self._answer:
             expert.reset(slot, seed)
         self._choice.pop(slot, None)
 
     def choose(self, requests: Sequence[PredictionRequest]) -> tuple[np.ndarray, np.ndarray]:
         """Each request's chosen expert (its index) and the ``(requests, experts)`` scores it
-        was chosen by (the prior's log-probability less the weighted NLL; the larger, the likelier)."""
+        was chosen by (the prior's log-probability less the weighted NLL; the larger, the likelier).
+        With ``confidence``, an index of ``len(names)`` is the universal model's."""
         score = np.zeros((len(requests), len(self.experts)))
         if self.prior is not None:
             rows = [r.history[: max(1, r.observed)] for r in requests]
@@ -132,7 +147,11 @@ class ExpertsPredictor(BasePredictor):
             score += logp[:, [self.prior.templates.index(n) for n in self.names]]
         if self.likelihood > 0:
             score -= self.likelihood * np.stack([e.history_nll(requests) for e in self.experts], axis=1)
-        return score.argmax(axis=1), score
+        picks = score.argmax(axis=1)
+        if self.universal is not None:
+            p = np.exp(score - score.max(axis=1, keepdims=True))
+            picks = np.where(p.max(axis=1) / p.sum(axis=1) < self.confidence, len(self.experts), picks)
+        return picks, score
 
     def predict(self, requests: Sequence[PredictionRequest]) -> list[Prediction]:
         if not requests:
@@ -154,8 +173,8 @@ class ExpertsPredictor(BasePredictor):
         out: list[Prediction | None] = [None] * len(requests)
         for e in (int(v) for v in np.unique(chosen)):
             index = [int(i) for i in np.flatnonzero(chosen == e)]
-            for i, p in zip(index, self.experts[e].predict([requests[i] for i in index])):
-                stats = {**p.stats, "expert": self.names[e]}
+            for i, p in zip(index, self._answer[e].predict([requests[i] for i in index])):
+                stats = {**p.stats, "expert": self._answer_names[e]}
                 if i in scores:
                     stats["choice"] = dict(zip(self.names, scores[i]))
                 out[i] = replace(p, stats=stats)
