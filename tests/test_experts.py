@@ -42,7 +42,7 @@ def test_one_expert_per_template_is_shipped_with_a_prior_and_none_saw_a_benchmar
 def test_the_history_tells_the_templates_apart_on_held_out_scenes(tmp_path, likelihood):
     # Scenes of universe seed 8 (neither an expert nor the prior trained on it; chance is 1 in
     # 6), four noisy rows each: the chosen expert should be the scene's own template's, more
-    # often with the prior (0.63 of 300 scenes in bench_experts) than by the likelihood alone (0.34).
+    # often with the prior (0.69 of 300 scenes of the default mix, stop 46) than by the likelihood alone (0.34).
     if likelihood is None:  # the experts without their prior: the likelihood chooses
         for f in shipped_experts().glob("*.pt"):
             if f.name != PRIOR:
