@@ -115,7 +115,7 @@ def test_a_heading_point_is_fixed_on_the_lander_and_turns_with_it():
         angle = np.unwrap(np.arctan2(arm[:, 1], arm[:, 0]))
         turned += np.ptp(angle) > 0.05
         np.testing.assert_array_equal(plain.world[0, 0], body[0])  # the same lander, placed by the same draws
-    assert turned >= 6  # the point turns with the box, which the side engines and the gravity turn
+    assert turned >= 6  # the point turns with the box, as the side engines and landings turn it
     u = generate(40, steps=8, seed=5, mix=Mix(templates=("thruster_heading",)))
     assert {TEMPLATES[t] for t in u.template} == {"thruster_heading"} and (u.n_objects >= 2).all()
 
