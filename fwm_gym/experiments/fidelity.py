@@ -75,10 +75,10 @@ def cpu_info() -> tuple[str, bool]:
 
 def check_predictor(name: str) -> str | None:
     """Why ``name`` is no predictor name of the benchmark, or ``None`` (without loading it)."""
-    from fwm_gym.predict import PREDICTORS
+    from fwm_gym.predict import PREDICTORS, WEIGHTS_KINDS
 
     kind, sep, path = name.partition(":")
-    if kind in ("pretrained", "pretrained-sampled", "pretrained-experts"):  # the shipped weights, or KIND:PATH (a folder of experts)
+    if kind in WEIGHTS_KINDS:  # the shipped weights, or KIND:PATH
         return None
     if kind in ("mlp", "lstm", "knn"):  # knn:DATA, an experience bank (fwm-gym collect folder)
         return None if path else f"{kind} needs {'an experience bank' if kind == 'knn' else 'trained weights'}: '{kind}:PATH'"

@@ -31,7 +31,7 @@ def resolve_predictor(name: str, world: str | World, m: int, **kwargs: Any) -> A
     (the VAE + MDN-LSTM world model with its CNN safety evaluator). A baseline trained for
     another world or ``m`` is a ``ValueError``.
     """
-    from fwm_gym.predict import make_predictor
+    from fwm_gym.predict import WEIGHTS_KINDS, make_predictor
     from fwm_gym.predict.learned import load_baseline
 
     kind, _, path = name.partition(":")
@@ -49,12 +49,7 @@ def resolve_predictor(name: str, world: str | World, m: int, **kwargs: Any) -> A
                 f"The {kind} baseline needs trained weights: '{kind}:PATH'; train them with: fwm-gym train --kind {kind} --data DATA --m {m} --out PATH"
             )
         return load_baseline(path.format(m=m), world=get_world(world).name, m=m, kind=kind)
-    keep_path = kind in (
-        "knn",
-        "pretrained",
-        "pretrained-sampled",
-        "pretrained-experts",
-    )  # knn:DATA, pretrained:WEIGHTS, pretrained-experts:FOLDER keep their path
+    keep_path = kind == "knn" or kind in WEIGHTS_KINDS  # knn:DATA, pretrained:WEIGHTS, pretrained-experts:FOLDER keep their path
     return make_predictor(name if keep_path else kind, get_world(world).world_spec, **kwargs)
 
 

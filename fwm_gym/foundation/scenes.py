@@ -364,4 +364,4 @@ TEMPLATES: tuple[str, ...] = tuple(SCENES)
 # default mix, the universal model's. A template added after that model's recipe has no share in the
 # default mix, so the default universe's scenes (and the shipped universal weights) stay as they were.
 SHARES = np.array([0.17, 0.2, 0.14, 0.17, 0.2, 0.12, 0.17])
-PROBABILITIES = np.array([0.17, 0.2, 0.14, 0.17, 0.2, 0.12, 0.0])
+PROBABILITIES = np.where([t in ("thruster_heading",) for t in TEMPLATES], 0.0, SHARES)

@@ -34,10 +34,13 @@ __all__ = [
     "SamplingConfig",
     "PREDICTORS",
     "LLM_PREDICTORS",
+    "WEIGHTS_KINDS",
     "make_predictor",
 ]
 
-PREDICTORS = ("llm", *(f"llm-{mode}" for mode in MODES), "llamacpp", "http", *KINDS, "knn", "pretrained", "pretrained-sampled", "pretrained-experts")
+WEIGHTS_KINDS = ("pretrained", "pretrained-sampled", "pretrained-experts")
+"""The kinds whose name may carry their weights (``KIND:PATH``; without: the shipped ones)."""
+PREDICTORS = ("llm", *(f"llm-{mode}" for mode in MODES), "llamacpp", "http", *KINDS, "knn", *WEIGHTS_KINDS)
 
 
 def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
@@ -87,7 +90,7 @@ def make_predictor(name: str, spec: WorldSpec, **kwargs: Any) -> Predictor:
       (the folder, unless in the name), ``k``, ``target``.
     """
     family = name.split(":")[0]
-    if family in ("knn", "pretrained", "pretrained-sampled", "pretrained-experts"):
+    if family == "knn" or family in WEIGHTS_KINDS:
         return (_knn if family == "knn" else _pretrained)(name, spec, dict(kwargs))
     if name.startswith("llm-"):  # llm-velocity: the embedded LLM in that prompt mode
         return make_predictor("llm", spec, **{"mode": name[len("llm-") :], **kwargs})
