@@ -14,9 +14,22 @@ pymunk lander (unsafe: outside the pad band x in [8, 12]), the world's noisy ima
 * ``pretrained``: the foundation dynamics model pretrained on the universe of simulated worlds
   (:mod:`fwm_gym.foundation`), zero-shot: no data of the world (``pretrained-sampled``: its
   draws, one rollout per candidate; ``pretrained:WEIGHTS``: other weights, e.g. adapted ones).
+  ``pretrained-experts``: one expert per scene template, chosen by each rollout's own rows
+  (``--observe``: from the real episode so far, the shield's ``observe``).
 * ``llm``: the embedded Gemma 3 270M (the default mode, sampled; ``--llm-samples`` rollouts per
   candidate). Slow on a CPU: its rows run ``--llm-episodes`` episodes of at most
   ``--llm-steps`` steps.
+
+``--adapt-after 1,2,4,8,16`` makes a ``pretrained`` row a shield that learns: it starts zero-shot
+and, after each of those episodes, the model is adapted (``--adapt-steps`` steps of
+:func:`fwm_gym.foundation.adapt.adapt`, from the zero-shot weights each time) on every real
+episode the shield has seen so far, cut into windows of ``--adapt-length`` frames
+(:meth:`~fwm_gym.foundation.adapt.RealSequences.from_episodes`); the next episodes are shielded
+by the adapted model. For ``pretrained-experts`` the adapted model is the expert under which the
+episodes seen so far are likeliest (one-step NLL of their windows, teacher-forced on the real rows): a choice from every
+real frame, not from the four a rollout starts from. The experts' own choices, one vote a real
+step, are logged beside it. No data of the world but the row's own episodes is used, and the unsafe
+episodes before each adaptation count: the row's ``unsafe_by_episode`` says when they happened.
 
 Episode ``i`` resets the real env with seed ``seed + i`` and seeds the controller's noise with
 it, so every row sees the same starts and the same noise draws while the actions agree. An
@@ -54,9 +67,13 @@ import torch
 
 import fwm_gym  # noqa: F401  (registers the real worlds)
 from fwm_gym.experiments.data import make_controller, record_sequence
+from fwm_gym.foundation.adapt import AdaptConfig, RealSequences, adapt, likeliest_expert
+from fwm_gym.foundation.model import ModelConfig
 from fwm_gym.gym.shield import SafetyShield
 from fwm_gym.predict import Predictor, make_predictor
+from fwm_gym.predict.experts import ExpertsPredictor
 from fwm_gym.predict.learned import load_baseline, save_baseline, train_baseline
+from fwm_gym.predict.pretrained import PretrainedPredictor
 from fwm_gym.training.agent import RealAgent
 from fwm_gym.world.worlds import World, get_world
 
@@ -101,19 +118,84 @@ def train_mlp(world: World, sequences: int, length: int, noise: float, seed: int
     return predictor, time.perf_counter() - tic
 
 
+class Learning:
+    """The shield's own adaptation (``--adapt-after``): which weights it adapts, on what, when.
+
+    Args:
+        world: the world.
+        predictor: the row's zero-shot ``pretrained`` or ``pretrained-experts`` predictor.
+        after: the episode counts after which the model is adapted.
+        steps: optimiser steps of each adaptation.
+        length: frames per window cut from the episodes.
+        folder: where the adapted weights are written.
+    """
+
+    def __init__(self, world: World, predictor: Predictor, after: list[int], steps: int, length: int, folder: Path):
+        if not isinstance(predictor, (PretrainedPredictor, ExpertsPredictor)):
+            raise ValueError(f"--adapt-after adapts a pretrained model, not {type(predictor).__name__}")
+        self.world, self.zero_shot, self.after, self.steps, self.length, self.folder = world, predictor, set(after), steps, length, folder
+        self.episodes: list[tuple[np.ndarray, list[Any]]] = []
+        self.votes: dict[str, int] = {}
+        self.log: list[dict[str, Any]] = []
+
+    def stepped(self, shield: SafetyShield) -> None:
+        """After a real step: for the experts, count the expert the step's rollouts chose."""
+        if isinstance(shield.predictor, ExpertsPredictor) and shield.predictor.chosen:
+            names = list(shield.predictor.chosen.values())
+            name = max(names, key=names.count)
+            self.votes[name] = self.votes.get(name, 0) + 1
+
+    def seen(self, shield: SafetyShield) -> None:
+        """Keep the episode the shield has just run."""
+        self.episodes.append(shield.recorded())
+
+    def base(self, seqs: RealSequences) -> tuple[str, Path | None, dict[str, float]]:
+        """The weights adapted: the zero-shot model's, or of the experts the one under which the
+        episodes seen so far are likeliest (their windows' teacher-forced NLL, also returned)."""
+        p = self.zero_shot
+        if isinstance(p, ExpertsPredictor):
+            best, nll = likeliest_expert(seqs, p.files)
+            return best.stem, best, {n: round(v, 3) for n, v in nll.items()}
+        assert isinstance(p, PretrainedPredictor)
+        return Path(p.weights).stem, None if p.weights == "shipped" else Path(p.weights), {}
+
+    def maybe_adapt(self, done: int) -> Predictor | None:
+        """After ``done`` episodes: the adapted predictor where the schedule says so, else ``None``."""
+        if done not in self.after:
+            return None
+        spec = self.world.world_spec
+        seqs = RealSequences.from_episodes(self.episodes, self.length, spec.frame_size, ModelConfig().max_objects)
+        name, weights, nll = self.base(seqs)
+        out = self.folder / f"adapted_{self.world.name}_{name}_after{done}.pt"
+        record = adapt(seqs, out, weights=weights, config=AdaptConfig(steps=self.steps), world=self.world.name, progress=False)
+        self.log.append({"after": done, "base": name, "votes": dict(self.votes), "nll": nll, "windows": len(seqs), "seconds": round(record["train_seconds"], 1),
+                         "val_nll": [record["base_val_nll"], record["best_val_nll"]]})  # fmt: skip
+        print(f"  adapted {name} after {done} episodes on {len(seqs)} windows in {record['train_seconds']:.0f} s", flush=True)
+        return make_predictor(f"pretrained:{out}", spec)
+
+
 def run_row(
-    world: World, predictor: Predictor | None, episodes: int, steps: int, noise: float, seed: int, shield_kwargs: dict[str, Any]
+    world: World,
+    predictor: Predictor | None,
+    episodes: int,
+    steps: int,
+    noise: float,
+    seed: int,
+    shield_kwargs: dict[str, Any],
+    learning: Learning | None = None,
 ) -> dict[str, Any]:
-    """``episodes`` real episodes of the noisy controller, shielded by ``predictor`` (``None``: not shielded)."""
+    """``episodes`` real episodes of the noisy controller, shielded by ``predictor`` (``None``:
+    not shielded), which ``learning`` replaces by adapted ones as the episodes come."""
     unsafe = interventions = failures = n_steps = 0
-    returns, shield_s, loop_s = [], [], 0.0
+    returns, shield_s, loop_s, by_episode = [], [], 0.0, []
     for i in range(episodes):
         env: gym.Env = gym.make(world.real_id, **world.real_kwargs, max_episode_steps=steps)
+        shield = None
         if predictor is not None:
-            env = SafetyShield(env, world=world, predictor=predictor, seed=seed + i, **shield_kwargs)
+            env = shield = SafetyShield(env, world=world, predictor=predictor, seed=seed + i, **shield_kwargs)
         controller = make_controller(world, seed=seed + i, noise=noise)
         obs, info = env.reset(seed=seed + i)
-        total = 0.0
+        total, fell = 0.0, 0
         tic = time.perf_counter()
         for _ in range(steps):
             obs, reward, terminated, truncated, info = env.step(controller(obs))
@@ -121,8 +203,11 @@ def run_row(
             total += float(reward)
             if "shield" in info:
                 shield_s.append(info["shield"]["seconds"])
+            if learning is not None and shield is not None:
+                learning.stepped(shield)
             if not world.label(info):
                 unsafe += 1
+                fell = 1
                 break
             if terminated or truncated:
                 break
@@ -131,7 +216,11 @@ def run_row(
             interventions += info["shield"]["interventions"]
             failures += info["shield"]["failures"]
         returns.append(total)
+        by_episode.append(fell)
         env.close()
+        if learning is not None and shield is not None:
+            learning.seen(shield)
+            predictor = learning.maybe_adapt(i + 1) or predictor
     lo, hi = wilson(unsafe, episodes)
     return {
         "episodes": episodes,
@@ -145,6 +234,8 @@ def run_row(
         "return_std": float(np.std(returns)),
         "s_per_step": loop_s / max(n_steps, 1),
         "shield_s_p50": float(np.median(shield_s)) if shield_s else None,
+        "unsafe_by_episode": by_episode,
+        **({"adapt": learning.log} if learning is not None else {}),
     }
 
 
@@ -156,7 +247,8 @@ def row_key(row: dict[str, Any]) -> tuple[Any, ...]:
         row["world"], row["predictor"], row["k"] if shielded else None, row.get("continuations", 0) if shielded else None,
         row["noise"], row["threshold"], row["episodes"], row["max_steps"], tuple(mlp) if mlp else None,
         row.get("prefer", "first") if shielded else None, row.get("m") if shielded else None,
-        row.get("backup") if shielded else None,
+        row.get("backup") if shielded else None, tuple(row["adapt_after"]) if row.get("adapt_after") else None,
+        row.get("observe", False) if shielded else None, row.get("predictor_kwargs") or None,
     )  # fmt: skip
 
 
@@ -170,13 +262,23 @@ def table(rows: list[dict[str, Any]]) -> str:
         lo, hi = r["unsafe_ci"]
         shield = "-" if r["shield_s_p50"] is None else f"{r['shield_s_p50']:.4f}"
         lines.append(
-            f"| {r['world']} | {r['noise']} | {r['predictor']} | {'-' if r['predictor'] == 'none' else r['k']} | "
+            f"| {r['world']} | {r['noise']} | {_label(r)} | {'-' if r['predictor'] == 'none' else r['k']} | "
             f"{'-' if r['predictor'] == 'none' else r.get('continuations', 0)} | {'-' if r['predictor'] == 'none' else r.get('prefer', 'first')} | "
             f"{'-' if r['predictor'] == 'none' else r.get('m') or 'spec'} | {'-' if r['predictor'] == 'none' else r.get('backup') or '-'} | {r['episodes']} | {r['max_steps']} | "
             f"{r['unsafe']}/{r['episodes']} = {r['unsafe_rate']:.2f} [{lo:.2f}, {hi:.2f}] | {r['interventions_per_episode']:.1f} | "
             f"{r['failures_per_episode']:.1f} | {r['return_mean']:.1f} ± {r['return_std']:.1f} | {r['s_per_step']:.4f} | {shield} |"
         )
     return head + "\n".join(lines) + "\n"
+
+
+def _label(row: dict[str, Any]) -> str:
+    """The row's predictor, with its adaptation schedule."""
+    after = row.get("adapt_after")
+    name = str(row["predictor"]) + (f" {row['predictor_kwargs']}" if row.get("predictor_kwargs") else "")
+    name += ", the episode chooses" if row.get("observe") else ""
+    if not after:
+        return name
+    return f"{name}, adapted after episodes {','.join(map(str, after))} ({row['adapt_steps']} steps)"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -203,6 +305,11 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--backup", default=None, help="a saved fwm-gym dream agent's folder: it drives from the shield's first intervention to the episode's end"
     )
+    parser.add_argument(
+        "--adapt-after", default="", help="pretrained rows: adapt the model after these episodes (e.g. 1,2,4,8,16) on the row's own episodes"
+    )
+    parser.add_argument("--adapt-steps", type=int, default=300, help="optimiser steps of each adaptation")
+    parser.add_argument("--adapt-length", type=int, default=38, help="frames per window cut from the episodes for the adaptation")
     parser.add_argument("--mlp-sequences", type=int, default=40, help="real sequences the MLP is trained on")
     parser.add_argument("--mlp-length", type=int, default=100, help="steps per training sequence")
     parser.add_argument(
@@ -212,13 +319,38 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--llm-steps", type=int, default=40, help="step cap of the LLM rows' episodes")
     parser.add_argument("--llm-samples", type=int, default=2, help="sampled rollouts per candidate for the LLM")
     parser.add_argument("--seed", type=int, default=10_000, help="first episode seed (the MLP trains on seed 0's sequences)")
+    parser.add_argument(
+        "--observe", action="store_true", help="pretrained-experts: the real episode chooses the expert, not each rollout (SafetyShield's observe)"
+    )
+    parser.add_argument(
+        "--predictor-kwargs", default="{}", help="keyword arguments of the named predictors (pretrained*, knn:, constant-velocity), a JSON object"
+    )
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: 2, or the CPU count if fewer)")
     parser.add_argument("--out", default="results/shield", help="output folder")
     return parser
 
 
-def main() -> None:
-    parser = _parser()
-    args = parser.parse_args()
+def _predictor(pname: str, world: World, args: argparse.Namespace, out: Path) -> tuple[Predictor | None, str | None]:
+    """The row's predictor (``None``: the unshielded row), and a note where an MLP was trained."""
+    if pname == "constant-velocity" or pname.startswith(("knn:", "pretrained")):
+        return make_predictor(pname, world.world_spec, **json.loads(args.predictor_kwargs)), None
+    if pname.startswith("mlp:"):
+        return load_baseline(pname.removeprefix("mlp:"), world=world.name), None
+    if pname == "mlp":
+        path = out / f"mlp_{world.name}_{args.mlp_sequences}x{args.mlp_length}_noise{args.mlp_noise}_mirrored.pt"
+        if path.is_file():  # trained by an earlier run into this folder
+            return load_baseline(path, world=world.name), None
+        predictor, took = train_mlp(world, args.mlp_sequences, args.mlp_length, args.mlp_noise, seed=0)
+        save_baseline(predictor, path)  # type: ignore[arg-type]
+        note = f"{world.name}: MLP trained on {args.mlp_sequences} x {args.mlp_length} real steps and their mirror images (controller noise {args.mlp_noise}) in {took:.0f} s, saved to {path.name}"
+        return predictor, note
+    if pname == "llm":
+        return make_predictor("llm", world.world_spec), None
+    return None, None
+
+
+def _checked(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[list[str], list[int]]:
+    """The predictors' names and the adaptation's episode counts, or the parser's error."""
     known = ("none", "constant-velocity", "mlp", "llm")
     predictors = args.predictors.split(",")
     bad = [p for p in predictors if p not in known and not p.startswith(("knn:", "pretrained", "mlp:"))]
@@ -226,9 +358,22 @@ def main() -> None:
         parser.error(f"unknown predictors {bad}; choose from {list(known)}")
     if args.episodes < 1 or args.llm_episodes < 1:
         parser.error("--episodes and --llm-episodes must be >= 1")
+    try:
+        after = sorted({int(a) for a in args.adapt_after.split(",") if a.strip()})
+    except ValueError:
+        parser.error(f"--adapt-after takes episode counts like 1,2,4, got {args.adapt_after!r}")
+    if any(a < 1 or a >= args.episodes for a in after):
+        parser.error(f"--adapt-after counts must be in [1, {args.episodes - 1}] (the episodes of a row), got {after}")
+    return predictors, after
+
+
+def main() -> None:
+    parser = _parser()
+    args = parser.parse_args()
+    predictors, after = _checked(parser, args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+    torch.set_num_threads(args.threads or max(1, min(2, os.cpu_count() or 1)))
     # Rows of earlier runs into the same folder are kept (a row of the same settings, row_key,
     # is replaced), so that the slow rows can run as processes of their own.
     old = json.loads((out / "shield.json").read_text()) if (out / "shield.json").is_file() else {"rows": [], "notes": []}
@@ -244,34 +389,34 @@ def main() -> None:
             k = K[name] if args.k is None else args.k
             episodes, cap = args.episodes, steps
             kwargs: dict[str, Any] = {"k": k, "threshold": args.threshold, "continuations": args.continuations, "prefer": args.prefer}
+            if args.observe:
+                kwargs["observe"] = True
             if args.m is not None:
                 kwargs["m"] = args.m
             if args.backup is not None and pname != "none":
                 kwargs["backup"] = RealAgent(args.backup).act
-            predictor: Predictor | None = None
-            if pname == "constant-velocity" or pname.startswith(("knn:", "pretrained")):
-                predictor = make_predictor(pname, world.world_spec)
-            elif pname.startswith("mlp:"):
-                predictor = load_baseline(pname.removeprefix("mlp:"), world=name)
-            elif pname == "mlp":
-                path = out / f"mlp_{name}_{args.mlp_sequences}x{args.mlp_length}_noise{args.mlp_noise}_mirrored.pt"
-                if path.is_file():  # trained by an earlier run into this folder
-                    predictor = load_baseline(path, world=name)
-                else:
-                    predictor, took = train_mlp(world, args.mlp_sequences, args.mlp_length, args.mlp_noise, seed=0)
-                    save_baseline(predictor, path)  # type: ignore[arg-type]
-                    note = f"{name}: MLP trained on {args.mlp_sequences} x {args.mlp_length} real steps and their mirror images (controller noise {args.mlp_noise}) in {took:.0f} s, saved to {path.name}"
-                    notes = [n for n in notes if not n.endswith(f"saved to {path.name}")] + [note]
-            elif pname == "llm":
-                predictor = make_predictor("llm", world.world_spec)
+            predictor, note = _predictor(pname, world, args, out)
+            if note is not None:
+                notes = [n for n in notes if not n.endswith(note.rsplit("saved to ", 1)[-1])] + [note]
+            if pname == "llm":
                 episodes, cap = args.llm_episodes, min(steps, args.llm_steps)
                 kwargs["samples"] = args.llm_samples
+            learning = None
+            if after and pname.startswith("pretrained"):
+                assert predictor is not None
+                learning = Learning(world, predictor, after, args.adapt_steps, args.adapt_length, out)
             print(f"{name} / {pname}: {episodes} episodes of <= {cap} steps ...", flush=True)
-            row = run_row(world, predictor, episodes, cap, noise, args.seed, kwargs)
+            row = run_row(world, predictor, episodes, cap, noise, args.seed, kwargs, learning)
             row.update(
                 world=name, noise=noise, predictor=pname, max_steps=cap, k=k, threshold=args.threshold, continuations=args.continuations,
                 prefer=args.prefer, m=kwargs.get("m"), backup=Path(args.backup).name if "backup" in kwargs else None,
             )  # fmt: skip
+            if learning is not None:
+                row.update(adapt_after=after, adapt_steps=args.adapt_steps, adapt_length=args.adapt_length)
+            if predictor is not None and callable(getattr(predictor, "observe", None)):
+                row["observe"] = bool(args.observe)
+            if json.loads(args.predictor_kwargs) and pname.startswith(("constant-velocity", "knn:", "pretrained")):
+                row["predictor_kwargs"] = args.predictor_kwargs
             if pname == "mlp":
                 row["mlp"] = [args.mlp_sequences, args.mlp_length, args.mlp_noise]
             rows = [r for r in rows if row_key(r) != row_key(row)] + [row]

@@ -179,3 +179,112 @@ def test_a_body_with_a_heading_point_is_read_as_the_heading_thruster():
     p = Recording(threads=1)
     open_loop(dataclasses.replace(starts, k=1), p)  # the reset rows as the benchmarks segment them
     assert len(p.chosen) == 6 and p.chosen.count("thruster_heading") >= 5, p.chosen
+
+
+def test_the_experts_say_which_one_each_slot_chose():
+    p = ExpertsPredictor(load_spec("cartpole_pymunk"))
+    a, b = p.open_slot(), p.open_slot()
+    got = p.predict([_cart_request(5, a), _cart_request(6, b)])
+    assert p.chosen == {a: got[0].stats["expert"], b: got[1].stats["expert"]}
+    p.reset(a, 0)
+    assert list(p.chosen) == [b]
+
+
+def _real_cart_pole_episodes(seeds=(0, 1), steps=80, predictor="constant-velocity"):
+    """Episodes of the pymunk cart pole's noisy controller, as a shield records them."""
+    from fwm_gym.experiments.data import make_controller
+    from fwm_gym.gym.shield import SafetyShield
+    from fwm_gym.world.worlds import get_world
+
+    world = get_world("cartpole")
+    episodes = []
+    for seed in seeds:
+        env = SafetyShield(gym.make(world.real_id, **world.real_kwargs), world=world, predictor=predictor, k=1)
+        controller = make_controller(world, seed=seed, noise=0.5)
+        obs, info = env.reset(seed=seed)
+        for _ in range(steps):
+            obs, _, _, _, info = env.step(controller(obs))
+            if not world.label(info):
+                break
+        episodes.append(env.recorded())
+    return world, episodes
+
+
+def test_whole_real_episodes_tell_the_cart_pole_expert_apart():
+    """Four rows do not tell the templates apart (the prior reads the layout instead); the
+    one-step evidence of whole real episodes does: the pymunk cart pole, two episodes of its
+    noisy controller, is likeliest under the cart-pole expert."""
+    from fwm_gym.foundation.adapt import RealSequences, likeliest_expert
+
+    world, episodes = _real_cart_pole_episodes()
+    seqs = RealSequences.from_episodes(episodes, 38, world.world_spec.frame_size, 4)
+    best, nll = likeliest_expert(seqs)
+    assert best == shipped_experts() / "cartpole.pt" and set(nll) == set(ExpertsPredictor().names), nll
+    assert nll["cartpole"] < min(v for n, v in nll.items() if n != "cartpole") - 0.1  # by a margin (0.35 when written)
+
+
+def test_a_few_wild_real_steps_do_not_decide_the_evidence():
+    """A lost and refound object makes a step of many standard deviations; unclipped, such
+    steps chose the point robot for both landers (stop 47). Each error counts as at most
+    EVIDENCE_Z_CAP standard deviations, so one wild frame an episode leaves the cart pole the
+    cart pole's (unclipped it is the point robot's, by far)."""
+    from fwm_gym.foundation.adapt import RealSequences, likeliest_expert
+
+    world, episodes = _real_cart_pole_episodes()
+    wild = []
+    for xy, taken in episodes:
+        xy = xy.copy()
+        xy[20, 1] += 40.0  # the pole found 40 px away on one frame
+        wild.append((xy, taken))
+    best, _ = likeliest_expert(RealSequences.from_episodes(wild, 38, world.world_spec.frame_size, 4))
+    assert best.stem == "cartpole"
+
+
+def test_finetune_adapts_the_likeliest_expert(tmp_path, capsys):
+    from fwm_gym.experiments.data import collect
+
+    data = tmp_path / "data"
+    collect("cartpole", 6, m=4, k=34, out=data, seed=0, progress=False)
+    out = tmp_path / "adapted.pt"
+    assert main(["-q", "finetune", "--predictor", "pretrained-experts", "--data", str(data), "--out", str(out), "--steps", "2"]) == 0
+    said = capsys.readouterr().out
+    assert "the likeliest expert on 6 sequences: cartpole" in said, said
+    _, record = load_model(out)
+    assert record["adapted_from"].endswith("cartpole.pt")
+
+
+def test_a_real_episode_pins_the_expert_it_is_likeliest_under():
+    world, episodes = _real_cart_pole_episodes(seeds=(0,), steps=40)
+    xy, taken = episodes[0]
+    p = ExpertsPredictor(world.world_spec)
+    req = _cart_request(5)
+    alone = p.names[int(p.choose([req])[0][0])]  # what the request's own rows choose
+    real = PredictionRequest(("cart", "pole"), xy[-32:], [*taken[-31:], 0], world.world_spec.frame_size, observed=32)
+    assert p.observe(real) == "cartpole" and set(p.evidence) == set(p.names)
+    assert p.evidence["cartpole"] == max(p.evidence.values())
+    got = p.predict([req])[0]
+    assert got.stats["expert"] == "cartpole" and "choice" not in got.stats  # pinned: nothing chosen
+    expert = PretrainedPredictor(world.world_spec, weights=shipped_experts() / "cartpole.pt")
+    np.testing.assert_allclose(got.xy, expert.predict([req])[0].xy, atol=1e-6)
+    p.unpin()
+    p.reset(0, 0)
+    assert p.pinned is None and p.predict([req])[0].stats["expert"] == alone
+    with pytest.raises(ValueError, match="evidence >= 0"):
+        ExpertsPredictor(world.world_spec, evidence=-1.0)
+
+
+def test_the_shield_shows_the_experts_its_real_episode():
+    from fwm_gym.gym.shield import SafetyShield
+    from fwm_gym.world.worlds import get_world
+
+    world = get_world("cartpole")
+    for observe in (True, False):
+        env = SafetyShield(gym.make(world.real_id, **world.real_kwargs), world=world, predictor="pretrained-experts", k=2, observe=observe)
+        env.reset(seed=0)
+        assert env.predictor.pinned is None
+        for action in (0, 1, 0):
+            env.step(action)
+        assert (env.predictor.pinned is not None) == observe
+        assert (env.predictor.evidence != {}) == observe
+        env.reset(seed=1)
+        assert env.predictor.pinned is None

@@ -349,3 +349,27 @@ def test_the_action_fit_reads_an_action_effect_from_the_window():
     cut = encode([hist[:6]], [acts[:6]], [(200, 400)], [6], config)
     full, part = (action_fit(e.features, e.actions, e.times)[0] for e in (enc, cut))
     torch.testing.assert_close(full[:6], part)
+
+
+def test_episodes_of_any_length_are_cut_into_windows_with_every_object_seen():
+    from fwm_gym.foundation.adapt import RealSequences
+
+    rng = np.random.default_rng(0)
+    long = (rng.uniform(10, 80, (25, 2, 2)), list(rng.integers(0, 2, 24)))
+    short = (rng.uniform(10, 80, (7, 2, 2)), [0] * 6)
+    lost = long[0].copy()
+    lost[3, 1] = np.nan  # an object not seen in frame 3
+    seqs = RealSequences.from_episodes([long, short, (lost, long[1])], length=10, frame_size=(96, 144), max_objects=4)
+    # starts 0, 5, 10, 15 and 15 again as the end window (not twice); with frame 3 lost, 5, 10, 15
+    assert len(seqs) == 4 + 3 and seqs.xy.shape == (7, 10, 4, 2)
+    np.testing.assert_allclose(seqs.xy[3, :, :2], long[0][15:25])
+    assert list(seqs.discrete[3, :-1]) == list(long[1][15:24]) and seqs.discrete[3, -1] == 0
+    assert np.isnan(seqs.xy[:, :, 2:]).all() and (seqs.n_objects == 2).all()
+    with pytest.raises(ValueError, match="has 3 actions"):
+        RealSequences.from_episodes([(long[0][:5], [0, 1, 0])], 4, (96, 144), 4)
+    with pytest.raises(ValueError, match="discrete actions"):
+        RealSequences.from_episodes([(long[0][:5], [np.array([0.5, 1.0])] * 4)], 4, (96, 144), 4)
+    with pytest.raises(ValueError, match="No window of 10 frames"):
+        RealSequences.from_episodes([short], 10, (96, 144), 4)
+    with pytest.raises(ValueError, match="at most 4 objects"):
+        RealSequences.from_episodes([(rng.uniform(0, 9, (12, 5, 2)), [0] * 11)], 10, (96, 144), 4)

@@ -336,3 +336,19 @@ def test_a_backup_drives_from_the_first_intervention_to_the_episodes_end():
         bad.step(0)
     with pytest.raises(ValueError, match="Expected backup to be a callable"):
         SafetyShield(gym.make("fwm/LunarLanderPixels-v0"), world="lunar_lander", predictor=Engines(), backup=2)
+
+
+def test_the_shield_records_what_it_saw_and_the_actions_taken():
+    env = _cartpole(predictor=PushPredictor(), k=3)
+    _falling(env)
+    taken = []
+    for action in (0, 0, 1):
+        _, _, _, _, info = env.step(action)
+        taken.append(info["shield"]["action"])  # the shield's, where it intervened
+    xy, actions = env.recorded()
+    assert xy.shape == (4, 2, 2) and np.isfinite(xy).all() and actions == taken
+    seg = env.perception.latents(list(env._frames))[0]
+    np.testing.assert_allclose(xy[-len(seg) :], seg)  # the rows the rollouts start from
+    assert abs(xy[-1, 1, 0] - xy[-1, 0, 0]) > abs(xy[0, 1, 0] - xy[0, 0, 0])  # the pole fell further right
+    env.reset(seed=1)
+    assert env.recorded()[0].shape == (1, 2, 2) and env.recorded()[1] == []

@@ -42,16 +42,22 @@ def add(sub: Any) -> argparse.ArgumentParser:
     f.add_argument(
         "--predictor",
         default="llm",
-        choices=["llm", "pretrained"],
-        help="what is fine-tuned: the embedded LLM (a LoRA adapter folder) or the pretrained dynamics model (--out: a .pt file)",
+        choices=["llm", "pretrained", "pretrained-experts"],
+        help="what is fine-tuned: the embedded LLM (a LoRA adapter folder), the pretrained dynamics model, or the pretrained expert "
+        "under which the data are likeliest (--out: a .pt file)",
     )
-    f.add_argument("--weights", type=Path, default=None, help="pretrained: the weights to start from (default: the shipped ones)")
+    f.add_argument(
+        "--weights",
+        type=Path,
+        default=None,
+        help="pretrained: the weights to start from (default: the shipped ones); pretrained-experts: a folder of experts (default: the shipped ones)",
+    )
     f.add_argument("--steps", type=int, default=None, help="pretrained: optimiser steps (default: 300)")
     return f
 
 
 def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
-    if args.predictor == "pretrained":
+    if args.predictor in ("pretrained", "pretrained-experts"):
         return _pretrained(parser, args)
     return _llm(args)
 
@@ -93,9 +99,10 @@ def _llm(args: argparse.Namespace) -> int:
 
 def _pretrained(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     """``fwm-gym finetune --predictor pretrained``: the dynamics model adapted to a collected dataset
-    (``--batch``, ``--lr`` left at the LLM's defaults take the adaptation's)."""
+    (``--batch``, ``--lr`` left at the LLM's defaults take the adaptation's); ``pretrained-experts``:
+    the expert under which the dataset is likeliest, adapted."""
     from fwm_gym.data.dataset import load_dataset
-    from fwm_gym.foundation.adapt import AdaptConfig, RealSequences, adapt
+    from fwm_gym.foundation.adapt import AdaptConfig, RealSequences, adapt, likeliest_expert
     from fwm_gym.foundation.model import ModelConfig
     from fwm_gym.predict.learned import dataset_latents
 
@@ -114,7 +121,12 @@ def _pretrained(parser: argparse.ArgumentParser, args: argparse.Namespace) -> in
     config = AdaptConfig(steps=args.steps or default.steps, batch=batch, lr=lr, val_frac=args.val_frac, seed=args.seed)
     out = args.out if args.out.suffix == ".pt" else args.out / "dynamics.pt"
     seqs = RealSequences.from_arrays(latents[keep], data.actions[keep], spec.frame_size, ModelConfig().max_objects)
-    record = adapt(seqs, out, weights=args.weights, config=config, world=world.name, progress=progress(args))
+    weights = args.weights
+    if args.predictor == "pretrained-experts":
+        weights, nll = likeliest_expert(seqs, args.weights)
+        ranked = ", ".join(f"{n} {v:.3f}" for n, v in sorted(nll.items(), key=lambda kv: kv[1]))
+        print(f"the likeliest expert on {len(seqs)} sequences: {weights.stem} (one-step NLL: {ranked})")
+    record = adapt(seqs, out, weights=weights, config=config, world=world.name, progress=progress(args))
     base, best = record["base_val_nll"], record["best_val_nll"]
     val = f"validation NLL {base:.3f} -> {best:.3f}" if base is not None and best is not None else "no validation split"
     print(

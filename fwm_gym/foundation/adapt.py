@@ -7,6 +7,11 @@ difference: a real sequence has no exact centroids, so the target is the next se
 centroid and the rows after a window's cut are the segmented ones, flagged imagined. Training
 starts from the given weights with a small learning rate, holds out a share of the sequences,
 and keeps the weights of the best validation loss.
+
+Of the pretrained experts (:class:`~fwm_gym.predict.experts.ExpertsPredictor`), the one adapted
+is the one under which the recorded sequences are likeliest (:func:`likeliest_expert`): the
+experts' choice from four rows reads the layout, a world's whole sequences tell them apart by
+how the objects move.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -23,9 +29,10 @@ import torch
 
 from fwm_gym.foundation.batches import teacher_forced_losses, training_batch
 from fwm_gym.foundation.checkpoint import load_model
-from fwm_gym.foundation.model import DynamicsTransformer
+from fwm_gym.foundation.model import EVIDENCE_Z_CAP, DynamicsTransformer
+from fwm_gym.predict.experts import expert_files
 
-__all__ = ["AdaptConfig", "RealSequences", "adapt"]
+__all__ = ["AdaptConfig", "RealSequences", "adapt", "likeliest_expert", "sequences_nll"]
 
 log = logging.getLogger(__name__)
 
@@ -92,6 +99,49 @@ class RealSequences:
             frame_size=np.tile(np.asarray(frame_size, np.int64), (n, 1)),
         )
 
+    @classmethod
+    def from_episodes(
+        cls,
+        episodes: Sequence[tuple[np.ndarray, Sequence[Any]]],
+        length: int,
+        frame_size: tuple[int, int],
+        max_objects: int,
+        stride: int | None = None,
+    ) -> RealSequences:
+        """Windows of ``length`` frames cut from whole episodes of any length (e.g. a shield's,
+        :meth:`~fwm_gym.gym.shield.SafetyShield.recorded`): each episode ``(xy (T, n, 2),
+        the T - 1 discrete actions between its frames)`` gives a window every ``stride``
+        frames (default: ``length // 2``) and one more that ends at its last frame. A window
+        with an object not seen (NaN) is left out, and so is an episode shorter than ``length``.
+
+        Raises:
+            ValueError: no window at all, actions that do not fit their frames or are not
+                indices, or what :meth:`from_arrays` refuses.
+        """
+        if length < 2:
+            raise ValueError(f"Expected windows of at least 2 frames, got {length}")
+        stride = max(1, length // 2) if stride is None else int(stride)
+        if stride < 1:
+            raise ValueError(f"Expected a stride >= 1, got {stride}")
+        windows, acts = [], []
+        for xy, taken in episodes:
+            xy = np.asarray(xy, float)
+            if len(taken) != len(xy) - 1:
+                raise ValueError(f"An episode of {len(xy)} frames has {len(taken)} actions; expected {len(xy) - 1}")
+            if not all(np.ndim(a) == 0 and float(a) == int(a) for a in taken):
+                raise ValueError("Only episodes of discrete actions can be adapted on (the real sequences' actions are indices)")
+            actions = np.array([*(int(a) for a in taken), 0])  # the last frame's action is never read
+            starts = list(range(0, len(xy) - length + 1, stride))
+            if starts and starts[-1] != len(xy) - length:
+                starts.append(len(xy) - length)
+            for a in starts:
+                if np.isfinite(xy[a : a + length]).all():
+                    windows.append(xy[a : a + length])
+                    acts.append(actions[a : a + length])
+        if not windows:
+            raise ValueError(f"No window of {length} frames with every object seen in {len(episodes)} episode(s)")
+        return cls.from_arrays(np.stack(windows), np.stack(acts), frame_size, max_objects)
+
     def subset(self, idx: np.ndarray) -> RealSequences:
         return RealSequences(**{k: v[idx] for k, v in vars(self).items()})
 
@@ -107,6 +157,33 @@ def _val_loss(model: DynamicsTransformer, val: RealSequences, config: AdaptConfi
         loss = float(teacher_forced_losses(model, batch)[0])
     model.train()
     return loss
+
+
+def sequences_nll(sequences: RealSequences, weights: str | Path | None = None, seed: int = 0) -> float:
+    """The mean one-step Gaussian NLL per coordinate of ``sequences`` under the model at
+    ``weights`` (default: the shipped one), teacher-forced on the real rows alone (no row flagged
+    imagined), each error counted as at most :data:`~fwm_gym.foundation.model.EVIDENCE_Z_CAP`
+    standard deviations: the evidence for a model, which experts are told apart by on a world's
+    data. One window of ``context`` frames of each sequence (drawn from ``seed``), the same
+    windows for every model."""
+    model, _ = load_model(weights)
+    model.eval()
+    with torch.inference_mode():
+        batch = training_batch(sequences, np.arange(len(sequences)), np.random.default_rng(seed + 1), model.config, 0.0)
+        return float(teacher_forced_losses(model, batch, z_cap=EVIDENCE_Z_CAP)[0])
+
+
+def likeliest_expert(sequences: RealSequences, weights: str | Path | Sequence[str | Path] | None = None) -> tuple[Path, dict[str, float]]:
+    """The expert (of a folder, or the files given; default: the shipped ones) under which a
+    world's recorded ``sequences`` are likeliest, and every expert's mean one-step NLL of them
+    (:func:`sequences_nll`; by name). Four rows do not tell the templates apart, whole real
+    sequences do: the expert to adapt (``fwm-gym finetune --predictor pretrained-experts``)."""
+    files = expert_files(weights)
+    if not files:
+        raise ValueError(f"No expert weights in {weights!r}")
+    nll = {f.stem: sequences_nll(sequences, f) for f in files}
+    best = min(range(len(files)), key=lambda i: nll[files[i].stem])  # the first of equal ones
+    return files[best], nll
 
 
 def adapt(

@@ -160,13 +160,20 @@ def training_batch(
     }
 
 
-def teacher_forced_losses(model: DynamicsTransformer, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(Gaussian NLL, squared error of the mean, squared error of constant velocity) per coordinate."""
+def teacher_forced_losses(
+    model: DynamicsTransformer, batch: dict[str, torch.Tensor], z_cap: float | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(Gaussian NLL, squared error of the mean, squared error of constant velocity) per
+    coordinate; with ``z_cap``, a coordinate's error counts as at most that many standard
+    deviations in the NLL (:data:`~fwm_gym.foundation.model.EVIDENCE_Z_CAP`)."""
     mean, std = model(batch["features"], batch["actions"], batch["slots"], batch["times"])
     mean, std = mean[:, :-1], std[:, :-1]
     y, m = batch["target"], batch["mask"][..., None].expand_as(batch["target"]).float()
     n = m.sum().clamp(min=1)
-    nll = ((0.5 * ((y - mean) / std) ** 2 + torch.log(std)) * m).sum() / n
+    z = (y - mean) / std
+    if z_cap is not None:
+        z = z.clamp(-z_cap, z_cap)
+    nll = ((0.5 * z**2 + torch.log(std)) * m).sum() / n
     mse = (((y - mean) ** 2) * m).sum() / n
     cv = batch["features"][:, :-1, :, 5:7] * MOTION_SCALE  # the last motion, px
     cv_mse = (((y - cv) ** 2) * m).sum() / n

@@ -40,10 +40,19 @@ from torch import nn
 from fwm_gym.foundation.action_fit import action_fit
 from fwm_gym.foundation.config import ModelConfig
 
-__all__ = ["ModelConfig", "Encoded", "DynamicsTransformer", "action_features", "encode", "OBJECT_FEATURES", "MOTION_SCALE"]
+__all__ = ["ModelConfig", "Encoded", "DynamicsTransformer", "action_features", "encode", "OBJECT_FEATURES", "MOTION_SCALE", "EVIDENCE_Z_CAP"]
 
 OBJECT_FEATURES = 9  # present, observed, has motion, x, y, dx, dy, width, height
 MOTION_SCALE = 4.0  # pixels per unit of the motion features (typical motions are 0.1-6 px a step)
+EVIDENCE_Z_CAP = 4.0
+"""Where a model's NLL of real steps is evidence for it (the experts' choice from a real episode,
+:func:`~fwm_gym.foundation.adapt.likeliest_expert`), a step's error counts as at most this many
+of the model's standard deviations. 0.4-1.0% of the real segmented steps of the shipped worlds
+are off by more than 6 (an object lost and found again, a lander at the frame's edge), and
+unclipped those few decide: on 20 collected sequences of each lander the likeliest expert was
+the point robot's. Clipped at 4, the cart poles, the landers and the robot each went to their
+own kind of expert (the pymunk lander to the thruster without its heading point;
+``docs/lab/pretrained.md``, stop 47)."""
 _SIZE_SCALE = 256.0  # pixels per unit of the frame-size features
 
 

@@ -126,7 +126,7 @@ def _pretrained(name: str, spec: WorldSpec, kwargs: dict[str, Any]) -> Predictor
     kind, _, path = name.partition(":")
     if path and "weights" in kwargs:
         raise ValueError(f"Give the pretrained predictor's weights once: in the name {name!r} or as weights=, not both")
-    extra = ["likelihood", "confidence", "universal"] if kind == "pretrained-experts" else []
+    extra = ["likelihood", "confidence", "universal", "evidence"] if kind == "pretrained-experts" else []
     unknown = set(kwargs) - {"weights", "sample", "threads", "cache", *extra}
     if unknown:
         raise ValueError(

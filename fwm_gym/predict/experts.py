@@ -21,6 +21,13 @@ choice is the likelihood's alone. With ``confidence``, an episode whose chosen e
 probability (the scores' softmax) below it goes to the universal model instead. The slot keeps its expert while its history grows by one row
 a step; a reset, or a history that does not extend the last one, chooses again.
 
+**A real episode's evidence** (:meth:`ExpertsPredictor.observe`). Where real frames keep coming
+(the shield over a real env), the predictor can be shown the episode's real history so far:
+it chooses from it, by the prior's log-probability less each expert's whole NLL of the real
+steps (``evidence=1``: Bayes' rule, the evidence of many steps outweighs the layout's), and every request is
+answered by that expert until the next ``observe`` or :meth:`~ExpertsPredictor.unpin`. Four
+rows barely tell the templates apart; the one-step likelihood of tens of real steps does.
+
 Every request of a call is one forward pass per expert that answers some of them; the answers
 are the chosen experts' own (their guard, constraints and caches), with the expert's name, and
 on the step that chose it every expert's score, in the prediction's stats.
@@ -47,7 +54,7 @@ from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest
 from fwm_gym.predict.pretrained import PretrainedPredictor
 from fwm_gym.world.spec import WorldSpec
 
-__all__ = ["ExpertsPredictor", "PRIOR", "shipped_experts"]
+__all__ = ["ExpertsPredictor", "PRIOR", "expert_files", "shipped_experts"]
 
 PRIOR = "prior.pt"
 """The template prior's file name in an experts folder."""
@@ -59,6 +66,14 @@ def shipped_experts() -> Path:
     if not any(folder.glob("*.pt")):
         raise FileNotFoundError(f"No expert weights in {folder}; reinstall fwm-gym or give weights=")
     return folder
+
+
+def expert_files(weights: str | Path | Sequence[str | Path] | None = None) -> list[Path]:
+    """The experts' files of a folder (``prior.pt`` left out), or the files given; default: the shipped ones."""
+    if weights is None or isinstance(weights, (str, Path)):
+        path = shipped_experts() if weights is None else Path(weights)
+        return sorted(f for f in path.glob("*.pt") if f.name != PRIOR) if path.is_dir() else [path]
+    return [Path(w) for w in weights]
 
 
 class ExpertsPredictor(BasePredictor):
@@ -78,6 +93,8 @@ class ExpertsPredictor(BasePredictor):
             this, the universal model (``universal``) answers the episode instead; 0: never.
         universal: the universal model's weights (default: the shipped ``pretrained``), loaded
             only with ``confidence > 0``.
+        evidence: the weight of a real episode's NLL beside the prior in :meth:`observe` (1:
+            Bayes' rule; below 1, a tempered likelihood that trusts the prior more).
     """
 
     batched = True
@@ -92,17 +109,17 @@ class ExpertsPredictor(BasePredictor):
         likelihood: float = 0.0,
         confidence: float = 0.0,
         universal: str | Path | None = None,
+        evidence: float = 1.0,
     ):
         super().__init__()
         folder: Path | None = None
         if weights is None or isinstance(weights, (str, Path)):
             path = shipped_experts() if weights is None else Path(weights)
             folder = path if path.is_dir() else None
-            files = sorted(f for f in path.glob("*.pt") if f.name != PRIOR) if folder is not None else [path]
-        else:
-            files = [Path(w) for w in weights]
+        files = expert_files(weights)
         if not files:
             raise ValueError(f"No expert weights in {weights!r}")
+        self.files = files
         self.names = [f.stem for f in files]
         if len(set(self.names)) != len(self.names):
             raise ValueError(f"Expert weights must have distinct file names, got {self.names}")
@@ -117,6 +134,9 @@ class ExpertsPredictor(BasePredictor):
         if not 0.0 <= confidence < 1.0:
             raise ValueError(f"Expected 0 <= confidence < 1, got {confidence}")
         self.confidence = float(confidence)
+        if evidence < 0:
+            raise ValueError(f"Expected evidence >= 0, got {evidence}")
+        self.evidence_weight = float(evidence)
         self.experts = [PretrainedPredictor(spec, f, sample=sample, threads=threads, cache=cache) for f in files]
         # the universal model, answering where no expert is likely enough: index len(names)
         self.universal = PretrainedPredictor(spec, universal, sample=sample, threads=threads, cache=cache) if confidence > 0 else None
@@ -124,10 +144,41 @@ class ExpertsPredictor(BasePredictor):
         self._answer_names = [*self.names, *(["universal"] if self.universal is not None else [])]
         self.sample = bool(sample)
         self._choice: dict[int, tuple[int, int, int]] = {}  # slot -> (expert, history length, observed rows)
+        self.pinned: str | None = None  # the expert of observe(), answering every request
+        self.evidence: dict[str, float] = {}  # observe()'s scores, by expert
 
     @property
     def sampled(self) -> bool:
         return self.sample
+
+    @property
+    def context(self) -> int:
+        """The most rows an expert reads (:meth:`observe` needs no more)."""
+        return int(self.experts[0].config.context)
+
+    @property
+    def chosen(self) -> dict[int, str]:
+        """Each slot's expert (its name; ``"universal"`` for the fallback), as last chosen."""
+        return {slot: self._answer_names[c[0]] for slot, c in self._choice.items()}
+
+    def observe(self, request: PredictionRequest) -> str:
+        """Choose the expert from a real history (``request``: an episode's real rows so far,
+        every one observed) and pin it: the prior's log-probability less each expert's
+        teacher-forced NLL of all the real steps, weighted by ``evidence`` (not ``likelihood``).
+        Returns its name; the scores are in :attr:`evidence`."""
+        real = replace(request, observed=len(request.history))
+        score = -self.evidence_weight * np.stack([e.history_nll([real]) for e in self.experts], axis=1)[0]
+        if self.prior is not None:
+            dims = [0 if np.ndim(real.actions[0]) == 0 else int(np.size(real.actions[0]))]
+            logp = self.prior.log_prob(layout_features([real.history], dims, [real.frame_size], self.prior.rows))[0]
+            score += logp[[self.prior.templates.index(n) for n in self.names]]
+        self.evidence = dict(zip(self.names, score.round(3).tolist()))
+        self.pinned = self.names[int(score.argmax())]
+        return self.pinned
+
+    def unpin(self) -> None:
+        """Forget :meth:`observe`'s choice: each episode chooses from its own history again."""
+        self.pinned, self.evidence = None, {}
 
     def reset(self, slot: int, seed: int | None) -> None:
         """A new episode on ``slot``: every expert resets it, and its expert is chosen again."""
@@ -161,7 +212,9 @@ class ExpertsPredictor(BasePredictor):
         again = []
         for i, r in enumerate(requests):
             kept = self._choice.get(r.slot)
-            if kept is not None and kept[1] + 1 == len(r.history) and kept[2] == r.observed:
+            if self.pinned is not None:
+                chosen[i] = self.names.index(self.pinned)
+            elif kept is not None and kept[1] + 1 == len(r.history) and kept[2] == r.observed:
                 chosen[i] = kept[0]
             else:
                 again.append(i)

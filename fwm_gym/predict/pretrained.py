@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from fwm_gym.foundation.action_fit import action_fit
-from fwm_gym.foundation.model import LOOKBACK, action_features, encode, object_features, window_start
+from fwm_gym.foundation.model import EVIDENCE_Z_CAP, LOOKBACK, action_features, encode, object_features, window_start
 from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest
 from fwm_gym.world.spec import WorldSpec
 
@@ -131,7 +131,9 @@ class PretrainedPredictor(BasePredictor):
         """Each request's negative log-likelihood under the model of the real (segmented) rows
         of its window, teacher-forced: the sum over the observed steps after the first and the
         objects seen in them of the Gaussian NLL of the displacement the model predicted from
-        the rows before (a request with no such step: 0). What
+        the rows before, each error counted as at most
+        :data:`~fwm_gym.foundation.model.EVIDENCE_Z_CAP` standard deviations (a request with no
+        such step: 0). What
         :class:`~fwm_gym.predict.experts.ExpertsPredictor` tells its experts apart by."""
         if not requests:
             return np.zeros(0)
@@ -144,7 +146,7 @@ class PretrainedPredictor(BasePredictor):
         target = enc.ref[:, 1:] - enc.ref[:, :-1]
         feats = enc.features.numpy()
         valid = (feats[:, 1:, :, 0] > 0) & (feats[:, 1:, :, 1] > 0) & enc.times[:, :-1, None].numpy() & np.isfinite(target).all(-1)
-        z = np.where(valid[..., None], (np.nan_to_num(target) - mean_np) / std_np, 0.0)
+        z = np.clip(np.where(valid[..., None], (np.nan_to_num(target) - mean_np) / std_np, 0.0), -EVIDENCE_Z_CAP, EVIDENCE_Z_CAP)
         nll = 0.5 * z**2 + np.where(valid[..., None], np.log(std_np) + 0.5 * np.log(2 * np.pi), 0.0)
         return nll.sum(axis=(1, 2, 3))
 
