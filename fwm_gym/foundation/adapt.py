@@ -10,8 +10,9 @@ and keeps the weights of the best validation loss.
 
 Of the pretrained experts (:class:`~fwm_gym.predict.experts.ExpertsPredictor`), the one adapted
 is the one under which the recorded sequences are likeliest (:func:`likeliest_expert`): the
-experts' choice from four rows reads the layout, a world's whole sequences tell them apart by
-how the objects move.
+experts' choice from four rows reads the layout, a world's recorded sequences score how the
+objects move (on 20 sequences of each shipped world it named the right kind of expert, by a
+few hundredths of a nat on the landers).
 """
 
 from __future__ import annotations
@@ -176,8 +177,8 @@ def sequences_nll(sequences: RealSequences, weights: str | Path | None = None, s
 def likeliest_expert(sequences: RealSequences, weights: str | Path | Sequence[str | Path] | None = None) -> tuple[Path, dict[str, float]]:
     """The expert (of a folder, or the files given; default: the shipped ones) under which a
     world's recorded ``sequences`` are likeliest, and every expert's mean one-step NLL of them
-    (:func:`sequences_nll`; by name). Four rows do not tell the templates apart, whole real
-    sequences do: the expert to adapt (``fwm-gym finetune --predictor pretrained-experts``)."""
+    (:func:`sequences_nll`; by name): the expert to adapt (``fwm-gym finetune --predictor
+    pretrained-experts``)."""
     files = expert_files(weights)
     if not files:
         raise ValueError(f"No expert weights in {weights!r}")

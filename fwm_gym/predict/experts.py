@@ -24,9 +24,11 @@ a step; a reset, or a history that does not extend the last one, chooses again.
 **A real episode's evidence** (:meth:`ExpertsPredictor.observe`). Where real frames keep coming
 (the shield over a real env), the predictor can be shown the episode's real history so far:
 it chooses from it, by the prior's log-probability less each expert's whole NLL of the real
-steps (``evidence=1``: Bayes' rule, the evidence of many steps outweighs the layout's), and every request is
-answered by that expert until the next ``observe`` or :meth:`~ExpertsPredictor.unpin`. Four
-rows barely tell the templates apart; the one-step likelihood of tens of real steps does.
+steps (``evidence=1``: Bayes' rule, the evidence of many steps outweighs the layout's), and
+every request is answered by that expert until the next ``observe`` or
+:meth:`~ExpertsPredictor.unpin`. On the cart poles the one-step likelihood of 32 real steps
+picks the cart-pole expert where four rows often do not; on the landers and the robot it
+chooses worse than the prior's four rows (``docs/lab/pretrained.md``, stop 47).
 
 Every request of a call is one forward pass per expert that answers some of them; the answers
 are the chosen experts' own (their guard, constraints and caches), with the expert's name, and
