@@ -79,8 +79,9 @@ pretrained model's lab page, stop 47).
 
 **What it saw.** :meth:`SafetyShield.recorded` gives the episode's real segmented centroids
 (one row a real frame) and the actions the env took: the data a model is adapted on
-(:meth:`fwm_gym.foundation.adapt.RealSequences.from_episodes`, ``benchmarks/bench_shield.py
---adapt-after``: a shield that starts zero-shot and learns the world from its own episodes).
+(:meth:`fwm_gym.foundation.adapt.RealSequences.from_episodes`; ``benchmarks/bench_shield.py
+--adapt-after`` measures a shield that starts zero-shot and adapts on its own episodes, which on
+the cart pole did not make it safer: the pretrained model's lab page, stop 47).
 
 Example:
     >>> import gymnasium as gym, fwm_gym
