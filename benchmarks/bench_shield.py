@@ -20,16 +20,18 @@ pymunk lander (unsafe: outside the pad band x in [8, 12]), the world's noisy ima
   candidate). Slow on a CPU: its rows run ``--llm-episodes`` episodes of at most
   ``--llm-steps`` steps.
 
-``--adapt-after 1,2,4,8,16`` makes a ``pretrained`` row a shield that learns: it starts zero-shot
-and, after each of those episodes, the model is adapted (``--adapt-steps`` steps of
+``--adapt-after 1,2,4,8,16`` makes a ``pretrained`` row a shield that adapts on its own episodes:
+it starts zero-shot and, after each of those episodes, the model is adapted (``--adapt-steps`` steps of
 :func:`fwm_gym.foundation.adapt.adapt`, from the zero-shot weights each time) on every real
 episode the shield has seen so far, cut into windows of ``--adapt-length`` frames
 (:meth:`~fwm_gym.foundation.adapt.RealSequences.from_episodes`); the next episodes are shielded
 by the adapted model. For ``pretrained-experts`` the adapted model is the expert under which the
-episodes seen so far are likeliest (one-step NLL of their windows, teacher-forced on the real rows): a choice from every
-real frame, not from the four a rollout starts from. The experts' own choices, one vote a real
-step, are logged beside it. No data of the world but the row's own episodes is used, and the unsafe
-episodes before each adaptation count: the row's ``unsafe_by_episode`` says when they happened.
+episodes seen so far are likeliest (one-step NLL of their windows, teacher-forced on the real
+rows): a choice from every real frame, not from the four a rollout starts from. The experts' own
+choices, one vote a real step, are logged beside it. No data of the world but the row's own
+episodes is used, and the unsafe episodes before each adaptation count: the row's
+``unsafe_by_episode`` says when they happened. (On the cart pole this did not make the shield
+safer: the pretrained model's lab page, stop 47.)
 
 Episode ``i`` resets the real env with seed ``seed + i`` and seeds the controller's noise with
 it, so every row sees the same starts and the same noise draws while the actions agree. An
@@ -147,7 +149,7 @@ class Learning:
 
     def seen(self, shield: SafetyShield) -> None:
         """Keep the episode the shield has just run."""
-        self.episodes.append(shield.recorded())
+        self.episodes.append(shield.episode.recorded())
 
     def base(self, seqs: RealSequences) -> tuple[str, Path | None, dict[str, float]]:
         """The weights adapted: the zero-shot model's, or of the experts the one under which the

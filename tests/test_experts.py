@@ -206,7 +206,7 @@ def _real_cart_pole_episodes(seeds=(0, 1), steps=80, predictor="constant-velocit
             obs, _, _, _, info = env.step(controller(obs))
             if not world.label(info):
                 break
-        episodes.append(env.recorded())
+        episodes.append(env.episode.recorded())
     return world, episodes
 
 

@@ -345,10 +345,10 @@ def test_the_shield_records_what_it_saw_and_the_actions_taken():
     for action in (0, 0, 1):
         _, _, _, _, info = env.step(action)
         taken.append(info["shield"]["action"])  # the shield's, where it intervened
-    xy, actions = env.recorded()
+    xy, actions = env.episode.recorded()
     assert xy.shape == (4, 2, 2) and np.isfinite(xy).all() and actions == taken
     seg = env.perception.latents(list(env._frames))[0]
     np.testing.assert_allclose(xy[-len(seg) :], seg)  # the rows the rollouts start from
     assert abs(xy[-1, 1, 0] - xy[-1, 0, 0]) > abs(xy[0, 1, 0] - xy[0, 0, 0])  # the pole fell further right
     env.reset(seed=1)
-    assert env.recorded()[0].shape == (1, 2, 2) and env.recorded()[1] == []
+    assert env.episode.recorded()[0].shape == (1, 2, 2) and env.episode.recorded()[1] == []

@@ -110,7 +110,7 @@ class RealSequences:
         stride: int | None = None,
     ) -> RealSequences:
         """Windows of ``length`` frames cut from whole episodes of any length (e.g. a shield's,
-        :meth:`~fwm_gym.gym.shield.SafetyShield.recorded`): each episode ``(xy (T, n, 2),
+        :meth:`~fwm_gym.gym.episode.EpisodeRecord.recorded`): each episode ``(xy (T, n, 2),
         the T - 1 discrete actions between its frames)`` gives a window every ``stride``
         frames (default: ``length // 2``) and one more that ends at its last frame. A window
         with an object not seen (NaN) is left out, and so is an episode shorter than ``length``.

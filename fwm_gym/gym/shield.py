@@ -64,24 +64,11 @@ predicted P(unsafe within k) exceeds ``threshold`` by the safest alternative.
 P(unsafe within k) per candidate; ``None`` where the prediction failed), ``risk_proposed``,
 ``value`` (each candidate's imagined return; ``None`` where the prediction failed),
 ``samples``, ``continuations`` (rollout continuations per candidate), ``frames`` (real frames
-the rollouts started from), ``predictor_calls``,
-``fallbacks`` (guard fallbacks this step), ``seconds`` (the shield's time this step), and the
-episode's running ``interventions`` and ``failures``.
+the rollouts started from), ``predictor_calls``, ``fallbacks`` (guard fallbacks this step),
+``seconds`` (the shield's time this step), and the episode's running ``interventions`` and ``failures``.
 
-**The episode's evidence.** A predictor with an ``observe(request)`` method (the pretrained
-experts, :meth:`fwm_gym.predict.experts.ExpertsPredictor.observe`) is shown, after every real
-step, the episode's real rows so far (up to its context): the experts then choose their expert
-from the whole real episode, not anew from each rollout's four rows, and every rollout of the
-step uses it. A reset forgets it (``unpin``). Off by default (``observe=True`` turns it on): on
-the cart poles the episode's evidence picks the cart-pole expert and removes the guard's
-fallbacks, but on the landers and the robot 32 real rows chose worse than the prior's four (the
-pretrained model's lab page, stop 47).
-
-**What it saw.** :meth:`SafetyShield.recorded` gives the episode's real segmented centroids
-(one row a real frame) and the actions the env took: the data a model is adapted on
-(:meth:`fwm_gym.foundation.adapt.RealSequences.from_episodes`; ``benchmarks/bench_shield.py
---adapt-after`` measures a shield that starts zero-shot and adapts on its own episodes, which on
-the cart pole did not make it safer: the pretrained model's lab page, stop 47).
+**The episode** (``env.episode``, :mod:`fwm_gym.gym.episode`): the real rows seen and the actions
+taken; with ``observe=True`` the pretrained experts are shown them after every real step.
 
 Example:
     >>> import gymnasium as gym, fwm_gym
@@ -103,12 +90,12 @@ import gymnasium as gym
 import numpy as np
 
 from fwm_gym.gym.candidates import box_candidates, check_candidates, random_sequences
+from fwm_gym.gym.episode import EpisodeRecord
 from fwm_gym.pipeline.imagination import Imagination, step_all
 from fwm_gym.pipeline.observation import latent_vector
 from fwm_gym.pipeline.perception import Perception
 from fwm_gym.pipeline.segment import Segmentation, Segmenter, make_segmenter
 from fwm_gym.predict import Predictor, make_predictor
-from fwm_gym.predict.base import PredictionRequest
 from fwm_gym.world.worlds import World, get_world
 
 __all__ = ["SafetyShield", "FALLBACKS", "PREFER", "box_candidates"]
@@ -163,9 +150,8 @@ class SafetyShield(gym.Wrapper):
         backup: ``f(latent_vector) -> action``, the controller that takes over for the rest of
             the episode from the first step the shield would replace an action (see the module
             docstring); ``None`` (default): the shield replaces actions step by step.
-        observe: show a predictor that reads real episodes (``observe(request)``: the
-            pretrained experts) the episode's real rows after every real step (see the module
-            docstring); ``False`` (default): its rollouts alone choose.
+        observe: show a predictor with ``observe`` and ``unpin`` (the pretrained experts) the
+            real episode after every real step (:mod:`fwm_gym.gym.episode`; default: no).
     """
 
     def __init__(
@@ -217,7 +203,7 @@ class SafetyShield(gym.Wrapper):
         self.k, self.threshold, self.fallback, self.default_action = int(k), float(threshold), fallback, default_action
         self.keep_in_view, self.continuations, self.prefer = bool(keep_in_view), int(continuations), prefer
         self.predictor = make_predictor(predictor, spec, **(predictor_kwargs or {})) if isinstance(predictor, str) else predictor
-        self.observe = bool(observe) and callable(getattr(self.predictor, "observe", None))
+        self.observe = bool(observe) and all(callable(getattr(self.predictor, f, None)) for f in ("observe", "unpin"))
         stochastic = not getattr(self.predictor, "deterministic", True) or _samples_llm(self.predictor)
         self.samples = int(samples) if stochastic else 1
         seg = make_segmenter(segmenter, spec, **(segmenter_kwargs or {})) if isinstance(segmenter, str) else segmenter
@@ -239,8 +225,7 @@ class SafetyShield(gym.Wrapper):
         if backup is not None and not callable(backup):
             raise ValueError(f"Expected backup to be a callable f(latent_vector) -> action, got {backup!r}")
         self.backup, self.latched = backup, False
-        self._track: list[np.ndarray] = []  # the episode's real centroids, a row a frame
-        self._taken: list[Any] = []  # the actions the env took between them
+        self.episode = EpisodeRecord()  # the real centroids since the reset, and the actions taken
 
     def _candidates(self, proposed: Any) -> list[Any]:
         space = self.env.action_space
@@ -256,10 +241,9 @@ class SafetyShield(gym.Wrapper):
         obs, info = self.env.reset(seed=seed, options=options)
         self._frames.clear()
         self._actions.clear()
-        self._track, self._taken = [], []
-        unpin = getattr(self.predictor, "unpin", None)
-        if self.observe and callable(unpin):
-            unpin()
+        self.episode.clear()
+        if self.observe:
+            self.predictor.unpin()  # type: ignore[attr-defined]
         self._see(obs)
         self.interventions = self.failures = 0
         self.latched = False
@@ -268,35 +252,9 @@ class SafetyShield(gym.Wrapper):
     def _see(self, obs: Any) -> None:
         frame = self.perception.real_frame(self.env, obs)
         self._frames.append(self.perception.segment([frame])[0])
-        # The frame's centroids, read with the frames before it (a heading point's turn, an
-        # object not found: its last seen place); an object not yet seen at all is NaN.
-        try:
-            row = self.perception.latents(list(self._frames), last_in_view=False)[0][-1]
-        except ValueError:
-            row = np.full((len(self.world.world_spec.object_names), 2), np.nan)
-        self._track.append(np.asarray(row, float))
-        if self.observe:
-            self._show_episode()
-
-    def _show_episode(self) -> None:
-        """Show the predictor the episode's real rows so far (its context's worth, from the first
-        row with every object seen), where it reads them
-        (:meth:`fwm_gym.predict.experts.ExpertsPredictor.observe`)."""
-        xy = np.stack(self._track)
-        start = max(0, len(xy) - int(getattr(self.predictor, "context", len(xy))))
-        while start < len(xy) and not np.isfinite(xy[start:]).all():
-            start += 1
-        if len(xy) - start < 2:
-            return
-        spec = self.world.world_spec
-        taken = self._taken[start:]  # the actions between the rows; the last row's is not read
-        self.predictor.observe(PredictionRequest(spec.object_names, xy[start:], [*taken, taken[-1]], spec.frame_size, observed=len(xy) - start))  # type: ignore[attr-defined]
-
-    def recorded(self) -> tuple[np.ndarray, list[Any]]:
-        """The episode so far: ``(T, n, 2)`` real centroids in pixels (one row a real frame
-        since the last reset; NaN: an object not seen yet) and the ``T - 1`` actions the env
-        took between them (the shield's, where it intervened)."""
-        return np.stack(self._track), list(self._taken)
+        self.episode.see_frames(self.perception, list(self._frames))
+        if self.observe and (request := self.episode.request(self.perception.world_spec, getattr(self.predictor, "context", 32))):
+            self.predictor.observe(request)  # type: ignore[attr-defined]
 
     def _follow(self, candidates: list[Any]) -> list[list[Any]] | None:
         """The continuations of the first imagined step: ``None`` (hold the candidate), or the
@@ -398,7 +356,7 @@ class SafetyShield(gym.Wrapper):
         )
         obs, reward, terminated, truncated, info = self.env.step(chosen)
         self._actions.append(chosen)
-        self._taken.append(chosen)
+        self.episode.took(chosen)
         self._see(obs)
         info = dict(info)
         info["shield"] = report
