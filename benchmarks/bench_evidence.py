@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import collections
 import os
-import platform
 import tempfile
 from pathlib import Path
 
@@ -34,8 +33,8 @@ import torch
 
 from fwm_gym.data.dataset import load_dataset
 from fwm_gym.experiments.data import collect
+from fwm_gym.experiments.fidelity_report import cpu_line
 from fwm_gym.foundation.adapt import RealSequences, likeliest_expert
-from fwm_gym.foundation.template_prior import layout_features
 from fwm_gym.predict.base import PredictionRequest
 from fwm_gym.predict.experts import ExpertsPredictor
 from fwm_gym.predict.learned import dataset_latents
@@ -54,8 +53,6 @@ def world_row(name: str, sequences: int, frames: int, seed: int, weights: list[f
     lat = dataset_latents(data, spec)
     keep = np.flatnonzero(np.isfinite(lat).all(axis=(1, 2, 3)))
     p = ExpertsPredictor(spec)
-    assert p.prior is not None
-    order = [p.prior.templates.index(n) for n in p.names]
     prior, observed = [], {w: [] for w in weights}
     for i in keep:
         xy, acts = lat[i], [int(a) for a in data.actions[i]]
@@ -63,8 +60,7 @@ def world_row(name: str, sequences: int, frames: int, seed: int, weights: list[f
         prior.append(p.names[int(p.choose([four])[0][0])])
         start = max(0, len(xy) - p.context)
         real = PredictionRequest(spec.object_names, xy[start:], acts[start:], spec.frame_size, observed=len(xy) - start)
-        nll = np.array([e.history_nll([real])[0] for e in p.experts])
-        logp = p.prior.log_prob(layout_features([real.history], [0], [real.frame_size], p.prior.rows))[0][order]
+        logp, nll = p.log_prior([real])[0], p.nll([real])[0]  # observe's two terms, once for every weight
         for w in weights:
             observed[w].append(p.names[int(np.argmax(logp - w * nll))])
     best, nll_all = likeliest_expert(RealSequences.from_arrays(lat[keep], data.actions[keep], spec.frame_size, 4))
@@ -94,7 +90,7 @@ def main() -> None:
             lines.append("| " + " | ".join(world_row(name, args.sequences, args.frames, args.seed, weights, Path(tmp))) + " |")
             print(lines[-1], flush=True)
     text = (
-        f"# Which expert a world's real frames choose\n\n{platform.processor() or platform.machine()}, torch {torch.__version__}, "
+        f"# Which expert a world's real frames choose\n\n{cpu_line()}, torch {torch.__version__}, "
         f"{args.threads} thread(s); `python benchmarks/bench_evidence.py --sequences {args.sequences} --frames {args.frames} "
         f"--seed {args.seed} --evidence {args.evidence}`\n\n" + "\n".join(lines) + "\n"
     )

@@ -150,12 +150,12 @@ class RealSequences:
         return len(self.xy)
 
 
-def _val_loss(model: DynamicsTransformer, val: RealSequences, config: AdaptConfig) -> float:
+def _val_loss(model: DynamicsTransformer, val: RealSequences, config: AdaptConfig, z_cap: float | None = None) -> float:
     rng = np.random.default_rng(config.seed + 1)  # the same windows at every validation
     model.eval()
     with torch.inference_mode():
         batch = training_batch(val, np.arange(len(val)), rng, model.config, config.imagined_fraction)
-        loss = float(teacher_forced_losses(model, batch)[0])
+        loss = float(teacher_forced_losses(model, batch, z_cap=z_cap)[0])
     model.train()
     return loss
 
@@ -168,10 +168,7 @@ def sequences_nll(sequences: RealSequences, weights: str | Path | None = None, s
     data. One window of ``context`` frames of each sequence (drawn from ``seed``), the same
     windows for every model."""
     model, _ = load_model(weights)
-    model.eval()
-    with torch.inference_mode():
-        batch = training_batch(sequences, np.arange(len(sequences)), np.random.default_rng(seed + 1), model.config, 0.0)
-        return float(teacher_forced_losses(model, batch, z_cap=EVIDENCE_Z_CAP)[0])
+    return _val_loss(model, sequences, AdaptConfig(imagined_fraction=0.0, seed=seed), z_cap=EVIDENCE_Z_CAP)
 
 
 def likeliest_expert(sequences: RealSequences, weights: str | Path | Sequence[str | Path] | None = None) -> tuple[Path, dict[str, float]]:

@@ -163,17 +163,28 @@ class ExpertsPredictor(BasePredictor):
         """Each slot's expert (its name; ``"universal"`` for the fallback), as last chosen."""
         return {slot: self._answer_names[c[0]] for slot, c in self._choice.items()}
 
+    def log_prior(self, requests: Sequence[PredictionRequest]) -> np.ndarray:
+        """``(requests, experts)``: the prior's log-probability of each expert's template from each
+        request's observed rows (zeros without a prior)."""
+        if self.prior is None:
+            return np.zeros((len(requests), len(self.experts)))
+        rows = [r.history[: max(1, r.observed)] for r in requests]
+        dims = [0 if np.ndim(r.actions[0]) == 0 else int(np.size(r.actions[0])) for r in requests]
+        logp = self.prior.log_prob(layout_features(rows, dims, [r.frame_size for r in requests], self.prior.rows))
+        return logp[:, [self.prior.templates.index(n) for n in self.names]]
+
+    def nll(self, requests: Sequence[PredictionRequest]) -> np.ndarray:
+        """``(requests, experts)``: each expert's teacher-forced NLL of each request's real steps
+        (:meth:`~fwm_gym.predict.pretrained.PretrainedPredictor.history_nll`)."""
+        return np.stack([e.history_nll(requests) for e in self.experts], axis=1)
+
     def observe(self, request: PredictionRequest) -> str:
         """Choose the expert from a real history (``request``: an episode's real rows so far,
         every one observed) and pin it: the prior's log-probability less each expert's
         teacher-forced NLL of all the real steps, weighted by ``evidence`` (not ``likelihood``).
         Returns its name; the scores are in :attr:`evidence`."""
         real = replace(request, observed=len(request.history))
-        score = -self.evidence_weight * np.stack([e.history_nll([real]) for e in self.experts], axis=1)[0]
-        if self.prior is not None:
-            dims = [0 if np.ndim(real.actions[0]) == 0 else int(np.size(real.actions[0]))]
-            logp = self.prior.log_prob(layout_features([real.history], dims, [real.frame_size], self.prior.rows))[0]
-            score += logp[[self.prior.templates.index(n) for n in self.names]]
+        score = (self.log_prior([real]) - self.evidence_weight * self.nll([real]))[0]
         self.evidence = dict(zip(self.names, score.round(3).tolist()))
         self.pinned = self.names[int(score.argmax())]
         return self.pinned
@@ -192,14 +203,9 @@ class ExpertsPredictor(BasePredictor):
         """Each request's chosen expert (its index) and the ``(requests, experts)`` scores it
         was chosen by (the prior's log-probability less the weighted NLL; the larger, the likelier).
         With ``confidence``, an index of ``len(names)`` is the universal model's."""
-        score = np.zeros((len(requests), len(self.experts)))
-        if self.prior is not None:
-            rows = [r.history[: max(1, r.observed)] for r in requests]
-            dims = [0 if np.ndim(r.actions[0]) == 0 else int(np.size(r.actions[0])) for r in requests]
-            logp = self.prior.log_prob(layout_features(rows, dims, [r.frame_size for r in requests], self.prior.rows))
-            score += logp[:, [self.prior.templates.index(n) for n in self.names]]
+        score = self.log_prior(requests)
         if self.likelihood > 0:
-            score -= self.likelihood * np.stack([e.history_nll(requests) for e in self.experts], axis=1)
+            score = score - self.likelihood * self.nll(requests)
         picks = score.argmax(axis=1)
         if self.universal is not None:
             p = np.exp(score - score.max(axis=1, keepdims=True))
