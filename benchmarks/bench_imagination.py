@@ -22,6 +22,10 @@ on the same real sequences.
 ``NAME@STEPS`` gives a predictor its own budget (the LLM is ~100x slower per step). The best
 experience mode, once it exists, is one more name in ``--predictors``.
 
+Each imagined episode starts from the spec's ``history`` real frames (4, the paper's reset);
+``--m 16`` starts it from 16, which the pretrained models read the push from (the lab's
+pretrained page, stop 48).
+
 Rows report the mean ± std over seeds of each seed's mean real return, and the wall time of
 training plus evaluation.
 """
@@ -156,13 +160,14 @@ def evaluate(model: PPO | None, norm: VecNormalize | None, observation: str, epi
     return float(np.mean(total))
 
 
-def train_and_score(predictor: Any, observation: str, steps: int, seed: int, n_envs: int, episodes: int) -> float:
+def train_and_score(predictor: Any, observation: str, steps: int, seed: int, n_envs: int, episodes: int, m: int | None = None) -> float:
     source = REAL_LATENT["source"]
     if predictor == "real":
         venv: VecEnv = DummyVecEnv([lambda: real_env(observation, source)] * n_envs)
         venv.seed(seed)
     else:
-        venv = make_vec_env(SURROGATE_ID, n_envs, seed=seed, predictor=predictor, env_kwargs={"observation": observation})
+        kwargs: dict[str, Any] = {"observation": observation} if m is None else {"observation": observation, "history": m}
+        venv = make_vec_env(SURROGATE_ID, n_envs, seed=seed, predictor=predictor, env_kwargs=kwargs)
     norm = None
     if observation == "latent":
         venv = norm = VecNormalize(venv, norm_obs=True, norm_reward=False)
@@ -271,6 +276,7 @@ def main() -> None:
     p.add_argument("--mlp", default=None, help="a trained centroid MLP (fwm-gym train --kind mlp --m 4); default: trained here")
     p.add_argument("--no-real", action="store_true", help="skip the PPO-on-the-real-world reference row")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--m", type=int, default=None, help="real frames each surrogate episode starts from (the env's history=; default: the spec's)")
     p.add_argument(
         "--real-latent",
         choices=("calibrated", "segmented", "true"),
@@ -315,8 +321,8 @@ def main() -> None:
                 predictor = mlp_predictor(name.partition(":")[2] or a.mlp, 0)
             elif name == "linear":
                 predictor = LinearWorldModel(true_latent_data(200, 50, 0))
-            scores = [train_and_score(predictor, obs, steps, s, a.n_envs, a.episodes) for s in seeds]
-            report(Row("PPO", f"surrogate: {name}", obs, steps, scores, time.perf_counter() - t))
+            scores = [train_and_score(predictor, obs, steps, s, a.n_envs, a.episodes, a.m) for s in seeds]
+            report(Row("PPO", f"surrogate: {name}", obs, steps, scores, time.perf_counter() - t, "" if a.m is None else f"m = {a.m}"))
         t = time.perf_counter()
 
     header = ["policy", "trained in", "observation", "training steps", "real return (mean ± std over seeds)", "seeds", "wall s", "note"]

@@ -288,3 +288,38 @@ def test_the_shield_shows_the_experts_its_real_episode():
         assert (env.predictor.evidence != {}) == observe
         env.reset(seed=1)
         assert env.predictor.pinned is None
+
+
+def _probe():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_action_probe.py"
+    spec = importlib.util.spec_from_file_location("bench_action_probe", path)
+    assert spec is not None and spec.loader is not None
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    return probe
+
+
+def test_a_longer_real_history_lets_the_cart_pole_expert_read_the_push():
+    """In context, not in the weights: after 4 real frames the cart-pole expert tips its
+    imagined pole under a held push a sixth as far as the real pole tips; after 16 (the same
+    starts, more random pushes seen) it tips it more than twice as far. The lean of
+    ``bench_action_probe``: the pole's x less the cart's, 10 steps of each held action."""
+    probe = _probe()
+    expert = make_predictor("pretrained:cartpole", spec=load_spec("cartpole_pymunk"))
+    rng = np.random.default_rng(3)
+    gaps = {}
+    for history in (4, 16):
+        imagined, real = [], []
+        for r in range(6):
+            acts = [int(a) for a in rng.integers(0, 2, history - 1)]
+            runs = {a: probe._real("cartpole", 60_000 + r, acts + [a] * 10) for a in (0, 1)}
+            lean = {a: probe._lean(runs[a][-1]) - probe._lean(runs[a][history - 1]) for a in (0, 1)}
+            im = {a: probe._imagine(expert, "cartpole", runs[a][:history], acts, a, 10) for a in (0, 1)}
+            im_lean = {a: probe._lean(im[a][-1]) - probe._lean(runs[a][history - 1]) for a in (0, 1)}
+            real.append(lean[1] - lean[0])
+            imagined.append((im_lean[1] - im_lean[0]) * np.sign(lean[1] - lean[0]))
+        gaps[history] = float(np.mean(imagined) / np.mean(np.abs(real)))
+    assert gaps[16] > 1.5 * gaps[4] and gaps[16] > 0.25, gaps  # 0.16 and 0.36 when written
