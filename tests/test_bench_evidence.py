@@ -2,17 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 import sys
-from pathlib import Path
+
+from benchmarks_import import load_benchmark
 
 
 def test_cart_pole_smoke(tmp_path, monkeypatch, capsys):
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_evidence.py"
-    spec = importlib.util.spec_from_file_location("bench_evidence", path)
-    assert spec is not None and spec.loader is not None
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_benchmark("bench_evidence")
     out = tmp_path / "evidence.md"
     argv = ["bench_evidence.py", "--worlds", "cartpole", "--sequences", "3", "--frames", "12", "--evidence", "0,1", "--out", str(out)]
     monkeypatch.setattr(sys, "argv", argv)

@@ -3,23 +3,16 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import math
-import sys
-from pathlib import Path
 from types import ModuleType
+
+from benchmarks_import import load_benchmark
 
 from fwm_gym.foundation.pretrain import SHIPPED
 
 
 def _bench() -> ModuleType:
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_out_of_family.py"
-    spec = importlib.util.spec_from_file_location("bench_out_of_family", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_out_of_family"] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("bench_out_of_family")
 
 
 def test_mountain_car_smoke(tmp_path):

@@ -6,6 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from benchmarks_import import load_benchmark
 
 import fwm_gym  # noqa: F401  (registers the ids)
 from fwm_gym.cli import main
@@ -290,24 +291,12 @@ def test_the_shield_shows_the_experts_its_real_episode():
         assert env.predictor.pinned is None
 
 
-def _probe():
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_action_probe.py"
-    spec = importlib.util.spec_from_file_location("bench_action_probe", path)
-    assert spec is not None and spec.loader is not None
-    probe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(probe)
-    return probe
-
-
 def test_a_longer_real_history_lets_the_cart_pole_expert_read_the_push():
     """In context, not in the weights: after 4 real frames the cart-pole expert tips its
     imagined pole under a held push a sixth as far as the real pole tips; after 16 (the same
     starts, more random pushes seen) it tips it more than twice as far. The lean of
     ``bench_action_probe``: the pole's x less the cart's, 10 steps of each held action."""
-    probe = _probe()
+    probe = load_benchmark("bench_action_probe")
     expert = make_predictor("pretrained:cartpole", spec=load_spec("cartpole_pymunk"))
     rng = np.random.default_rng(3)
     gaps = {}

@@ -13,13 +13,11 @@ actions and under the world's controller:
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 import pytest
+from benchmarks_import import load_benchmark
 
 from fwm_gym.pipeline.latent import centroid, fit_line, fit_velocity, weighted_centroid
 from fwm_gym.pipeline.segment import ColorSegmenter, ColorSegmenterConfig
@@ -30,13 +28,7 @@ from fwm_gym.world.spec import load_spec
 
 
 def _bench() -> ModuleType:
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_latent.py"
-    spec = importlib.util.spec_from_file_location("bench_latent", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_latent"] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("bench_latent")
 
 
 bench = _bench()

@@ -4,15 +4,13 @@ pivot are rebuilt as before, and bad links are refused with the JSON path."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 from types import ModuleType
 
 import cv2
 import numpy as np
 import pytest
+from benchmarks_import import load_benchmark
 
 from fwm_gym.pipeline.perception import Perception
 from fwm_gym.pipeline.render import FrameRebuilder, background_plate
@@ -25,13 +23,7 @@ from fwm_gym.world.worlds import get_world
 
 @pytest.fixture(scope="module")
 def bench() -> ModuleType:
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_rotation.py"
-    spec = importlib.util.spec_from_file_location("bench_rotation", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_rotation"] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("bench_rotation")
 
 
 def _turned(windows, degrees: float):
