@@ -166,7 +166,7 @@ def train_and_score(predictor: Any, observation: str, steps: int, seed: int, n_e
         venv: VecEnv = DummyVecEnv([lambda: real_env(observation, source)] * n_envs)
         venv.seed(seed)
     else:
-        kwargs: dict[str, Any] = {"observation": observation} if m is None else {"observation": observation, "history": m}
+        kwargs = {"observation": observation, "history": m}  # history None: the spec's
         venv = make_vec_env(SURROGATE_ID, n_envs, seed=seed, predictor=predictor, env_kwargs=kwargs)
     norm = None
     if observation == "latent":
