@@ -26,8 +26,8 @@ Each imagined episode starts from the spec's ``history`` real frames (4, the pap
 ``--m 16`` starts it from 16, which the pretrained models read the push from (the lab's
 pretrained page, stop 48).
 
-Rows report the mean ± std over seeds of each seed's mean real return, and the wall time of
-training plus evaluation.
+Rows report the mean ± std over seeds of each seed's mean real return, each seed's (seeds
+``--first-seed`` on, in order: for an interval over seeds), and the wall time of training plus evaluation.
 """
 
 from __future__ import annotations
@@ -68,7 +68,8 @@ class Row:
     def cells(self) -> list[str]:
         r = np.asarray(self.returns)
         score = f"{r.mean():.1f} ± {r.std():.1f}" if len(r) else "not run"
-        return [self.policy, self.trained_in, self.observation, f"{self.steps:,}", score, str(len(r)), f"{self.seconds:.0f}", self.note]
+        each = ", ".join(f"{x:.1f}" for x in r)  # in the order of the seeds
+        return [self.policy, self.trained_in, self.observation, f"{self.steps:,}", score, str(len(r)), each, f"{self.seconds:.0f}", self.note]
 
 
 def ppo(observation: str, venv: VecEnv, seed: int) -> PPO:
@@ -325,7 +326,17 @@ def main() -> None:
             report(Row("PPO", f"surrogate: {name}", obs, steps, scores, time.perf_counter() - t, "" if a.m is None else f"m = {a.m}"))
         t = time.perf_counter()
 
-    header = ["policy", "trained in", "observation", "training steps", "real return (mean ± std over seeds)", "seeds", "wall s", "note"]
+    header = [
+        "policy",
+        "trained in",
+        "observation",
+        "training steps",
+        "real return (mean ± std over seeds)",
+        "seeds",
+        "each seed's",
+        "wall s",
+        "note",
+    ]
     lines = [
         f"# bench_imagination ({platform.processor() or platform.machine()}, torch {torch.__version__}, {a.threads} thread(s); "
         f"{a.episodes} real episodes per seed, {a.n_envs} envs; real latent: {a.real_latent})",

@@ -248,6 +248,30 @@ def test_cached_steps_give_the_answers_of_whole_windows(weights, tmp_path):
     assert grown >= 3 * 40 - 3 - 2 * 3  # all but the first step and the windows' moves
 
 
+def test_slots_stepped_out_of_order_or_in_part_read_their_own_cached_rows():
+    # Consecutive slots in order read the pool as a view; any other set of slots is a copy
+    # whose new rows are written back. Both must give each slot its own answers.
+    spec = load_spec("cartpole_pymunk")
+    cached, whole = (make_predictor("pretrained", spec, cache=c) for c in (True, False))
+    rng = np.random.default_rng(5)
+    hist = [np.cumsum(rng.normal(0, 1, (3 + s, 2, 2)), 0) + [[60.0, 50.0], [60.0, 30.0]] for s in range(5)]
+    acts = [list(rng.integers(0, 2, len(h))) for h in hist]
+    for p in (cached, whole):
+        for slot in range(5):
+            p.open_slot()
+            p.reset(slot, 0)
+    orders = [[0, 1, 2, 3, 4], [4, 2, 0, 3, 1], [1, 3], [0, 1, 2, 3, 4], [3, 0, 4, 1, 2]]
+    for order in orders:
+        reqs = [_request(hist[s], acts[s], slot=s, observed=3) for s in order]
+        got, want = cached.predict(reqs), whole.predict(reqs)
+        for g, w in zip(got, want):
+            np.testing.assert_allclose(g.xy, w.xy, atol=1e-3)
+        for s, g in zip(order, got):
+            hist[s] = np.concatenate([hist[s], g.xy[None]])
+            acts[s] = [*acts[s], int(rng.integers(2))]
+    assert sum(g.stats["cached"] for g in got) == 5  # the last call extended every slot's rows
+
+
 def test_finetune_adapts_the_pretrained_model_on_collected_sequences(tmp_path, capsys):
     from fwm_gym.cli import main
     from fwm_gym.experiments.data import collect

@@ -187,3 +187,30 @@ def test_fill_missing_is_the_rule_of_recorded_latents_too():
     z[:, 1] = np.nan
     with pytest.raises(NeverSeenError, match="'box'"):
         fill_missing(z, ["ball", "box"])
+
+
+def test_a_reset_does_not_segment_the_frame_in_view_checked_again_and_gets_the_same_masks():
+    import gymnasium as gym
+
+    import fwm_gym  # noqa: F401  (registers the ids)
+    from fwm_gym.gym.vector import find_world
+
+    world = find_world(gym.make("FWM-CartPole-v0", predictor="constant-velocity"))
+    seen: list[int] = []
+
+    class Counting(ColorSegmenter):
+        def segment_frame(self, frame, priors=None):
+            seen.append(id(frame))
+            return super().segment_frame(frame, priors)
+
+    counting = Counting.from_spec(world.world_spec)
+    assert counting.frame_by_frame and not ColorSegmenter().frame_by_frame  # discovery mode tracks identities
+    world.perception.segmenter = counting
+    frames, *_ = world.perception.reset_frames(world.env, 4, lambda f: 1, 3, None, 0)
+    segs = world.perception.segment(frames)
+    assert len(seen) == 4 and seen.count(id(frames[-1])) == 1  # the last frame once, by in_view
+    alone = [ColorSegmenter.from_spec(world.world_spec).segment_frame(f) for f in frames]
+    for got, want in zip(segs, alone):
+        assert np.array_equal(got.masks, want.masks) and np.array_equal(got.weights, want.weights)
+    world.perception.segment(frames)  # nothing viewed since: every frame again
+    assert len(seen) == 8

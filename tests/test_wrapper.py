@@ -337,6 +337,25 @@ def test_render_fps_comes_from_the_real_env_and_render_mode_none_is_honoured():
         FoundationWorldEnv(gym.make("CartPole-v1", render_mode="rgb_array"), predictor="constant-velocity", render_mode="ansi")
 
 
+def test_a_latent_observation_rebuilds_a_frame_only_when_rendered_and_it_is_the_frame_observations():
+    # The pymunk cart pole's pole turns about its hinge: the lazy rebuild draws the affine warp too.
+    frame_env = gym.make("FWM-CartPole-v0", predictor="constant-velocity")
+    latent_env = gym.make("FWM-CartPole-v0", predictor="constant-velocity", observation="latent")
+    frame_env.reset(seed=3)
+    latent_env.reset(seed=3)
+    assert np.array_equal(latent_env.render(), frame_env.render())  # the last real frame
+    from fwm_gym.gym.vector import find_world
+
+    world = find_world(latent_env)
+    for a in (1, 1, 0, 1):
+        frame, *_ = frame_env.step(a)
+        _, _, _, _, info = latent_env.step(a)
+        assert world._step is not None and world._step.frame is None and info["pixels_clipped"] == {}  # nothing drawn yet
+        assert np.array_equal(latent_env.render(), frame)
+        assert world._step.frame is not None  # drawn once, kept
+    assert world.imagination is not None and world.imagination._rebuilder is not None
+
+
 def test_reset_leaves_the_users_action_space_seed_alone():
     env = gym.make("FWM-CartPole-v0", predictor="constant-velocity")
     env.action_space.seed(123)

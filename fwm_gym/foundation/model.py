@@ -117,7 +117,7 @@ def _fill_forward(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ref, seen
 
 
-def object_features(xy: np.ndarray, observed: np.ndarray, frame_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def object_features(xy: np.ndarray, observed: np.ndarray, frame_size: tuple[int, int] | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Histories' ``(..., T, K, F)`` features, their ``(..., T, K, 2)`` reference positions and motions.
 
     ``xy`` is ``(..., T, K, 2)`` pixels (NaN: not seen), ``observed`` ``(..., T)`` bool (a real
@@ -249,19 +249,24 @@ class _Block(nn.Module):
         return x + self.mlp(self.ln_mlp(x))
 
     def step(
-        self, x: torch.Tensor, past_k: torch.Tensor, past_v: torch.Tensor, key_mask: torch.Tensor, obj_mask: torch.Tensor
+        self, x: torch.Tensor, past_k: torch.Tensor, past_v: torch.Tensor, past_len: torch.Tensor, obj_mask: torch.Tensor
     ) -> tuple[torch.Tensor, ...]:
-        """One new row ``x`` ``(B, K, D)`` attending to the cached keys ``(B, K, heads, L, dh)``
-        of its object's past (``key_mask`` ``(B, L + 1)``: which of them, and itself, count)."""
+        """One new row ``x`` ``(B, K, D)`` attending to its object's past: the cached keys and
+        values ``(B, K, heads, L, dh)`` of each window's first ``past_len`` positions
+        (``past_len < L``). The row's own key and value are written at ``past_len`` (in place)."""
         b, k, d = x.shape
         q, key, value = self.time.project(self.ln_time(x).reshape(b * k, 1, d))
-        keys = torch.cat([past_k.flatten(0, 1), key], dim=2)
-        values = torch.cat([past_v.flatten(0, 1), value], dim=2)
-        mask = key_mask[:, None, None, None, :].expand(b, k, 1, 1, keys.shape[2]).reshape(b * k, 1, 1, -1)
-        x = x + self.time.attend(q, keys, values, mask).view(b, k, d)
+        key, value = key.view(b, k, *key.shape[1:]), value.view(b, k, *value.shape[1:])
+        rows = torch.arange(b, device=x.device)
+        past_k[rows, :, :, past_len] = key[:, :, :, 0]
+        past_v[rows, :, :, past_len] = value[:, :, :, 0]
+        length = past_k.shape[3]
+        mask = torch.arange(length, device=x.device)[None] <= past_len[:, None]  # (B, L)
+        mask = mask[:, None, None, None, :].expand(b, k, 1, 1, length).reshape(b * k, 1, 1, length)
+        x = x + self.time.attend(q, past_k.flatten(0, 1), past_v.flatten(0, 1), mask).view(b, k, d)
         x = x + self.obj(self.ln_obj(x), obj_mask)
         x = x + self.mlp(self.ln_mlp(x))
-        return x, key.view(b, k, *key.shape[1:]), value.view(b, k, *value.shape[1:])
+        return x, key, value
 
 
 class DynamicsTransformer(nn.Module):
@@ -345,8 +350,9 @@ class DynamicsTransformer(nn.Module):
             features: ``(B, K, F)`` the new row's object features; ``actions`` ``(B, A)``.
             slots: ``(B, K)`` which slots hold an object.
             pos: ``(B,)`` the new row's position in its window.
-            past: per block, the cached ``(keys, values)``, each ``(B, K, heads, L, dh)`` (``L``:
-                the longest; a row's ``past_len`` first are its own).
+            past: per block, the cached ``(keys, values)``, each ``(B, K, heads, L, dh)`` with
+                ``L > past_len`` (a row's ``past_len`` first are its own; the new row's are
+                written at ``past_len``, in place: :class:`~fwm_gym.predict.key_pool.KeyPool`).
             past_len: ``(B,)`` cached rows of each window.
             fit: ``(B, K, 3)`` :func:`action_fit` of the new row over its whole window (needed
                 where the model reads it, ``config.action_fit``).
@@ -355,20 +361,17 @@ class DynamicsTransformer(nn.Module):
             The mean and standard deviation ``(B, K, 2)`` of the next displacement, and per
             block the new row's ``(keys, values)`` ``(B, K, heads, 1, dh)``.
         """
-        b, k, _ = features.shape
-        length = past[0][0].shape[3] if past else 0
+        k = features.shape[1]
         x = self.obj_in(features) + self.act_in(actions)[:, None] + self.time_pos(pos)[:, None] + self.slot_pos.weight[None, :k]
         if self.config.action_fit:
             if fit is None:
                 raise ValueError("This model reads the in-context action fit: pass fit")
             x = x + self.fit_in(fit)
-        idx = torch.arange(length + 1, device=features.device)[None]
-        key_mask = (idx < past_len[:, None]) | (idx == length)
         obj_mask = slots[:, None, None, :]
         new = []
         for block, (pk, pv) in zip(self.blocks, past):
             assert isinstance(block, _Block)
-            x, key, value = block.step(x, pk, pv, key_mask, obj_mask)
+            x, key, value = block.step(x, pk, pv, past_len, obj_mask)
             new.append((key, value))
         mean, std = self._head(x, features, actions[:, None], fit)
         return mean, std, new

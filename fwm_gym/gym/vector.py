@@ -109,7 +109,9 @@ class FoundationWorldVecEnv(DummyVecEnv):
                 self.buf_infos[i]["terminal_observation"] = obs
                 obs, self.reset_infos[i] = world.reset()
             self._save_obs(i, obs)
-        return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), deepcopy(self.buf_infos)
+        # Each world's info is a new dict every step (nothing in it is the world's state), so
+        # the list is handed out as it is: DummyVecEnv's deep copy of it was a fifth of the step.
+        return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), list(self.buf_infos)
 
 
 class FoundationWorldVectorEnv(gym.vector.VectorEnv):

@@ -63,7 +63,8 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     ``info`` of ``step``: latent, prediction, safe, cost (1.0 where the safety predicate fails,
     else 0.0: Safety-Gymnasium's convention), predictor (its figures), fallbacks,
-    pixels_clipped, step. The reward is the spec's (:mod:`fwm_gym.world.rewards`) on the new latent.
+    pixels_clipped (per object; empty with a latent observation, whose frame is rebuilt only
+    when ``render()`` asks), step. The reward is the spec's (:mod:`fwm_gym.world.rewards`) on the new latent.
 
     ``env.unwrapped`` is the *real* simulator (Gymnasium's convention for wrappers); the
     imagined state is this wrapper's: ``fwm_gym.gym.vector.find_world(env).imagination.latest()``.
@@ -118,6 +119,7 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._warmup_space = copy.deepcopy(env.action_space)
         self.imagination: Imagination | None = None
         self._frame: np.ndarray | None = None
+        self._step: ImaginedStep | None = None  # a latent observation's step, its frame not yet rebuilt
 
     render_mode = property(lambda self: self._render_mode)
 
@@ -141,15 +143,19 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         frames, actions, info = self.perception.reset_frames(self.env, self.m, self._warmup_action, seed, options, self.max_wait_steps)
         segs = self.perception.segment(frames)
         xy, backfilled = self.perception.latents(segs, frames)
-        self.imagination = Imagination(self.world_spec, frames, actions, segs, xy, self.drop_static, self.slot, self.max_episode_steps)
+        lazy = self.observation == "latent"  # a frame is rebuilt only when render() asks for it
+        self.imagination = Imagination(self.world_spec, frames, actions, segs, xy, self.drop_static, self.slot, self.max_episode_steps, lazy)
         self.predictor.reset(self.slot, int(self._rng.integers(2**31)))
-        self._frame = frames[-1]
+        self._frame, self._step = frames[-1], None
         info.update(self.imagination.summary(), reset_backfilled=backfilled)
         return self._observe(self._frame), info
 
-    def _observe(self, frame: np.ndarray) -> np.ndarray:
+    def _observe(self, frame: np.ndarray | None) -> np.ndarray:
         assert self.imagination is not None  # reset made it
-        return latent_vector(self.world_spec, self.imagination.track.xy) if self.observation == "latent" else frame.copy()
+        if self.observation == "latent":
+            return latent_vector(self.world_spec, self.imagination.track.xy)
+        assert frame is not None  # a frame observation's step rebuilds its frame
+        return frame.copy()
 
     def prediction_request(self, action: Any) -> PredictionRequest:
         """What :meth:`step` with ``action`` asks the predictor (nothing changes yet)."""
@@ -173,11 +179,16 @@ class FoundationWorldEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self.take(self.imagination_for(action).advance(action, prediction))
 
     def take(self, out: ImaginedStep) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """Gymnasium's step tuple of this world's imagined step ``out``."""
-        self._frame = out.rebuilt()
+        """Gymnasium's step tuple of this world's imagined step ``out`` (with a latent observation
+        the frame is rebuilt only if :meth:`render` asks for it)."""
+        self._frame, self._step = (None, out) if self.observation == "latent" else (out.rebuilt(), None)
         return self._observe(self._frame), out.reward, out.terminated, out.truncated, out.info(self.info_latency)
 
     def render(self) -> np.ndarray | None:
         """The current imagined frame (the last real one right after reset); ``None`` with
         ``render_mode=None``."""
-        return None if self._frame is None or self._render_mode is None else self._frame.copy()
+        if self._render_mode is None:
+            return None
+        if self._frame is None and self._step is not None:
+            self._frame = self._step.rebuilt()
+        return None if self._frame is None else self._frame.copy()

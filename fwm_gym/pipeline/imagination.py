@@ -14,13 +14,15 @@ them), the eval and fidelity rollouts, the safety shield and the dream loop's im
 step through it. It builds each
 imagination's request once, asks the shared predictor once for all of them, and advances each
 imagination with its answer and that same request. A latent-only imagination (no frames, as
-the shield's rollouts) skips the frame rebuild.
+the shield's rollouts) skips the frame rebuild; a lazy one (``lazy_frames=True``, the imagined
+env with a latent observation) rebuilds a step's frame only when it is asked for
+(:meth:`ImaginedStep.rebuilt`), the rebuilder made on the first ask.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -46,7 +48,9 @@ class ImaginedStep:
     ``reward``: the spec's reward on the step's latents; ``constrained``: how far the world's
     constraints moved each constrained object off the predictor's answer, px: ``latent`` is
     the constrained latent, ``prediction`` the guarded answer before the constraints;
-    ``frame``: the rebuilt frame, ``None`` for a latent-only imagination)."""
+    ``frame``: the rebuilt frame, ``None`` for a latent-only imagination and, until
+    :meth:`rebuilt` is called, for a lazy one; ``clipped``: per object the pixels that fell
+    outside the rebuilt frame, empty while no frame is rebuilt)."""
 
     frame: np.ndarray | None
     latent: dict[str, tuple[float, float]]
@@ -60,9 +64,14 @@ class ImaginedStep:
     step: int
     reward: float = 0.0
     constrained: dict[str, float] | None = None
+    draw: Callable[[], tuple[np.ndarray, dict[str, int]]] | None = field(default=None, repr=False)
 
     def rebuilt(self) -> np.ndarray:
-        """The rebuilt frame (a latent-only imagination rebuilds none: ``ValueError``)."""
+        """The rebuilt frame, rebuilt now if the imagination is lazy (a latent-only imagination
+        rebuilds none: ``ValueError``)."""
+        if self.frame is None and self.draw is not None:
+            self.frame, self.clipped = self.draw()
+            self.draw = None
         if self.frame is None:
             raise ValueError("This step is of a latent-only imagination (frames=None): it has no frame")
         return self.frame
@@ -101,6 +110,8 @@ class Imagination:
             moved over the reset frames (the paper's static filter).
         slot: the predictor's episode stream.
         max_steps: imagined steps before truncation (default: the spec's ``max_episode_steps``).
+        lazy_frames: rebuild a step's frame only when :meth:`ImaginedStep.rebuilt` asks for it
+            (with ``frames``; the answers, rewards and predicates are the same).
     """
 
     def __init__(
@@ -113,6 +124,7 @@ class Imagination:
         drop_static: bool = False,
         slot: int = 0,
         max_steps: int | None = None,
+        lazy_frames: bool = False,
     ):
         self.world_spec = world_spec
         names = world_spec.object_names
@@ -123,17 +135,35 @@ class Imagination:
         # The constrained lengths (the pole's) as the reset frames show them; a held body stays held.
         self.constraints = [c for c in world_spec.constraints if c.body not in self.held]
         self.lengths = measure_all(self.constraints, names, self.track.xy, world_spec.frame_size)
-        self.rebuilder: FrameRebuilder | None = None
+        self._rebuilder: FrameRebuilder | None = None
+        # What the rebuilder is made of: the last reset frame, its objects' extents, the empty scene.
+        self._reset_frame: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         if frames is not None:
             if segs is None or len(segs) != len(frames):
                 raise ValueError(f"Expected one segmentation per reset frame, got {0 if segs is None else len(segs)} for {len(frames)} frames")
             plate = background_plate(frames, [s.extents for s in segs], world_spec.background)
-            self.rebuilder = FrameRebuilder(frames[-1], segs[-1].extents, plate)
+            self._reset_frame = (frames[-1], segs[-1].extents, plate)
+        self.lazy_frames = lazy_frames
         self.pivots = resolve_pivots([(o.name, o.hinge) for o in world_spec.objects], world_spec.frame_size, world_spec.heading_points)
         self.slot = slot
         self.max_steps = max_steps or world_spec.max_episode_steps
         self.steps = 0
         self.fallbacks: dict[str, int] = {}
+
+    @property
+    def rebuilder(self) -> FrameRebuilder | None:
+        """The frame rebuilder of the reset frames (made on first use; ``None`` latent-only)."""
+        if self._rebuilder is None and self._reset_frame is not None:
+            self._rebuilder = FrameRebuilder(*self._reset_frame)
+        return self._rebuilder
+
+    def _draw(self, xy: np.ndarray) -> tuple[np.ndarray, dict[str, int]]:
+        """The frame rebuilt with the objects at ``xy``, and each object's pixels clipped."""
+        rebuilder = self.rebuilder
+        assert rebuilder is not None  # only imaginations with frames draw
+        turns = link_transforms(self.pivots, self.reference, xy) if self.pivots else None
+        frame, clipped = rebuilder.render(np.rint(xy - self.reference).astype(int), turns)
+        return frame, dict(zip(self.track.names, clipped.tolist()))
 
     @property
     def predicted_objects(self) -> list[str]:
@@ -175,10 +205,13 @@ class Imagination:
         xy, constrained = apply_all(self.constraints, self.lengths, self.track.names, used.xy, self.world_spec.frame_size, self.track.xy[-1])
         self.track.append(xy)
         self.steps += 1
-        frame, clipped = None, np.zeros(len(self.track.names), int)
-        if self.rebuilder is not None:
-            turns = link_transforms(self.pivots, self.reference, xy) if self.pivots else None
-            frame, clipped = self.rebuilder.render(np.rint(xy - self.reference).astype(int), turns)
+        frame, clipped, draw = None, dict.fromkeys(self.track.names, 0), None
+        if self._reset_frame is not None:
+            placed = xy.copy()
+            if self.lazy_frames:
+                clipped, draw = {}, (lambda: self._draw(placed))
+            else:
+                frame, clipped = self._draw(placed)
         latent = self.track.latest()
         terminated = is_terminal(self.world_spec, latent)
         rest = self.world_spec.rest
@@ -198,11 +231,12 @@ class Imagination:
             is_safe(self.world_spec, latent),
             terminated,
             self.steps >= self.max_steps and not terminated,
-            dict(zip(self.track.names, clipped.tolist())),
+            clipped,
             self.fallbacks,
             self.steps,
             reward,
             constrained,
+            draw,
         )
 
 

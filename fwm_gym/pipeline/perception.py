@@ -195,6 +195,9 @@ class Perception:
         self.world_spec = world_spec
         self.segmenter = segmenter
         self.headings = HeadingMeter(world_spec)  # the spec's heading points, placed from their bodies' pixels
+        # The frame in_view() last segmented and its segmentation: a reset's last frame, which
+        # segment() then need not segment again where the segmenter segments frame by frame.
+        self._viewed: tuple[np.ndarray, Segmentation] | None = None
 
     def frame(self, raw: Any) -> np.ndarray:
         """A rendered frame converted to RGB uint8, cut to the spec's ``crop`` and resized to
@@ -242,16 +245,28 @@ class Perception:
 
     def segment(self, frames: Sequence[np.ndarray]) -> list[Segmentation]:
         """One segmentation per frame, with the spec's object names as labels (a heading point's
-        mask is empty: it has no pixels)."""
+        mask is empty: it has no pixels). A segmenter that labels objects with the spec's names
+        and whose ``frame_by_frame`` is true segments a frame alone as in any sequence: the last
+        frame :meth:`in_view` segmented (the same array) is not segmented again."""
+        viewed, self._viewed = self._viewed, None
+        if viewed is not None and len(frames) > 1 and frames[-1] is viewed[0] and self._frame_by_frame():
+            return [*self.segment(frames[:-1]), viewed[1]]
         segs = self._name_objects(self.segmenter.segment_sequence(frames), frames)
         if not self.headings:
             return segs
         return [with_empty_masks(s, self.world_spec.object_names) for s in segs]
 
+    def _frame_by_frame(self) -> bool:
+        """Whether the segmenter segments each frame alone and labels with the spec's names."""
+        names = {o.name for o in self.world_spec.objects if o.heading is None}
+        return bool(getattr(self.segmenter, "frame_by_frame", False)) and names <= set(getattr(self.segmenter, "labels", ()))
+
     def in_view(self, frame: np.ndarray) -> bool:
         """Whether every object of the spec is visible in ``frame`` (a heading point has no pixels)."""
         heads = self.world_spec.heading_points
-        points = self.points(self.segment([frame])[0], headings=False)
+        seg = self.segment([frame])[0]
+        self._viewed = (frame, seg)
+        points = self.points(seg, headings=False)
         return all(p is not None for n, p in zip(self.world_spec.object_names, points) if n not in heads)
 
     def _name_objects(self, segs: list[Segmentation], frames: Sequence[np.ndarray]) -> list[Segmentation]:

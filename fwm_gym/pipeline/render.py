@@ -51,8 +51,11 @@ def background_plate(frames: Sequence[np.ndarray], extents: Sequence[np.ndarray]
     plate = np.empty((h, w, 3), np.uint8)
     plate[:] = np.asarray(background, np.uint8)
     for frame, ext in zip(frames, extents):
-        free = ~ext.any(axis=0) if len(ext) else np.ones((h, w), bool)
-        plate[free] = frame[free]
+        if len(ext):
+            free: np.ndarray = ~np.any(ext, axis=0)
+            np.copyto(plate, frame, where=free[..., None])
+        else:
+            plate[:] = frame
     return plate
 
 

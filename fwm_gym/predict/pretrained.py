@@ -31,6 +31,7 @@ import torch
 from fwm_gym.foundation.action_fit import action_fit
 from fwm_gym.foundation.model import EVIDENCE_Z_CAP, LOOKBACK, action_features, encode, object_features, window_start
 from fwm_gym.predict.base import BasePredictor, Prediction, PredictionRequest
+from fwm_gym.predict.key_pool import KeyPool
 from fwm_gym.world.spec import WorldSpec
 
 __all__ = ["PretrainedPredictor"]
@@ -38,8 +39,8 @@ __all__ = ["PretrainedPredictor"]
 
 @dataclass
 class _SlotCache:
-    """What a slot's last request was (to tell whether the next one extends it) and the time
-    attention's keys and values of its window's rows ``(layers, 2, K, heads, context, dh)``."""
+    """What a slot's last request was (to tell whether the next one extends it); the time
+    attention's keys and values of its window's rows are the slot's row of the :class:`KeyPool`."""
 
     length: int
     start: int
@@ -48,11 +49,20 @@ class _SlotCache:
     frame_size: tuple[int, int]
     tail: np.ndarray
     actions: list[Any]
-    keys: torch.Tensor
 
 
 def _same(a: Any, b: Any) -> bool:
     return a is b or (a is not None and b is not None and np.array_equal(np.asarray(a), np.asarray(b)))
+
+
+def _same_actions(a: list[Any], b: list[Any]) -> bool:
+    """Whether two lists of actions are equal, element by element (:func:`_same`)."""
+    if len(a) != len(b):
+        return False
+    try:
+        return bool(a == b)  # scalars (discrete indices): the list's own comparison
+    except ValueError:  # arrays of several values have no single truth value
+        return all(_same(x, y) for x, y in zip(a, b))
 
 
 class PretrainedPredictor(BasePredictor):
@@ -85,6 +95,8 @@ class PretrainedPredictor(BasePredictor):
         self.cache = bool(cache)
         self._rngs: dict[int, np.random.Generator] = {}
         self._cache: dict[int, _SlotCache] = {}
+        heads = self.config.heads
+        self._keys = KeyPool(self.config.layers, self.config.max_objects, heads, self.config.context, self.config.d_model // heads)
         if spec is not None and len(spec.objects) > self.config.max_objects:
             raise ValueError(f"The pretrained model was trained for at most {self.config.max_objects} objects; {spec.name!r} has {len(spec.objects)}")
 
@@ -112,10 +124,17 @@ class PretrainedPredictor(BasePredictor):
         grown = [i for i, r in enumerate(requests) if self.cache and self._extends(r)]
         fresh = sorted(set(range(len(requests))) - set(grown))
         with torch.inference_mode():
-            if fresh:
-                self._prefill([requests[i] for i in fresh], fresh, steps)
-            if grown:
-                self._grow([requests[i] for i in grown], grown, steps)
+            if not self.cache or len({r.slot for r in requests}) < len(requests):
+                # Without the cache, or with two requests of one slot (one row of keys each
+                # slot): whole windows, and the slots start again without cached rows.
+                self._whole(requests, steps)
+                grown = []
+                for r in requests:
+                    self._cache.pop(r.slot, None)
+            else:  # a new window's rows but its last are cached first; then every last row in one step
+                cached = dict(zip(fresh, self._prefill([requests[i] for i in fresh]))) if fresh else {}
+                past = [cached[i] if i in cached else self._cache[r.slot].length - self._cache[r.slot].start for i, r in enumerate(requests)]
+                self._grow(requests, past, steps)
         out = []
         grown_set = set(grown)
         for i, (r, (mean, std, ref)) in enumerate(zip(requests, steps)):
@@ -158,8 +177,7 @@ class PretrainedPredictor(BasePredictor):
             return False
         if c.observed != r.observed or c.frame_size != (int(r.frame_size[0]), int(r.frame_size[1])) or c.tail.shape[1:] != r.history.shape[1:]:
             return False
-        acts = list(r.actions[c.start : t - 1])
-        return np.array_equal(r.history[c.lead : t - 1], c.tail) and len(acts) == len(c.actions) and all(_same(a, b) for a, b in zip(acts, c.actions))
+        return np.array_equal(r.history[c.lead : t - 1], c.tail) and _same_actions(list(r.actions[c.start : t - 1]), c.actions)
 
     def _encode(self, requests: Sequence[PredictionRequest]) -> Any:
         return encode(
@@ -170,66 +188,70 @@ class PretrainedPredictor(BasePredictor):
             self.config,
         )
 
-    def _prefill(self, requests: Sequence[PredictionRequest], index: Sequence[int], steps: list[Any]) -> None:
-        """Whole windows through the model; their keys and values kept per slot."""
+    def _whole(self, requests: Sequence[PredictionRequest], steps: list[Any]) -> None:
+        """Whole windows through the model (nothing cached)."""
+        enc = self._encode(requests)
+        mean, std = self.model(enc.features, enc.actions, enc.slots, enc.times)
+        mean, std = mean[:, -1].double().numpy(), std[:, -1].double().numpy()
+        for b in range(len(requests)):
+            steps[b] = (mean[b], std[b], enc.ref[b, -1])
+
+    def _prefill(self, requests: Sequence[PredictionRequest]) -> list[int]:
+        """The keys and values of each request's window but its last row, through the model in
+        one pass into the slots' rows of the pool; the rows each caches."""
         enc = self._encode(requests)
         kv: list[tuple[torch.Tensor, torch.Tensor]] = []
-        mean, std = self.model(enc.features, enc.actions, enc.slots, enc.times, kv=kv if self.cache else None)
-        mean, std = mean[:, -1].double().numpy(), std[:, -1].double().numpy()
-        width = enc.features.shape[1]
-        for b, (i, r) in enumerate(zip(index, requests)):
-            steps[i] = (mean[b], std[b], enc.ref[b, -1])
-            if self.cache:
-                rows = int(enc.times[b].sum())
-                keys = torch.zeros(len(kv), 2, *kv[0][0].shape[1:3], self.config.context, kv[0][0].shape[-1])
-                for layer, (k, v) in enumerate(kv):
-                    keys[layer, 0, :, :, :rows] = k[b, :, :, width - rows :]
-                    keys[layer, 1, :, :, :rows] = v[b, :, :, width - rows :]
-                self._remember(r, keys)
+        if enc.features.shape[1] > 1:  # windows are padded at the front: the last column is every last row
+            self.model(enc.features[:, :-1], enc.actions[:, :-1], enc.slots, enc.times[:, :-1], kv=kv)
+        rows = [int(enc.times[b, :-1].sum()) for b in range(len(requests))]
+        for b, r in enumerate(requests):
+            self._keys.write(r.slot, kv, b, rows[b])
+        return rows
 
-    def _grow(self, requests: Sequence[PredictionRequest], index: Sequence[int], steps: list[Any]) -> None:
-        """One new row per request, attending to its slot's cached keys and values."""
+    def _grow(self, requests: Sequence[PredictionRequest], cached: Sequence[int], steps: list[Any]) -> None:
+        """Each request's last row, attending to the ``cached`` rows of its window before it (its
+        slot's keys and values in the pool): one step for the batch."""
         config = self.config
-        caches = [self._cache[r.slot] for r in requests]
-        feats, codes, refs, slots = [], [], [], []
-        for r in requests:
-            t, n = len(r.history), r.history.shape[1]
-            lead = max(0, t - 1 - LOOKBACK)
-            f, ref, _ = object_features(r.history[lead:], np.arange(lead, t) < r.observed, r.frame_size)
-            row = np.zeros((config.max_objects, f.shape[-1]), np.float32)
-            row[:n] = f[-1]
-            feats.append(row)
-            codes.append(action_features([r.actions[-1]], config)[0])
-            refs.append(ref[-1])
-            slots.append(np.arange(config.max_objects) < n)
-        past_len = torch.tensor([c.length - c.start for c in caches])
-        longest = int(past_len.max())
-        stacked = torch.stack([c.keys[..., :longest, :] for c in caches])  # (B, layers, 2, K, heads, L, dh)
-        past = [(stacked[:, layer, 0], stacked[:, layer, 1]) for layer in range(stacked.shape[1])]
+        feats, refs, slots = self._last_rows(requests)
+        past_len = torch.tensor(cached)
+        past = self._keys.batch([r.slot for r in requests], int(past_len.max()) + 1)
         fit = None
         if config.action_fit:  # the fit reads the whole window (cheap beside the transformer)
             enc = self._encode(requests)
             fit = action_fit(enc.features, enc.actions, enc.times)[:, -1]
-        mean_t, std_t, new = self.model.step(
-            torch.from_numpy(np.stack(feats)),
-            torch.from_numpy(np.stack(codes)),
-            torch.from_numpy(np.stack(slots)),
-            past_len,
-            past,
-            past_len,
-            fit,
-        )
+        codes = action_features([r.actions[-1] for r in requests], config)
+        mean_t, std_t, new = self.model.step(torch.from_numpy(feats), torch.from_numpy(codes), torch.from_numpy(slots), past_len, past, past_len, fit)
+        self._keys.store([r.slot for r in requests], past_len, new)
         mean, std = mean_t.double().numpy(), std_t.double().numpy()
-        for b, (i, r, c) in enumerate(zip(index, requests, caches)):
-            steps[i] = (mean[b], std[b], refs[b])
-            for layer, (k, v) in enumerate(new):
-                c.keys[layer, 0, :, :, int(past_len[b])] = k[b, :, :, 0]
-                c.keys[layer, 1, :, :, int(past_len[b])] = v[b, :, :, 0]
-            self._remember(r, c.keys)
+        for b, r in enumerate(requests):
+            steps[b] = (mean[b], std[b], refs[b])
+            self._remember(r)
 
-    def _remember(self, r: PredictionRequest, keys: torch.Tensor) -> None:
+    def _last_rows(self, requests: Sequence[PredictionRequest]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The last row's object features ``(B, K, F)``, reference positions ``(B, K, 2)`` and
+        object slots ``(B, K)`` of each request, read from its last ``LOOKBACK + 1`` rows (fewer
+        padded at the front with unseen rows, which change nothing): one
+        :func:`~fwm_gym.foundation.model.object_features` call for the batch."""
+        width, k = LOOKBACK + 1, self.config.max_objects
+        xy = np.full((len(requests), width, k, 2), np.nan)
+        observed = np.zeros((len(requests), width), bool)
+        sizes = np.zeros((len(requests), 2))
+        slots = np.zeros((len(requests), k), bool)
+        for b, r in enumerate(requests):
+            t, n = len(r.history), r.history.shape[1]
+            lead = max(0, t - width)
+            xy[b, width - (t - lead) :, :n] = r.history[lead:]
+            observed[b, width - (t - lead) :] = np.arange(lead, t) < r.observed
+            sizes[b] = r.frame_size
+            slots[b, :n] = True
+        feats, ref, _ = object_features(xy, observed, sizes)
+        last = feats[:, -1]
+        last[~slots] = 0.0  # an empty slot reads nothing
+        return np.ascontiguousarray(last), ref[:, -1], slots
+
+    def _remember(self, r: PredictionRequest) -> None:
         t = len(r.history)
         start = window_start(t, self.config.context)
         lead = max(0, start - LOOKBACK)
         size = (int(r.frame_size[0]), int(r.frame_size[1]))
-        self._cache[r.slot] = _SlotCache(t, start, lead, r.observed, size, r.history[lead:].copy(), list(r.actions[start:]), keys)
+        self._cache[r.slot] = _SlotCache(t, start, lead, r.observed, size, r.history[lead:].copy(), list(r.actions[start:]))

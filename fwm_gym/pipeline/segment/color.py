@@ -89,6 +89,13 @@ def check_frame(frame: np.ndarray) -> np.ndarray:
     return frame
 
 
+def _members(index: np.ndarray, colors: np.ndarray, n_colors: int) -> np.ndarray:
+    """``np.isin(index, colors)`` for colour indices ``-1 .. n_colors - 1``, by a lookup table."""
+    table = np.zeros(n_colors + 1, bool)
+    table[np.asarray(colors) + 1] = True
+    return table[index + 1]
+
+
 class ColorSegmenter:
     """Colour segmentation (see the module docstring).
 
@@ -189,19 +196,42 @@ class ColorSegmenter:
         self._set_colors(np.asarray(rest, np.float32), [f"c{i}" for i in range(len(rest))])
         return self
 
-    def _assign(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per pixel: colour index (-1: none), its alpha, and whether it is core."""
+    def _off_background(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The indices (in the flattened frame) of the pixels that differ from the background
+        (most of a frame is background: only those are unmixed), and ``(P, 3)`` those pixels
+        less the background."""
+        assert self.background is not None, "segment after fit()"
+        pixels = frame.reshape(-1, 3)
+        bg = self.background
+        if np.array_equal(bg, np.clip(np.rint(bg), 0, 255)):  # a whole-number colour: compared as bytes
+            where = np.flatnonzero((pixels != bg.astype(np.uint8)).any(1))
+        else:
+            where = np.flatnonzero((pixels.astype(np.float32) != bg).any(1))
+        return where, pixels[where].astype(np.float32) - bg
+
+    def _assign(self, frame: np.ndarray, off: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per pixel: colour index (-1: none), its alpha, and whether it is core (``off``: the
+        frame's :meth:`_off_background`, when already computed)."""
         cfg = self.config
         assert self.background is not None and self._colors is not None, "segment after fit()"
-        d = frame.astype(np.float32) - self.background
+        pixels = frame.shape[0] * frame.shape[1]
+        if cfg.edge_alpha > 0:
+            # A pixel of the background's own colour has alpha 0 for every colour, below
+            # edge_alpha: no colour, alpha 0, not core.
+            where, d = off if off is not None else self._off_background(frame)
+        else:
+            where, d = np.arange(pixels), frame.reshape(-1, 3).astype(np.float32) - self.background
         span = self._colors - self.background[None]  # (K, 3)
-        alpha = np.clip(np.einsum("hwc,kc->khw", d, span) / (span**2).sum(1)[:, None, None], 0.0, 1.0)
-        resid = np.linalg.norm(d[None] - alpha[..., None] * span[:, None, None, :], axis=-1)
+        alpha = np.clip(d @ span.T / (span**2).sum(1), 0.0, 1.0)  # (P, K)
+        resid = np.sqrt(((d[:, None, :] - alpha[..., None] * span[None]) ** 2).sum(-1))
         resid[alpha < cfg.edge_alpha] = np.inf
-        best = resid.argmin(axis=0)
-        best_resid = np.take_along_axis(resid, best[None], 0)[0]
-        best_alpha = np.take_along_axis(alpha, best[None], 0)[0]
-        index = np.where(best_resid < cfg.max_residual, best, -1)
+        best = resid.argmin(axis=1)
+        rows = np.arange(len(d))
+        index = np.full(pixels, -1, np.int64)
+        index[where] = np.where(resid[rows, best] < cfg.max_residual, best, -1)
+        best_alpha = np.zeros(pixels, np.float32)
+        best_alpha[where] = alpha[rows, best]
+        index, best_alpha = index.reshape(frame.shape[:2]), best_alpha.reshape(frame.shape[:2])
         index[self._static_pixels(frame)] = -1
         return index, best_alpha, best_alpha >= cfg.core_alpha
 
@@ -218,23 +248,21 @@ class ColorSegmenter:
             out[y0:y1, x0:x1] = ((resid < self.config.max_residual) & (alpha >= self.config.edge_alpha)).any(0)
         return out
 
-    def _coverage(self, frame: np.ndarray) -> np.ndarray:
+    def _coverage(self, frame: np.ndarray, off: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """``(K, H, W)``: the fraction of each pixel covered by each colour.
 
         Each pixel is unmixed as the background plus one colour, or plus two (where two objects
         meet, say a pole drawn over a cart), whichever explains it best; a pixel that neither
-        explains within ``max_residual`` is covered by nothing.
+        explains within ``max_residual`` is covered by nothing. Only pixels off the background
+        can be covered (``off``: the frame's :meth:`_off_background`, when already computed).
         """
         cfg = self.config
         assert self.background is not None and self._colors is not None, "segment after fit()"
-        full = (frame.astype(np.float32) - self.background).reshape(-1, 3)
-        # Only pixels off the background can be covered (most of a frame is background).
-        where = np.flatnonzero(np.abs(full).max(1) > 0)
-        d = full[where]
+        where, d = off if off is not None else self._off_background(frame)
         span = self._colors - self.background[None]  # (K, 3)
         k = len(span)
         single = np.clip(d @ span.T / (span**2).sum(1), 0.0, 1.0)  # (P, K)
-        resid = np.stack([np.linalg.norm(d - single[:, j, None] * span[j], axis=1) for j in range(k)], 1)
+        resid = np.sqrt(((d[:, None, :] - single[..., None] * span[None]) ** 2).sum(-1))
         best = resid.argmin(1)
         cover = np.zeros_like(single)
         rows = np.arange(len(d))
@@ -255,7 +283,7 @@ class ColorSegmenter:
                 cover[better, i], cover[better, j] = ab[better, 0], ab[better, 1]
                 best_resid = np.where(better, r, best_resid)
         cover[best_resid >= cfg.max_residual] = 0.0
-        out = np.zeros((len(full), k), np.float32)
+        out = np.zeros((frame.shape[0] * frame.shape[1], k), np.float32)
         out[where] = cover
         return out.T.reshape(k, *frame.shape[:2])
 
@@ -287,9 +315,10 @@ class ColorSegmenter:
             raise RuntimeError("Discovery mode segments sequences (identity needs tracking): use segment_sequence")
         frame = check_frame(frame)
         cfg = self.config
-        index, _, core = self._assign(frame)
+        off = self._off_background(frame)
+        index, _, core = self._assign(frame, off)
         owner = np.asarray(self._owner)
-        cover = self._coverage(frame) if cfg.soft else None
+        cover = self._coverage(frame, off) if cfg.soft else None
         if cover is not None and self.statics:
             cover[:, self._static_pixels(frame)] = 0.0
         found: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # name -> (mask, colour indices)
@@ -297,7 +326,7 @@ class ColorSegmenter:
             if name in found or name not in self._owner:
                 continue  # an instance placed with its group, below
             mine = np.flatnonzero(owner == name)
-            mask = self._clean(np.isin(index, mine) & core)
+            mask = self._clean(_members(index, mine, len(owner)) & core)
             if name in self.groups:
                 where = {n: (priors or {}).get(n, self.instances[n]) for n in self.groups[name]}
                 for n, part in split_instances(mask, where, float(cfg.edge_px)).items():
@@ -307,7 +336,7 @@ class ColorSegmenter:
         masks, extents, weights = [], [], []
         for name in self.labels:
             mask, mine = found[name]
-            member = np.isin(index, mine)
+            member = _members(index, mine, len(owner))
             masks.append(mask)
             extents.append(self._extent(mask, member))
             if cover is not None:
@@ -329,6 +358,12 @@ class ColorSegmenter:
                 mask = comp == c
                 out.append((key, mask, self._extent(mask, member)))
         return out
+
+    @property
+    def frame_by_frame(self) -> bool:
+        """Whether a frame's segmentation is the same alone as in any sequence (palette mode
+        without same-colour instances, whose identities follow the sequence)."""
+        return not self.discovery and not self.groups
 
     def segment_sequence(self, frames: Sequence[np.ndarray]) -> list[Segmentation]:
         if not self.discovery:
