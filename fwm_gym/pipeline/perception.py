@@ -234,6 +234,7 @@ class Perception:
         """The frames, actions and ``info`` of an imagined env's reset: handed in through
         ``options`` (:func:`frames_from_options`), or :func:`gather`-ed from ``env`` under
         ``policy``, waiting up to ``max_wait`` steps for every object to come into view."""
+        self._viewed = None  # only this gather's in_view may spare segment() a frame
         if options:
             frames, actions = frames_from_options(options, env.action_space, self.frame, m)
             return frames, actions, {"reset_waited": 0}
