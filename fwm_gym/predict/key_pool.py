@@ -5,9 +5,9 @@ Each slot that has been prefilled holds one row of :attr:`KeyPool.data`, of shap
 good (a new episode on the slot overwrites it). A step of ``B`` windows reads its rows as one
 batch: :meth:`KeyPool.batch` is a view of the pool where the rows are consecutive and in order
 (the usual case: a vector env's slots stepping together), else a copy, and the new row's keys
-are written in place at each window's length (:meth:`KeyPool.store` writes a copy's back). A
-per-slot tensor stacked each step copied every window's keys twice a step, which was most of
-the model's cost at 256 envs.
+are written in place at each window's length (:meth:`KeyPool.store` writes a copy's back). The
+per-slot tensors this replaces copied every window's keys twice a step: stacked into one batch,
+then concatenated with the new row.
 
 Example:
     >>> pool = KeyPool(layers=1, objects=1, heads=2, context=8, head_dim=4)
