@@ -207,11 +207,11 @@ class Imagination:
         self.steps += 1
         frame, clipped, draw = None, dict.fromkeys(self.track.names, 0), None
         if self._reset_frame is not None:
-            placed = xy.copy()
             if self.lazy_frames:
+                placed = xy.copy()  # drawn later: the positions of this step
                 clipped, draw = {}, (lambda: self._draw(placed))
             else:
-                frame, clipped = self._draw(placed)
+                frame, clipped = self._draw(xy)
         latent = self.track.latest()
         terminated = is_terminal(self.world_spec, latent)
         rest = self.world_spec.rest

@@ -12,7 +12,7 @@ then concatenated with the new row.
 Example:
     >>> pool = KeyPool(layers=1, objects=1, heads=2, context=8, head_dim=4)
     >>> pool.write(7, [(torch.ones(1, 1, 2, 3, 4), torch.zeros(1, 1, 2, 3, 4))], 0, 3)
-    >>> keys, values = pool.batch([7], 4)[0]
+    >>> keys, values = pool.batch(pool.locate([7]), 4)[0]
     >>> tuple(keys.shape), float(keys[0, 0, 0, 2, 0]), float(keys[0, 0, 0, 3, 0])
     ((1, 1, 2, 4, 4), 1.0, 0.0)
 """
@@ -61,28 +61,27 @@ class KeyPool:
             self.data[layer, 0, row, :, :, :rows] = key[b, :, :, width - rows :]
             self.data[layer, 1, row, :, :, :rows] = value[b, :, :, width - rows :]
 
-    def _rows(self, slots: Sequence[int]) -> tuple[torch.Tensor, slice | None]:
+    def locate(self, slots: Sequence[int]) -> torch.Tensor | slice:
+        """Where ``slots``' rows are: a slice where they are consecutive and in order (read as a
+        view), else their indices (read as a copy)."""
         rows = [self.row[s] for s in slots]
         first = rows[0]
-        run = rows == list(range(first, first + len(rows)))
-        return torch.tensor(rows), (slice(first, first + len(rows)) if run else None)
+        return slice(first, first + len(rows)) if rows == list(range(first, first + len(rows))) else torch.tensor(rows)
 
-    def batch(self, slots: Sequence[int], length: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Per block, the keys and values ``(B, K, heads, length, dh)`` of ``slots``' rows: a view
-        of the pool where the rows are consecutive and in order, else a copy."""
-        index, run = self._rows(slots)
+    def batch(self, rows: torch.Tensor | slice, length: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per block, the keys and values ``(B, K, heads, length, dh)`` of the :meth:`locate`-d
+        ``rows``: a view of the pool for a slice, else a copy."""
         out = []
         for layer in range(self.data.shape[0]):
-            both = self.data[layer, :, run] if run is not None else self.data[layer, :, :, :, :, :length][:, index]
+            both = self.data[layer, :, rows] if isinstance(rows, slice) else self.data[layer, :, :, :, :, :length][:, rows]
             out.append((both[0, ..., :length, :], both[1, ..., :length, :]))
         return out
 
-    def store(self, slots: Sequence[int], position: torch.Tensor, new: Sequence[tuple[torch.Tensor, torch.Tensor]]) -> None:
-        """Write each slot's new keys and values (per block ``(B, K, heads, 1, dh)``) at its
+    def store(self, rows: torch.Tensor | slice, position: torch.Tensor, new: Sequence[tuple[torch.Tensor, torch.Tensor]]) -> None:
+        """Write each row's new keys and values (per block ``(B, K, heads, 1, dh)``) at its
         ``position`` (needed after :meth:`batch` gave a copy; a view's were written in place)."""
-        index, run = self._rows(slots)
-        if run is not None:
+        if isinstance(rows, slice):
             return
         for layer, (key, value) in enumerate(new):
-            self.data[layer, 0, index, :, :, position] = key[:, :, :, 0]
-            self.data[layer, 1, index, :, :, position] = value[:, :, :, 0]
+            self.data[layer, 0, rows, :, :, position] = key[:, :, :, 0]
+            self.data[layer, 1, rows, :, :, position] = value[:, :, :, 0]

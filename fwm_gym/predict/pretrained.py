@@ -50,6 +50,11 @@ class _SlotCache:
     tail: np.ndarray
     actions: list[Any]
 
+    @property
+    def rows(self) -> int:
+        """The window's rows cached (its keys and values in the pool)."""
+        return self.length - self.start
+
 
 def _same(a: Any, b: Any) -> bool:
     return a is b or (a is not None and b is not None and np.array_equal(np.asarray(a), np.asarray(b)))
@@ -133,7 +138,7 @@ class PretrainedPredictor(BasePredictor):
                     self._cache.pop(r.slot, None)
             else:  # a new window's rows but its last are cached first; then every last row in one step
                 cached = dict(zip(fresh, self._prefill([requests[i] for i in fresh]))) if fresh else {}
-                past = [cached[i] if i in cached else self._cache[r.slot].length - self._cache[r.slot].start for i, r in enumerate(requests)]
+                past = [cached[i] if i in cached else self._cache[r.slot].rows for i, r in enumerate(requests)]
                 self._grow(requests, past, steps)
         out = []
         grown_set = set(grown)
@@ -214,14 +219,15 @@ class PretrainedPredictor(BasePredictor):
         config = self.config
         feats, refs, slots = self._last_rows(requests)
         past_len = torch.tensor(cached)
-        past = self._keys.batch([r.slot for r in requests], int(past_len.max()) + 1)
+        rows = self._keys.locate([r.slot for r in requests])
+        past = self._keys.batch(rows, int(past_len.max()) + 1)
         fit = None
         if config.action_fit:  # the fit reads the whole window (cheap beside the transformer)
             enc = self._encode(requests)
             fit = action_fit(enc.features, enc.actions, enc.times)[:, -1]
         codes = action_features([r.actions[-1] for r in requests], config)
         mean_t, std_t, new = self.model.step(torch.from_numpy(feats), torch.from_numpy(codes), torch.from_numpy(slots), past_len, past, past_len, fit)
-        self._keys.store([r.slot for r in requests], past_len, new)
+        self._keys.store(rows, past_len, new)
         mean, std = mean_t.double().numpy(), std_t.double().numpy()
         for b, r in enumerate(requests):
             steps[b] = (mean[b], std[b], refs[b])
