@@ -26,11 +26,11 @@ from fwm_gym.predict.experts import ExpertsPredictor
 class _Recording(ExpertsPredictor):
     """The experts predictor, noting the expert of every choice it makes."""
 
-    chosen: list[str]
+    picks: list[str]
 
     def predict(self, requests: list[PredictionRequest]) -> list[Prediction]:  # type: ignore[override]
         out = super().predict(requests)
-        self.chosen.extend(p.stats["expert"] for p in out if "choice" in p.stats)
+        self.picks.extend(p.stats["expert"] for p in out if "choice" in p.stats)
         return out
 
 
@@ -51,9 +51,9 @@ def world_table(p: _Recording, worlds: list[str], policies: list[str], n: int, s
     for world in worlds:
         for policy in policies:
             starts = record_starts(world, policy, n, m, 30, seed, cache="runs/fidelity_cache")
-            p.chosen = []
+            p.picks = []
             open_loop(dataclasses.replace(starts, k=1), p)
-            out[f"{world}/{policy}"] = dict(collections.Counter(p.chosen))
+            out[f"{world}/{policy}"] = dict(collections.Counter(p.picks))
     return out
 
 
@@ -70,7 +70,7 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     p = _Recording(weights=args.experts, threads=1)
-    p.chosen = []
+    p.picks = []
     result: dict[str, object] = {"experts": p.names}
     if args.scenes:
         result["universe"] = universe_table(p, args.scenes, args.universe_seed, args.history)

@@ -57,6 +57,20 @@ def test_the_history_tells_the_templates_apart_on_held_out_scenes(tmp_path, like
     assert right >= (0.25 if likelihood is None else 0.5) * len(reqs)
 
 
+def test_the_prior_reads_windows_from_later_in_a_scene_where_every_object_is_seen():
+    from fwm_gym.foundation.prior_training import _later_start, universe_features
+
+    seen = np.zeros((12, 2), bool)
+    seen[5:9] = True  # only rows 5-8 see both objects
+    rng = np.random.default_rng(0)
+    assert {_later_start(seen, 4, 10, rng) for _ in range(20)} == {5}
+    assert _later_start(seen, 4, 3, rng) == 0  # no such window starts in [0, 3]: the first rows
+    u = generate(40, steps=25, seed=8)
+    first, later = universe_features(u, 4), universe_features(u, 4, later=20, seed=1)
+    np.testing.assert_array_equal(universe_features(u, 4, later=0, seed=1), first)
+    assert (np.abs(first - later).sum(axis=1) > 0).mean() > 0.5  # most scenes are read from a later row
+
+
 def test_the_answer_is_the_chosen_experts_own():
     spec = load_spec("cartpole_pymunk")
     p = make_predictor("pretrained-experts", spec)

@@ -271,6 +271,22 @@ def test_the_mix_sets_the_observation_noise():
         Mix(jitter=-1.0)
 
 
+def test_the_drift_moves_the_observed_centroids_slowly_and_leaves_the_scenes_as_they_were():
+    from fwm_gym.foundation.universe import Mix
+
+    still = generate(60, steps=30, seed=6, mix=Mix(jitter=0.0))
+    drifting = generate(60, steps=30, seed=6, mix=Mix(jitter=0.0, drift=0.2))
+    np.testing.assert_array_equal(drifting.clean, still.clean)
+    np.testing.assert_array_equal(drifting.present, still.present)  # the other draws are untouched
+    offset = drifting.xy - drifting.clean
+    moved = np.nanmax(np.abs(offset), axis=(1, 2, 3)) > 0.3
+    assert 0.25 < moved.mean() < 0.75  # about half the scenes drift
+    step = np.diff(offset, axis=1)[moved]
+    assert np.nanstd(step) < 0.6 * np.nanstd(offset[moved])  # a walk: the offset moves less in a step than it spans
+    with pytest.raises(ValueError, match="drift"):
+        Mix(drift=2.0)
+
+
 def test_the_mix_can_draw_only_some_templates(tmp_path):
     from fwm_gym.foundation.universe import Mix, template_shares
 

@@ -13,6 +13,9 @@ from typing import Any
 from fwm_gym.cli.args import progress
 from fwm_gym.foundation.config import ModelConfig, PretrainConfig
 
+PRIOR_LATER = 20
+"""The shipped prior's ``later`` (:func:`~fwm_gym.foundation.prior_training.train_prior`): chosen on the tuning starts (stop 50)."""
+
 
 def add(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("pretrain", help="train the foundation dynamics model from scratch on the universe of simulated object worlds")
@@ -36,6 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="weights of the universe's uniform, held, sticky and feedback policies, comma-separated",
     )
     p.add_argument("--jitter", type=float, default=d.jitter, help="the universe's largest observation noise, px")
+    p.add_argument("--drift", type=float, default=d.drift, help="the universe's largest drift of an observed centroid, px a step (0: none)")
     p.add_argument("--templates", default="", help="only these scene templates, comma-separated (default: all)")
     p.add_argument(
         "--experts",
@@ -45,6 +49,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "over every expert there: the folder pretrained-experts:OUT/experts reads",
     )
     p.add_argument("--prior-scenes", type=int, default=100_000, help="universe scenes the experts' template prior trains on")
+    p.add_argument(
+        "--prior-later",
+        type=int,
+        default=PRIOR_LATER,
+        help="the prior reads each scene's 4 rows from a step drawn in [0, N], as a real episode is met at any moment (0: its first rows)",
+    )
     p.add_argument("--rollout-steps", type=int, default=d.rollout_steps, help="optimiser steps of the open-loop phase (0: none)")
     p.add_argument("--rollout-lr", type=float, default=d.rollout_lr, help="the open-loop phase's peak learning rate")
     p.add_argument("--init", type=Path, default=None, help="start from these weights (of the same shape) instead of a fresh initialisation")
@@ -66,7 +76,7 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     for name in ("scenes", "batch", "d_model", "layers", "jobs"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')}: expected an integer >= 1, got {getattr(args, name)}")
-    for name in ("steps", "rollout_steps", "branches"):
+    for name in ("steps", "rollout_steps", "branches", "prior_later"):
         if getattr(args, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')}: expected an integer >= 0, got {getattr(args, name)}")
     if args.steps == 0 and (args.init is None or args.rollout_steps == 0):
@@ -83,12 +93,13 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
 
     templates = tuple(t.strip() for t in args.templates.split(",") if t.strip())
     template_shares(templates)  # checks the names, and the ranges below, before the universe is drawn
-    Mix(args.canonical, policies, args.jitter, templates)
+    Mix(args.canonical, policies, args.jitter, templates, args.drift)
     config = PretrainConfig(
         scenes=args.scenes,
         canonical=args.canonical,
         policies=policies,
         jitter=args.jitter,
+        drift=args.drift,
         templates=templates,
         steps=args.steps,
         batch=args.batch,
@@ -114,8 +125,10 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         shutil.copyfile(path, folder / f"{template}.pt")
     # the prior over every expert in the folder (those of earlier runs into it too), on universe seeds seed + 2 and seed + 3
     names = sorted(f.stem for f in folder.glob("*.pt") if f.name != PRIOR)
-    mix = Mix(args.canonical, policies, args.jitter)
-    record = train_prior(folder / PRIOR, names, args.prior_scenes, rows=4, seed=args.seed + 2, mix=mix, jobs=args.jobs, zoom=(0.5, 1.0))
+    mix = Mix(args.canonical, policies, args.jitter, drift=args.drift)
+    record = train_prior(
+        folder / PRIOR, names, args.prior_scenes, rows=4, seed=args.seed + 2, mix=mix, jobs=args.jobs, zoom=(0.5, 1.0), later=args.prior_later
+    )
     print(f"the template prior over {', '.join(names)}: held-out accuracy {record['accuracy']:.3f}; pretrained-experts:{folder}")
     return 0
 

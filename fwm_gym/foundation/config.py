@@ -80,6 +80,8 @@ class PretrainConfig:
             template's order (:class:`fwm_gym.foundation.scene_kit.Mix`).
         policies: the weights of its uniform, held, sticky and feedback policies.
         jitter: the largest standard deviation of its observation noise, px.
+        drift: the largest per-step standard deviation of its drifting centroid offsets, px
+            (0: none, the shipped recipes).
         templates: only these scene templates are drawn (empty: all; a diagnostic: the shipped
             recipe draws all).
         rollout_steps: optimiser steps of the open-loop phase after the teacher-forced one
@@ -110,6 +112,7 @@ class PretrainConfig:
     canonical: float = UNIVERSE_CANONICAL
     policies: tuple[float, float, float, float] = UNIVERSE_POLICIES
     jitter: float = 0.5
+    drift: float = 0.0
     templates: tuple[str, ...] = ()
     rollout_steps: int = 0
     rollout_lr: float = 3e-4

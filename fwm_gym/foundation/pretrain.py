@@ -74,13 +74,14 @@ def _branch_validation(model: DynamicsTransformer, val: Any, config: PretrainCon
 def _universe(n: int, steps: int, seed: int, jobs: int, cache: Path | None, progress: bool, config: PretrainConfig) -> Any:
     from fwm_gym.foundation.universe import Mix, UniverseBatch, generate
 
-    mix = Mix(config.canonical, config.policies, config.jitter, tuple(config.templates))
+    mix = Mix(config.canonical, config.policies, config.jitter, tuple(config.templates), config.drift)
     tag = (
         ""
         if (mix.canonical, mix.policies) == (Mix().canonical, Mix().policies)
         else f"-c{mix.canonical:g}-p{'_'.join(f'{w:g}' for w in mix.policies)}"
     )
     tag += f"-j{mix.jitter:g}" if mix.jitter != Mix().jitter else ""
+    tag += f"-d{mix.drift:g}" if mix.drift else ""
     tag += f"-b{config.branches}" if config.branches else ""
     tag += f"-T{'_'.join(mix.templates)}" if mix.templates else ""
     path = cache / f"universe-s{seed}-n{n}-t{steps}{tag}.npz" if cache else None

@@ -58,12 +58,18 @@ class Mix:
             its own in ``[0, jitter]``, or none at all one time in five).
         templates: the scene templates drawn, by name, at their usual relative shares (empty:
             all of them; the universe checks the names).
+        drift: the largest per-step standard deviation of a slowly drifting offset of each
+            object's observed centroid, px (0: none). Half the scenes draw one in ``[0, drift]``:
+            a mean-reverting walk (coefficient 0.8-0.99 a step), as a segmented centroid moves
+            with a body's pose, its legs or a partly hidden pole. The clean centroids, the
+            targets, do not move with it.
     """
 
     canonical: float = CANONICAL
     policies: tuple[float, float, float, float] = POLICIES
     jitter: float = 0.5
     templates: tuple[str, ...] = ()
+    drift: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.canonical <= 1.0:
@@ -72,6 +78,8 @@ class Mix:
             raise ValueError(f"Expected 4 policy weights >= 0 (uniform, held, sticky, feedback), not all of the first three 0, got {self.policies}")
         if not 0.0 <= self.jitter <= 5.0:
             raise ValueError(f"Expected jitter in [0, 5] px, got {self.jitter}")
+        if not 0.0 <= self.drift <= 1.0:
+            raise ValueError(f"Expected drift in [0, 1] px a step, got {self.drift}")
 
 
 _DEFAULT_MIX = Mix()

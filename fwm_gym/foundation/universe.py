@@ -252,6 +252,20 @@ def _branch_arrays(record: Branches | None, count: int, camera: np.ndarray, raw:
     return {"branch_t": times[None], "branch_discrete": disc[None], "branch_continuous": cont[None], "branch_next": nxt[None]}
 
 
+def _drift(scene_seed: int, attempt: int, shape: tuple[int, ...], largest: float) -> np.ndarray | float:
+    """The scene's drifting offsets of ``shape`` (steps, objects, 2) (:attr:`Mix.drift`), from a generator of
+    its own so that a universe without drift draws what it drew before; 0 where it has none."""
+    rng = np.random.default_rng([scene_seed, attempt, 0xD21F])
+    if largest <= 0.0 or rng.random() < 0.5:
+        return 0.0
+    sigma, rho = rng.uniform(0.0, largest), rng.uniform(0.8, 0.99)
+    kicks = rng.normal(0.0, sigma, shape)
+    kicks[0] /= np.sqrt(1.0 - rho * rho)  # the walk starts from where it stays on average
+    for t in range(1, shape[0]):
+        kicks[t] += rho * kicks[t - 1]
+    return kicks
+
+
 def generate_scene(scene_seed: int, steps: int, mix: Mix | None = None, branches: int = 0) -> UniverseBatch:
     """One scene (N = 1), determined by its seed.
 
@@ -290,7 +304,7 @@ def generate_scene(scene_seed: int, steps: int, mix: Mix | None = None, branches
     clean = np.full((steps, MAX_OBJECTS, 2), np.nan)
     clean[:, :k] = px[:, order]
     std = 0.0 if rng.random() < 0.2 else float(rng.uniform(0.0, (mix or Mix()).jitter))
-    xy = clean + rng.normal(0.0, 1.0, clean.shape) * std
+    xy = clean + rng.normal(0.0, 1.0, clean.shape) * std + _drift(scene_seed, attempt, clean.shape, (mix or Mix()).drift)
     quantum = float(rng.choice([0.0, 0.5, 0.125], p=[0.5, 0.25, 0.25]))
     if quantum:
         xy = np.round(xy / quantum) * quantum
