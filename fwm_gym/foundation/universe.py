@@ -255,8 +255,10 @@ def _branch_arrays(record: Branches | None, count: int, camera: np.ndarray, raw:
 def _drift(scene_seed: int, attempt: int, shape: tuple[int, ...], largest: float) -> np.ndarray | float:
     """The scene's drifting offsets of ``shape`` (steps, objects, 2) (:attr:`Mix.drift`), from a generator of
     its own so that a universe without drift draws what it drew before; 0 where it has none."""
+    if largest <= 0.0:  # the default universe: no generator drawn for every scene
+        return 0.0
     rng = np.random.default_rng([scene_seed, attempt, 0xD21F])
-    if largest <= 0.0 or rng.random() < 0.5:
+    if rng.random() < 0.5:
         return 0.0
     sigma, rho = rng.uniform(0.0, largest), rng.uniform(0.8, 0.99)
     kicks = rng.normal(0.0, sigma, shape)
