@@ -24,7 +24,8 @@ experience mode, once it exists, is one more name in ``--predictors``.
 
 Each imagined episode starts from the spec's ``history`` real frames (4, the paper's reset);
 ``--m 16`` starts it from 16, which the pretrained models read the push from (the lab's
-pretrained page, stop 48).
+pretrained page, stop 48). ``--sample`` makes a pretrained surrogate draw each imagined step
+from its predicted distribution instead of taking the mean (the lab's pretrained page, stop 51).
 
 Rows report the mean ± std over seeds of each seed's mean real return, each seed's (seeds
 ``--first-seed`` on, in order: for an interval over seeds), and the wall time of training plus evaluation.
@@ -161,14 +162,19 @@ def evaluate(model: PPO | None, norm: VecNormalize | None, observation: str, epi
     return float(np.mean(total))
 
 
-def train_and_score(predictor: Any, observation: str, steps: int, seed: int, n_envs: int, episodes: int, m: int | None = None) -> float:
+def train_and_score(
+    predictor: Any, observation: str, steps: int, seed: int, n_envs: int, episodes: int, m: int | None = None, sample: bool = False
+) -> float:
+    """PPO trained for ``steps`` in ``predictor``'s surrogate (``"real"``: the real world), scored
+    on the real world; ``sample``: the surrogate draws each step from the predicted distribution."""
     source = REAL_LATENT["source"]
     if predictor == "real":
         venv: VecEnv = DummyVecEnv([lambda: real_env(observation, source)] * n_envs)
         venv.seed(seed)
     else:
         kwargs = {"observation": observation, "history": m}  # history None: the spec's
-        venv = make_vec_env(SURROGATE_ID, n_envs, seed=seed, predictor=predictor, env_kwargs=kwargs)
+        drawn = {"sample": True} if sample else None
+        venv = make_vec_env(SURROGATE_ID, n_envs, seed=seed, predictor=predictor, predictor_kwargs=drawn, env_kwargs=kwargs)
     norm = None
     if observation == "latent":
         venv = norm = VecNormalize(venv, norm_obs=True, norm_reward=False)
@@ -278,6 +284,7 @@ def main() -> None:
     p.add_argument("--no-real", action="store_true", help="skip the PPO-on-the-real-world reference row")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--m", type=int, default=None, help="real frames each surrogate episode starts from (the env's history=; default: the spec's)")
+    p.add_argument("--sample", action="store_true", help="the pretrained surrogates draw each step from their predicted distribution")
     p.add_argument(
         "--real-latent",
         choices=("calibrated", "segmented", "true"),
@@ -322,8 +329,9 @@ def main() -> None:
                 predictor = mlp_predictor(name.partition(":")[2] or a.mlp, 0)
             elif name == "linear":
                 predictor = LinearWorldModel(true_latent_data(200, 50, 0))
-            scores = [train_and_score(predictor, obs, steps, s, a.n_envs, a.episodes, a.m) for s in seeds]
-            report(Row("PPO", f"surrogate: {name}", obs, steps, scores, time.perf_counter() - t, "" if a.m is None else f"m = {a.m}"))
+            scores = [train_and_score(predictor, obs, steps, s, a.n_envs, a.episodes, a.m, a.sample) for s in seeds]
+            note = ", ".join(([] if a.m is None else [f"m = {a.m}"]) + (["sampled"] if a.sample else []))
+            report(Row("PPO", f"surrogate: {name}", obs, steps, scores, time.perf_counter() - t, note))
         t = time.perf_counter()
 
     header = [

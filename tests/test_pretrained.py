@@ -350,6 +350,25 @@ def test_a_model_given_the_action_fit_starts_from_one_without_it(tmp_path):
         _initial(without, PretrainConfig(model=ModelConfig(d_model=32, heads=2, layers=2, action_head=False, action_fit=True)))
 
 
+def test_a_model_given_the_action_head_starts_from_one_without_it(tmp_path):
+    from fwm_gym.foundation.config import PretrainConfig
+    from fwm_gym.foundation.pretrain import _initial
+
+    torch.manual_seed(1)
+    plain = DynamicsTransformer(ModelConfig(d_model=32, heads=2, layers=2))
+    torch.nn.init.normal_(plain.head.weight, std=0.05)
+    torch.nn.init.normal_(plain.head.bias, std=0.05)
+    path = tmp_path / "plain.pt"
+    torch.save({"format": 1, "config": plain.config.to_dict(), "state_dict": plain.state_dict(), "meta": {}}, path)
+    grown = _initial(path, PretrainConfig(model=replace(plain.config, action_head=True)))
+    assert grown.config.action_head and grown.head.out_features > 4 and not grown.head.weight[4:].any() and not grown.head.bias[4:].any()
+    enc = encode([np.cumsum(np.ones((6, 2, 2)), 0) + 40], [[0, 1, 1, 0, 1, 0]], [(96, 96)], [4], plain.config)
+    with torch.no_grad():
+        a = plain.eval()(enc.features, enc.actions, enc.slots, enc.times)
+        b = grown.eval()(enc.features, enc.actions, enc.slots, enc.times)
+    torch.testing.assert_close(a, b)  # gains of zero move nothing until they are trained
+
+
 def test_the_action_fit_reads_an_action_effect_from_the_window():
     from fwm_gym.foundation.action_fit import action_fit
 

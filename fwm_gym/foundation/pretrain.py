@@ -164,12 +164,14 @@ def _phase(
     return record
 
 
-_ADDED = {"action_fit": ("fit_in.", "fit_gate.")}  # inputs a model can gain, zero at first
+_ADDED = {"action_fit": ("fit_in.", "fit_gate."), "action_head": ()}  # what a model can gain, zero at first
+_HEAD = 4  # the head's outputs without the action head: mean and spread of x and y
 
 
 def _initial(init: str | Path, config: PretrainConfig) -> DynamicsTransformer:
     """The weights at ``init`` in the recipe's model: the same shape, or the same without some of
-    the inputs of :data:`_ADDED`, which then start at zero (the model computes what it did)."""
+    :data:`_ADDED`, which then start at zero (the model computes what it did): the action fit's
+    inputs, or the action head's gains (the head's further outputs)."""
     start, _ = load_model(init)
     if start.config == config.model:
         return start
@@ -177,7 +179,13 @@ def _initial(init: str | Path, config: PretrainConfig) -> DynamicsTransformer:
     if replace(start.config, **{flag: True for flag in gained}) != config.model:
         raise ValueError(f"--init {init}: its model {start.config} is not the recipe's {config.model}")
     model = DynamicsTransformer(config.model)
-    missing, unexpected = model.load_state_dict(start.state_dict(), strict=False)
+    state = start.state_dict()
+    if "action_head" in gained:  # the gains' rows of the head start at zero, as a fresh head's do
+        for name in ("head.weight", "head.bias"):
+            grown = torch.zeros_like(model.state_dict()[name])
+            grown[:_HEAD] = state[name]
+            state[name] = grown
+    missing, unexpected = model.load_state_dict(state, strict=False)
     assert not unexpected and all(k.startswith(sum((_ADDED[f] for f in gained), ())) for k in missing), (missing, unexpected)
     return model
 
