@@ -34,6 +34,8 @@ def test_one_expert_per_template_is_shipped_with_a_prior_and_none_saw_a_benchmar
         _, meta = load_model(f)
         assert meta["recipe"]["templates"] == [f.stem]
         assert meta["recipe"]["seed"] not in (7, 8, 10, 11)  # the held-out universes of the tests and bench_experts
+        # one fine-tuned from the universal model (the point robot's) starts from the shipped weights (seed 0)
+        assert meta["init"] in (None, "fwm_gym/foundation/weights/dynamics.pt")
     prior = load_prior(shipped_experts() / PRIOR)
     assert sorted(prior.templates) == sorted(TEMPLATES)
     assert torch.load(shipped_experts() / PRIOR, weights_only=True)["meta"]["seed"] not in (7, 8, 10, 11)

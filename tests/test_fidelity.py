@@ -221,3 +221,21 @@ def test_a_try_run_without_frames_finds_the_start_a_rendered_search_finds(monkey
         assert a is not None and b is not None
         assert np.array_equal(a.frames, b.frames) and np.array_equal(a.actions, b.actions)
         assert np.array_equal(a.states, b.states) and np.array_equal(a.real_xy, b.real_xy, equal_nan=True)
+
+
+def test_a_start_reads_its_heading_point_from_its_own_frames_alone():
+    # The pymunk lander's nose is measured against a reference view of the lander's body, taken
+    # from the first frame that shows it whole. A start's reset rows must not depend on the
+    # starts rolled out before it in the same call: a serial run and --jobs pieces differed.
+    from dataclasses import replace
+
+    from fwm_gym.experiments.fidelity_starts import record_starts
+    from fwm_gym.experiments.open_loop import open_loop
+    from fwm_gym.predict import make_predictor
+
+    starts = record_starts("lunar_lander", "random", 5, 4, 2)
+    assert 4 in [st.index for st in starts.starts]  # the start whose nose moved with start 0's view
+    spec = get_world("lunar_lander").world_spec
+    together = open_loop(starts, make_predictor("frozen", spec), batch=8).xy
+    alone = np.concatenate([open_loop(replace(starts, starts=[st]), make_predictor("frozen", spec)).xy for st in starts.starts])
+    np.testing.assert_array_equal(together, alone)

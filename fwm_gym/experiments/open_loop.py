@@ -21,6 +21,7 @@ from fwm_gym.experiments.predictors import is_llm
 from fwm_gym.pipeline.imagination import Imagination, step_all
 from fwm_gym.pipeline.perception import Perception
 from fwm_gym.pipeline.segment import ColorSegmenter
+from fwm_gym.world.spec import WorldSpec
 from fwm_gym.world.worlds import get_world
 
 __all__ = ["FidelityCell", "OpenLoop", "Plan", "concat", "is_stochastic", "open_loop"]
@@ -51,6 +52,15 @@ class OpenLoop:
     step_s: list[float] = field(default_factory=list)
 
 
+def _reset_rows(spec: WorldSpec, frames: np.ndarray) -> np.ndarray:
+    """A start's reset rows, segmented by a perception of its own: a heading point's reference
+    view (:class:`~fwm_gym.pipeline.heading.HeadingMeter`) is then the start's own, as in its
+    recorded targets, and not that of whichever start came first in the call (which made a
+    serial run differ from its ``--jobs`` pieces)."""
+    eye = Perception(spec, ColorSegmenter.from_spec(spec))
+    return eye.latents(eye.segment(list(frames)))[0]
+
+
 def open_loop(starts: Starts, predictor: Any, samples: int = 1, batch: int = 32, slots: list[int] | None = None, progress: bool = False) -> OpenLoop:
     """Imagine ``starts.k`` steps from every start with ``predictor`` (a
     :class:`~fwm_gym.predict.Predictor`), open loop, ``samples`` rollouts per start.
@@ -63,14 +73,13 @@ def open_loop(starts: Starts, predictor: Any, samples: int = 1, batch: int = 32,
         raise ValueError(f"Expected samples >= 1 and batch >= 1, got {samples}, {batch}")
     world = get_world(starts.world)
     spec = world.world_spec
-    eye = Perception(spec, ColorSegmenter.from_spec(spec))
     drop_static = bool(world.surrogate_kwargs.get("drop_static", False))  # as the surrogate env
     names, k, n = spec.object_names, starts.k, len(starts.starts)
     rows = [(s, j) for s in range(n) for j in range(samples)]
     slots = [] if slots is None else slots
     while len(slots) < min(batch, len(rows)):
         slots.append(predictor.open_slot())
-    reset = [eye.latents(eye.segment(list(st.frames)))[0] for st in starts.starts]  # once per start, shared by its rollouts
+    reset = [_reset_rows(spec, st.frames) for st in starts.starts]  # once per start, shared by its rollouts
     out = OpenLoop(np.zeros((n, samples, k, len(names), 2)), np.full((n, samples), k + 1), np.zeros((n, samples, k), bool))
     from tqdm.auto import tqdm
 

@@ -6,7 +6,8 @@ blind to the actions: with the templates' indices meaning different things, the 
 of "action 0" over them is about nothing, and a few frames do not tell it which kind of world
 it is in (``docs/lab/pretrained.md``). A model trained on one template's scenes alone does learn
 what its actions do. :class:`ExpertsPredictor` holds one such model per template (the same
-architecture, ``fwm-gym pretrain --experts``) and chooses, for every episode, one expert from
+architecture, ``fwm-gym pretrain --experts``; the shipped point-robot expert starts from the universal
+weights, ``--init``, with the action head grown) and chooses, for every episode, one expert from
 the real rows of its history alone, so that the choice is zero-shot as the universal model's
 is. The choice is the mode of
 
