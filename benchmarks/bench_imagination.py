@@ -271,7 +271,7 @@ def mlp_predictor(path: str | None, seed: int) -> Any:
     return train_baseline("mlp", data, get_world("cartpole").world_spec, 4, epochs=150, seed=seed, progress=False)
 
 
-def main() -> None:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--predictors", default="constant-velocity,mlp,llm@1024", help="comma list; NAME@STEPS for its own budget")
     p.add_argument("--observations", default="latent", help="comma list of latent, frame")
@@ -293,7 +293,11 @@ def main() -> None:
     )
     p.add_argument("--quick", action="store_true", help="latent only, constant velocity and MLP, 1 seed, 10,000 steps")
     p.add_argument("--out", type=Path, default=Path("runs/bench_imagination/results.md"))
-    a = p.parse_args()
+    return p
+
+
+def main() -> None:
+    a = _parser().parse_args()
     if a.quick:
         a.predictors, a.observations, a.seeds, a.steps = "constant-velocity,mlp", "latent", 1, 10_000
     torch.set_num_threads(a.threads)

@@ -165,7 +165,6 @@ def _phase(
 
 
 _ADDED = {"action_fit": ("fit_in.", "fit_gate."), "action_head": ()}  # what a model can gain, zero at first
-_HEAD = 4  # the head's outputs without the action head: mean and spread of x and y
 
 
 def _initial(init: str | Path, config: PretrainConfig) -> DynamicsTransformer:
@@ -183,7 +182,7 @@ def _initial(init: str | Path, config: PretrainConfig) -> DynamicsTransformer:
     if "action_head" in gained:  # the gains' rows of the head start at zero, as a fresh head's do
         for name in ("head.weight", "head.bias"):
             grown = torch.zeros_like(model.state_dict()[name])
-            grown[:_HEAD] = state[name]
+            grown[: len(state[name])] = state[name]  # the start's rows: mean and spread of x and y
             state[name] = grown
     missing, unexpected = model.load_state_dict(state, strict=False)
     assert not unexpected and all(k.startswith(sum((_ADDED[f] for f in gained), ())) for k in missing), (missing, unexpected)
